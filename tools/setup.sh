@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# One-time, idempotent set-up for a fresh machine: system GL libraries for headless MuJoCo
+# rendering, a virtual environment in .venv, the pinned CPU torch wheel first (an open torch
+# requirement would pull a multi-GB CUDA build), then this project with its dev extras.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)
+missing=()
+for p in "${APT_PKGS[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "[setup] installing system packages: ${missing[*]}"
+  if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
+  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  echo "[setup] creating .venv"
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.vias-setup-stamp
+want=$(cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1)
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+  exit 0
+fi
+echo "[setup] installing torch==2.13.0 (CPU wheel) and the project"
+log=.venv/setup.log
+pipi() { .venv/bin/python -m pip install "$@" >>"$log" 2>&1 || { tail -n 40 "$log"; echo "[setup] pip install $* failed; full log: $log" >&2; exit 1; }; }
+: >"$log"
+pipi --upgrade pip
+pipi torch==2.13.0
+pipi -e ".[dev]"
+.venv/bin/python -c "import torch, mujoco, pinocchio, ruckig, onnxruntime, rerun; assert torch.__version__.startswith('2.13.0')" 
+echo "$want" > "$stamp"
+echo "[setup] done"
