@@ -13,8 +13,7 @@
   <asset>
     <texture name="floor_tex" type="2d" builtin="checker" rgb1="0.32 0.34 0.36" rgb2="0.26 0.28 0.30" width="256" height="256"/>
     <material name="floor_mat" texture="floor_tex" texrepeat="6 6" reflectance="0.05"/>
-    <texture name="wood_tex" type="2d" builtin="flat" rgb1="0.62 0.45 0.28" rgb2="0.52 0.36 0.2" mark="random" random="0.15" width="256" height="256"/>
-    <material name="wood_mat" texture="wood_tex" texrepeat="2 2" specular="0.1" shininess="0.2"/>
+    <material name="wood_mat" rgba="0.6 0.43 0.27 1" specular="0.15" shininess="0.3"/>
     <texture name="sky_tex" type="skybox" builtin="gradient" rgb1="0.55 0.65 0.75" rgb2="0.15 0.17 0.2" width="256" height="256"/>
   </asset>
 
@@ -31,7 +30,7 @@
       <geom name="table_leg_4" type="box" pos="-0.4 -0.35 -0.38" size="0.025 0.025 0.34" material="wood_mat"/>
     </body>
     <site name="place_point" type="cylinder" pos="0.22 0.15 0.0005" size="0.02 0.0005" rgba="0.1 0.9 0.2 0.45" group="0"/>
-    <camera name="workspace_cam" mode="fixed" pos="0.62 -0.52 0.42" xyaxes="0.780869 0.624695 0 -0.284307 0.355384 0.890434" fovy="55"/>
+    <camera name="workspace_cam" mode="fixed" pos="0.62 -0.45 0.42" xyaxes="0.71451 0.699625 0 -0.269159 0.274885 0.923034" fovy="55"/>
     <body name="block" pos="0.25 0 0.0125">
       <freejoint name="block_free"/>
       <geom name="block_geom" type="box" size="0.0125 0.0125 0.0125" mass="0.03" rgba="0.85 0.1 0.1 1" condim="4" friction="1.0 0.02 0.001"/>
