@@ -1,0 +1,150 @@
+"""The backend seam: one lifecycle for the MuJoCo twin, the mirror mock and hardware drivers.
+
+Lifecycle (after ros2_control's hardware interface and LeRobot's robot class)::
+
+    backend = make_backend(profile)          # nothing opened yet; features readable
+    backend.connect()                        # open the sim / bus / link
+    backend.activate(seed)                   # drives enabled, state reset
+    state = backend.read(t, dt)              # measured state at time t
+    applied = backend.write(t, dt, command)  # apply a command over [t, t + dt); returns it after clipping
+    backend.deactivate(); backend.disconnect()
+
+Time always comes from the caller (the control loop). A simulated backend advances its physics by
+``dt`` inside ``write``; a hardware backend sends the set-point and returns.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import numpy as np
+
+N_ARM_JOINTS = 6
+
+
+@dataclass(frozen=True)
+class Feature:
+    shape: tuple[int, ...]
+    unit: str
+    doc: str = ""
+
+
+@dataclass
+class RobotState:
+    """What ``read`` returns. ``objects`` holds perceived object positions (base frame, metres):
+    ground truth in the twin, a perception module's estimate on hardware."""
+
+    t: float
+    joint_pos: np.ndarray  # [6] rad
+    joint_vel: np.ndarray  # [6] rad/s
+    gripper: float  # finger opening per finger [m], 0 = closed
+    objects: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass
+class JointCommand:
+    joint_pos: np.ndarray  # [6] rad, position set-point at the end of the period
+    gripper: float  # finger opening set-point [m]
+
+
+class BackendError(RuntimeError):
+    pass
+
+
+class Backend(abc.ABC):
+    """Base class. Subclasses register themselves with :func:`vias.runtime.backends.register`."""
+
+    #: registry name, e.g. "mujoco"
+    name: str = ""
+    #: True if the backend owns simulated time (the loop then never reads the wall clock)
+    simulated: bool = True
+
+    def __init__(self, profile) -> None:
+        self.profile = profile
+        self._connected = False
+        self._active = False
+
+    # -- features: readable while disconnected ------------------------------------------------
+    @property
+    def observation_features(self) -> dict[str, Feature]:
+        return {
+            "joint_pos": Feature((N_ARM_JOINTS,), "rad", "arm joint positions"),
+            "joint_vel": Feature((N_ARM_JOINTS,), "rad/s", "arm joint velocities"),
+            "gripper": Feature((1,), "m", "finger opening (per finger), 0 = closed"),
+            "objects.block": Feature((3,), "m", "block position, base frame"),
+            "objects.place_point": Feature((3,), "m", "placement point, base frame"),
+        }
+
+    @property
+    def action_features(self) -> dict[str, Feature]:
+        return {
+            "joint_pos": Feature((N_ARM_JOINTS,), "rad", "arm position set-point"),
+            "gripper": Feature((1,), "m", "finger opening set-point"),
+        }
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    @property
+    def is_active(self) -> bool:
+        return self._active
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def connect(self) -> None:
+        if self._connected:
+            raise BackendError(f"backend '{self.name}' is already connected")
+        self._connect()
+        self._connected = True
+
+    def activate(self, seed: int | None = None) -> None:
+        self._require(connected=True)
+        self._activate(seed)
+        self._active = True
+
+    def read(self, t: float, dt: float) -> RobotState:
+        self._require(connected=True, active=True)
+        return self._read(t, dt)
+
+    def write(self, t: float, dt: float, command: JointCommand) -> JointCommand:
+        """Apply ``command`` over the period; returns the command actually applied after clipping."""
+        self._require(connected=True, active=True)
+        return self._write(t, dt, command)
+
+    def deactivate(self) -> None:
+        if self._active:
+            self._deactivate()
+        self._active = False
+
+    def disconnect(self) -> None:
+        if self._active:
+            self.deactivate()
+        if self._connected:
+            self._disconnect()
+        self._connected = False
+
+    def _require(self, connected: bool = False, active: bool = False) -> None:
+        if connected and not self._connected:
+            raise BackendError(f"backend '{self.name}' is not connected")
+        if active and not self._active:
+            raise BackendError(f"backend '{self.name}' is not active")
+
+    # -- to implement -------------------------------------------------------------------------
+    @abc.abstractmethod
+    def _connect(self) -> None: ...
+
+    @abc.abstractmethod
+    def _activate(self, seed: int | None) -> None: ...
+
+    @abc.abstractmethod
+    def _read(self, t: float, dt: float) -> RobotState: ...
+
+    @abc.abstractmethod
+    def _write(self, t: float, dt: float, command: JointCommand) -> JointCommand: ...
+
+    def _deactivate(self) -> None:
+        pass
+
+    def _disconnect(self) -> None:
+        pass

@@ -1,0 +1,154 @@
+"""The MuJoCo digital twin of the Ned2 workcell.
+
+``write`` advances physics by ``dt`` in ``n = dt / sim_dt`` substeps, ramping the position
+set-point linearly from the previous command to the new one, so a 25 Hz command stream drives a
+500 Hz simulation without steps in the actuator reference. Nothing here reads the wall clock.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from .base import Backend, BackendError, JointCommand, RobotState
+
+ARM_JOINTS = tuple(f"joint_{i}" for i in range(1, 7))
+FINGER_JOINTS = ("finger_left", "finger_right")
+ARM_ACTUATORS = tuple(f"act_joint_{i}" for i in range(1, 7))
+FINGER_ACTUATORS = ("act_finger_left", "act_finger_right")
+
+
+class MujocoTwin(Backend):
+    name = "mujoco"
+    simulated = True
+
+    def __init__(self, profile) -> None:
+        super().__init__(profile)
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self._renderer = None
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def _connect(self) -> None:
+        path = self.profile.resolve(self.profile.robot.scene)
+        if not path.exists():
+            raise BackendError(f"MuJoCo scene not found: {path}")
+        self.model = mujoco.MjModel.from_xml_path(str(path))
+        m = self.model
+        if abs(m.opt.timestep - self.profile.rates.sim_dt) > 1e-12:
+            m.opt.timestep = self.profile.rates.sim_dt
+        self.data = mujoco.MjData(m)
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
+        aid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)  # noqa: E731
+        self.arm_qadr = np.array([m.jnt_qposadr[jid(n)] for n in ARM_JOINTS])
+        self.arm_vadr = np.array([m.jnt_dofadr[jid(n)] for n in ARM_JOINTS])
+        self.finger_qadr = np.array([m.jnt_qposadr[jid(n)] for n in FINGER_JOINTS])
+        self.finger_vadr = np.array([m.jnt_dofadr[jid(n)] for n in FINGER_JOINTS])
+        self.arm_act = np.array([aid(n) for n in ARM_ACTUATORS])
+        self.finger_act = np.array([aid(n) for n in FINGER_ACTUATORS])
+        block_j = jid("block_free")
+        self.block_qadr = m.jnt_qposadr[block_j]
+        self.block_vadr = m.jnt_dofadr[block_j]
+        self.block_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "block")
+        self.place_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "place_point")
+        self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self.profile.robot.tcp_frame)
+        self.arm_range = m.jnt_range[[jid(n) for n in ARM_JOINTS]].copy()
+        self.finger_range = m.jnt_range[jid(FINGER_JOINTS[0])].copy()
+        self._last_cmd: JointCommand | None = None
+
+    def _activate(self, seed: int | None) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
+        self._last_cmd = self._measured_command()
+
+    def _disconnect(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.model = self.data = None
+
+    # -- sim-only scene control (used by task resets; hardware has no equivalent) --------------
+    def set_scene(
+        self,
+        joint_pos: np.ndarray,
+        gripper: float,
+        block_pos: np.ndarray,
+        place_pos: np.ndarray,
+        block_quat: np.ndarray | None = None,
+    ) -> None:
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self.arm_qadr] = joint_pos
+        d.qpos[self.finger_qadr] = gripper
+        d.qpos[self.block_qadr : self.block_qadr + 3] = block_pos
+        d.qpos[self.block_qadr + 3 : self.block_qadr + 7] = (1, 0, 0, 0) if block_quat is None else block_quat
+        m.site_pos[self.place_site] = place_pos  # the marker is a world-fixed site
+        d.ctrl[self.arm_act] = joint_pos
+        d.ctrl[self.finger_act] = gripper
+        mujoco.mj_forward(m, d)
+        self._last_cmd = JointCommand(np.asarray(joint_pos, float).copy(), float(gripper))
+
+    def settle(self, seconds: float) -> None:
+        """Step physics with the current set-points held (used to settle a grasp at reset)."""
+        for _ in range(int(round(seconds / self.model.opt.timestep))):
+            mujoco.mj_step(self.model, self.data)
+
+    def tcp_pos(self) -> np.ndarray:
+        return self.data.site_xpos[self.tcp_site].copy()
+
+    def block_height(self) -> float:
+        return float(self.data.xpos[self.block_body][2])
+
+    def finger_contacts_block(self) -> tuple[bool, bool]:
+        """Whether each finger pad touches the block (used for the grasp predicate)."""
+        m, d = self.model, self.data
+        left = right = False
+        for i in range(d.ncon):
+            c = d.contact[i]
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if self.block_body not in (b1, b2):
+                continue
+            other = b2 if b1 == self.block_body else b1
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, other) or ""
+            left |= "left" in name
+            right |= "right" in name
+        return left, right
+
+    def render(self, camera: str, width: int, height: int) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, height=height, width=width)
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render()
+
+    # -- read / write -------------------------------------------------------------------------
+    def _measured_command(self) -> JointCommand:
+        d = self.data
+        return JointCommand(d.qpos[self.arm_qadr].copy(), float(d.qpos[self.finger_qadr].mean()))
+
+    def _read(self, t: float, dt: float) -> RobotState:
+        d = self.data
+        return RobotState(
+            t=t,
+            joint_pos=d.qpos[self.arm_qadr].copy(),
+            joint_vel=d.qvel[self.arm_vadr].copy(),
+            gripper=float(d.qpos[self.finger_qadr].mean()),
+            objects={
+                "block": d.xpos[self.block_body].copy(),
+                "place_point": d.site_xpos[self.place_site].copy(),
+            },
+        )
+
+    def _write(self, t: float, dt: float, command: JointCommand) -> JointCommand:
+        m, d = self.model, self.data
+        q_new = np.clip(command.joint_pos, self.arm_range[:, 0], self.arm_range[:, 1])
+        g_new = float(np.clip(command.gripper, self.finger_range[0], self.finger_range[1]))
+        q_old, g_old = self._last_cmd.joint_pos, self._last_cmd.gripper
+        n = max(1, int(round(dt / m.opt.timestep)))
+        for k in range(1, n + 1):
+            a = k / n
+            d.ctrl[self.arm_act] = q_old + a * (q_new - q_old)
+            d.ctrl[self.finger_act] = g_old + a * (g_new - g_old)
+            mujoco.mj_step(m, d)
+        applied = JointCommand(q_new, g_new)
+        self._last_cmd = applied
+        return applied

@@ -1,0 +1,128 @@
+"""The workcell: one backend + the arm controller + the task definitions.
+
+Both the runtime loop and the Gymnasium environments drive a :class:`NedCell`; neither has a copy
+of the action pipeline. The cell owns loop time: ``t`` advances by ``ctrl_dt`` per tick and is
+passed to every component.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .backends import make_backend
+from .backends.base import Backend, RobotState
+from .config import Profile
+from .controller import ArmController, Stopwatch, TickOutput
+from .kinematics import ArmKinematics
+from .tasks import ned
+
+HOME_TCP = np.array([0.25, 0.0, 0.15])  # [m] Grab's start: above the block region, gripper down
+# Seed configuration for the home IK solve (elbow up, wrist down); refined once by IK at start-up.
+HOME_SEED = np.array([0.0, -0.35, -0.55, 0.0, -0.65, 0.0])
+
+
+@dataclass
+class StepResult:
+    obs: np.ndarray
+    reward: float
+    success: bool
+    state: RobotState
+    tick: TickOutput
+
+
+class NedCell:
+    def __init__(self, profile: Profile, backend: Backend | None = None, stopwatch: Stopwatch | None = None) -> None:
+        self.profile = profile
+        self.sw = stopwatch or Stopwatch(False)
+        self.backend = backend or make_backend(profile)
+        kin = ArmKinematics(profile.resolve(profile.robot.kinematics), profile.robot.tcp_frame)
+        self.ctrl = ArmController(profile, kin, self.sw)
+        self.kin = kin
+        self.ctrl_dt = profile.rates.ctrl_dt
+        self.t = 0.0
+        self.task = "grab"
+        self.state: RobotState | None = None
+        self.q_home = self._solve_home()
+
+    def _solve_home(self) -> np.ndarray:
+        oMdes = pin.SE3(self.ctrl.tcp_rotation_for(HOME_TCP), HOME_TCP)
+        res = self.kin.solve(oMdes, HOME_SEED, max_iters=500, eps_pos=1e-6, eps_rot=1e-5)
+        if not res.success:
+            raise RuntimeError(f"home pose unreachable: residual {res.pos_err:.2e} m, {res.rot_err:.2e} rad")
+        return res.q
+
+    def solve_tcp(self, p: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
+        res = self.kin.solve(pin.SE3(self.ctrl.tcp_rotation_for(p), p), q_seed, max_iters=300, eps_pos=1e-6, eps_rot=1e-5)
+        if not res.success:
+            raise RuntimeError(f"initial TCP position {p} unreachable (residual {res.pos_err:.2e} m)")
+        return res.q
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def open(self, seed: int | None = None) -> None:
+        if not self.backend.is_connected:
+            self.backend.connect()
+        if not self.backend.is_active:
+            self.backend.activate(seed)
+
+    def close(self) -> None:
+        self.backend.disconnect()
+
+    # -- episodes -------------------------------------------------------------------------------
+    def sample_initial(self, task: str, rng: np.random.Generator) -> dict:
+        """Randomized initial conditions for a task episode (sim resets only)."""
+        (bx0, bx1), (by0, by1) = ned.BLOCK_REGION
+        (px0, px1), (py0, py1) = ned.PLACE_REGION
+        place = np.array([rng.uniform(px0, px1), rng.uniform(py0, py1), 0.0005])
+        if task == "grab":
+            block = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1), ned.BLOCK_HALF])
+            q = self.q_home + rng.uniform(-0.03, 0.03, size=6)
+            q = np.clip(q, self.kin.q_min, self.kin.q_max)
+            return dict(task=task, joint_pos=q, gripper=ned.GRIPPER_OPEN, block=block, place=place, held=False)
+        if task == "put":
+            tcp = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1), rng.uniform(*ned.PUT_START_HEIGHT)])
+            q = self.solve_tcp(tcp, self.q_home)
+            return dict(task=task, joint_pos=q, gripper=ned.BLOCK_HALF, block=tcp.copy(), place=place, held=True)
+        raise ValueError(f"unknown task {task!r}")
+
+    def reset(self, task: str, rng: np.random.Generator) -> np.ndarray:
+        """Put the (simulated) cell in a randomized initial state for ``task``; returns the observation."""
+        init = self.sample_initial(task, rng)
+        yaw = float(np.arctan2(init["block"][1], init["block"][0]))
+        quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])  # block faces aligned with the fingers
+        if not hasattr(self.backend, "set_scene"):
+            raise RuntimeError(f"backend '{self.backend.name}' cannot be reset to a task state")
+        self.backend.set_scene(init["joint_pos"], init["gripper"], init["block"], init["place"], quat)
+        if init["held"] and hasattr(self.backend, "settle"):
+            # close the fingers on the block and let the grasp settle before the episode starts
+            self.backend.data.ctrl[self.backend.finger_act] = 0.0
+            self.backend._last_cmd.gripper = 0.0
+            self.backend.settle(0.3)
+        self.task = task
+        return self.begin(task)
+
+    def begin(self, task: str) -> np.ndarray:
+        """Start ``task`` from whatever state the cell is in (e.g. Put right after Grab)."""
+        self.task = task
+        self.state = self.backend.read(self.t, self.ctrl_dt)
+        self.ctrl.reset(self.state, self.ctrl.tick)
+        return self.observe(self.state)
+
+    def observe(self, state: RobotState) -> np.ndarray:
+        tcp = self.kin.tcp_position(state.joint_pos)
+        return ned.build_observation(state, tcp, self.ctrl.gravity_angle(state.joint_pos))
+
+    def step(self, action: np.ndarray) -> StepResult:
+        out = self.ctrl.step(self.state, action, self.t)
+        self.backend.write(self.t, self.ctrl_dt, out.command)
+        self.sw.lap("physics")
+        self.t += self.ctrl_dt
+        self.state = self.backend.read(self.t, self.ctrl_dt)
+        obs = self.observe(self.state)
+        task = ned.TASKS[self.task]
+        success = bool(task.success(obs))
+        reward = float(task.reward(obs, success))
+        self.sw.lap("task")
+        return StepResult(obs, reward, success, self.state, out)

@@ -1,0 +1,230 @@
+"""Hardware/sim profiles: TOML files in ``hw_profiles/`` validated into frozen dataclasses.
+
+A profile is data. Every field is declared here with its type; an unknown, missing or mistyped
+field raises :class:`ProfileError` with one line naming the file and the dotted field.
+
+The validator is a few lines of hand-written code over ``dataclasses.fields`` rather than a
+pydantic model: it keeps the typed config as plain dataclasses (cheap attribute access in the
+control loop, trivially picklable) and the error format exactly one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+PROFILE_DIR = REPO_ROOT / "hw_profiles"
+
+
+class ProfileError(ValueError):
+    """A profile could not be loaded; the message is one line naming the file and the field."""
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    name: str
+    scene: str  # MJCF scene for the MuJoCo twin (includes the arm model)
+    kinematics: str  # MJCF arm model read by Pinocchio: the same file the scene includes
+    tcp_frame: str = "tcp"
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    type: str  # registered backend name: "mujoco", "mirror_mock", ...
+    realtime: bool = False  # sim only: pace the loop to wall-clock real time
+    options: dict[str, Any] = field(default_factory=dict)  # backend-specific (bus channel, ports, ...)
+
+
+@dataclass(frozen=True)
+class RatesConfig:
+    ctrl_dt: float  # control period [s]
+    sim_dt: float  # physics step [s]; ctrl_dt must be an integer multiple
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    joint_vel_scale: float  # fraction of the published per-joint max velocity used by trajectories
+    joint_acc: list[float]  # [rad/s^2] per arm joint
+    joint_jerk: list[float]  # [rad/s^3] per arm joint
+    workspace_min: list[float]  # tcp box, base frame [m]
+    workspace_max: list[float]
+    ee_step: float  # [m] tcp displacement per tick for a unit action
+    gripper_speed: float = 0.1  # [m/s] finger travel rate
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    max_iters: int = 60
+    eps_pos: float = 1e-4  # [m]
+    eps_rot: float = 1e-3  # [rad]
+    damping: float = 1e-4
+    step: float = 1.0
+    rot_weight: float = 0.5
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    grab: str
+    put: str
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    sequence: list[str]  # e.g. ["grab", "put"]
+    episodes: int = 5
+    max_ticks: int = 150  # per task episode
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    rrd_path: str = "runs/{profile}_seed{seed}.rrd"
+    enabled: bool = True
+    camera_hz: float = 5.0  # camera images are rate-limited; 0 disables them
+    camera_width: int = 320
+    camera_height: int = 240
+    flush_ticks: int = 250  # per-tick scalars are batched and sent every N ticks
+    spawn_viewer: bool = False
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    robot: RobotConfig
+    backend: BackendConfig
+    rates: RatesConfig
+    limits: LimitsConfig
+    ik: IKConfig
+    policy: PolicyConfig
+    task: TaskConfig
+    logging: LoggingConfig
+    path: str = ""  # where it was loaded from (set by the loader, not by the file)
+
+    def resolve(self, rel: str) -> Path:
+        """Resolve a path from the profile: absolute, else relative to the repository root."""
+        p = Path(rel)
+        return p if p.is_absolute() else REPO_ROOT / p
+
+    @property
+    def n_substeps(self) -> int:
+        return int(round(self.rates.ctrl_dt / self.rates.sim_dt))
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _check(value: Any, tp: Any, where: str, src: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ProfileError(f"{src}: [{where}] must be a table, got {type(value).__name__}")
+        return _build(tp, value, where, src)
+    if origin in (list,):
+        (inner,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ProfileError(f"{src}: field '{where}' must be a list of {_type_name(inner)}, got {value!r}")
+        return [_check(v, inner, f"{where}[{i}]", src) for i, v in enumerate(value)]
+    if origin in (dict,):
+        if not isinstance(value, dict):
+            raise ProfileError(f"{src}: field '{where}' must be a table, got {value!r}")
+        return dict(value)
+    if origin in (typing.Union, types.UnionType):
+        for alt in typing.get_args(tp):
+            try:
+                return _check(value, alt, where, src)
+            except ProfileError:
+                continue
+        raise ProfileError(f"{src}: field '{where}' has the wrong type: {value!r}")
+    if tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ProfileError(f"{src}: field '{where}' must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProfileError(f"{src}: field '{where}' must be an integer, got {value!r}")
+        return value
+    if tp in (str, bool):
+        if not isinstance(value, tp):
+            raise ProfileError(f"{src}: field '{where}' must be {tp.__name__}, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {tp!r}")  # programming error, not user input
+
+
+def _build(cls: type, data: dict, prefix: str, src: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    declared = {f.name: f for f in dataclasses.fields(cls) if f.name != "path"}
+    unknown = sorted(set(data) - set(declared))
+    if unknown:
+        where = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        raise ProfileError(f"{src}: unknown field '{where}' (allowed: {', '.join(declared)})")
+    kwargs = {}
+    for name, f in declared.items():
+        where = f"{prefix}.{name}" if prefix else name
+        if name not in data:
+            has_default = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+            if has_default:
+                continue
+            raise ProfileError(f"{src}: missing field '{where}'")
+        kwargs[name] = _check(data[name], hints[name], where, src)
+    return cls(**kwargs)
+
+
+def _semantic_checks(p: Profile, src: str) -> None:
+    r = p.rates
+    if r.ctrl_dt <= 0 or r.sim_dt <= 0:
+        raise ProfileError(f"{src}: field 'rates.ctrl_dt'/'rates.sim_dt' must be positive")
+    ratio = r.ctrl_dt / r.sim_dt
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise ProfileError(f"{src}: field 'rates.ctrl_dt' must be an integer multiple of rates.sim_dt")
+    lim = p.limits
+    for name in ("joint_acc", "joint_jerk"):
+        vals = getattr(lim, name)
+        if len(vals) != 6 or min(vals) <= 0:
+            raise ProfileError(f"{src}: field 'limits.{name}' must list 6 positive numbers")
+    for name in ("workspace_min", "workspace_max"):
+        if len(getattr(lim, name)) != 3:
+            raise ProfileError(f"{src}: field 'limits.{name}' must list 3 numbers (x, y, z)")
+    if any(a >= b for a, b in zip(lim.workspace_min, lim.workspace_max)):
+        raise ProfileError(f"{src}: field 'limits.workspace_min' must be below limits.workspace_max")
+    if not 0 < lim.joint_vel_scale <= 1:
+        raise ProfileError(f"{src}: field 'limits.joint_vel_scale' must be in (0, 1]")
+    for t in p.task.sequence:
+        if t not in ("grab", "put"):
+            raise ProfileError(f"{src}: field 'task.sequence' has unknown task {t!r} (known: grab, put)")
+
+
+def resolve_profile_path(name_or_path: str) -> Path:
+    """``--profile`` takes a name from hw_profiles/ (``ned_sim``) or a path to a TOML file."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists() or "/" in name_or_path:
+        if not p.exists():
+            raise ProfileError(f"{name_or_path}: profile file not found")
+        return p
+    cand = PROFILE_DIR / f"{name_or_path}.toml"
+    if not cand.exists():
+        known = ", ".join(sorted(x.stem for x in PROFILE_DIR.glob("*.toml")))
+        raise ProfileError(f"{name_or_path}: no such profile in {PROFILE_DIR} (known: {known})")
+    return cand
+
+
+def load_profile(name_or_path: str) -> Profile:
+    path = resolve_profile_path(name_or_path)
+    src = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ProfileError(f"{src}: not valid TOML: {e}") from None
+    data.setdefault("name", path.stem)
+    prof = _build(Profile, data, "", src)
+    prof = dataclasses.replace(prof, path=src)
+    _semantic_checks(prof, src)
+    return prof

@@ -1,0 +1,173 @@
+"""The arm controller: policy action -> safety -> IK -> Ruckig -> joint command.
+
+This is the one code path shared by the runtime loop and the Gymnasium training environments, so
+a policy is trained on exactly the action semantics it is later run with.
+
+Action semantics (``ACTION_SEMANTICS``), a float vector of 4 in [-1, 1]::
+
+    a[0:3]  TCP displacement in the base frame, scaled by ``limits.ee_step`` metres per tick
+    a[3]    gripper: > 0 close, <= 0 open
+
+The TCP target is the measured TCP position plus the displacement, clamped to the workspace box.
+Orientation is kept gripper-down with its heading pointing radially away from the base.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from .backends.base import JointCommand, RobotState
+from .config import Profile
+from .kinematics import ArmKinematics, IKResult, tcp_down_rotation
+from .safety import FaultEvent, FaultLog, check_setpoint, clamp_workspace, validate_action
+from .trajectory import JointTrajectoryGenerator, TrajectoryStep
+
+ACTION_DIM = 4
+ACTION_SEMANTICS = "tcp_delta_xyz_base_frame[3]*ee_step_m + gripper[1](>0 close); range [-1,1]"
+
+
+class Stopwatch:
+    """Accumulates per-stage wall time for the benchmark. Disabled (a no-op) in normal runs, so the
+    sim path never depends on the wall clock."""
+
+    def __init__(self, enabled: bool = False) -> None:
+        self.enabled = enabled
+        self.samples: dict[str, list[float]] = defaultdict(list)
+        self._t0 = 0.0
+
+    def start(self) -> None:
+        if self.enabled:
+            self._t0 = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        if self.enabled:
+            t = time.perf_counter()
+            self.samples[name].append(t - self._t0)
+            self._t0 = t
+
+
+@dataclass
+class TickOutput:
+    command: JointCommand  # what to send to the backend
+    tcp_target: np.ndarray  # [3] clamped TCP target [m]
+    tcp_now: np.ndarray  # [3] measured TCP position [m]
+    ik: IKResult | None
+    traj: TrajectoryStep | None
+    faults: list[FaultEvent] = field(default_factory=list)
+    workspace_clamped: bool = False
+
+
+class ArmController:
+    def __init__(self, profile: Profile, kinematics: ArmKinematics | None = None, stopwatch: Stopwatch | None = None) -> None:
+        self.profile = profile
+        self.kin = kinematics or ArmKinematics(profile.resolve(profile.robot.kinematics), profile.robot.tcp_frame)
+        lim = profile.limits
+        self.ctrl_dt = profile.rates.ctrl_dt
+        self.v_max = self.kin.v_max * lim.joint_vel_scale
+        self.tg = JointTrajectoryGenerator(self.ctrl_dt, self.v_max, np.array(lim.joint_acc), np.array(lim.joint_jerk))
+        self.ws_min = np.array(lim.workspace_min)
+        self.ws_max = np.array(lim.workspace_max)
+        self.faults = FaultLog()
+        self.sw = stopwatch or Stopwatch(False)
+        self.approach_axis, self.heading_axis = self._tcp_axes()
+        self.gripper_open = 0.02
+        self.gripper_closed = 0.0
+        self.tick = 0
+        self._gripper_cmd = self.gripper_open
+
+    def _tcp_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Which TCP-frame axes are the approach (from the tool flange to the TCP) and the heading.
+        Read off the model once, so the controller makes no assumption about the frame convention."""
+        m, d = self.kin.model, self.kin.data
+        q = pin.neutral(m)
+        pin.framesForwardKinematics(m, d, q)
+        oMtcp = d.oMf[self.kin.tcp_id]
+        parent = m.frames[self.kin.tcp_id].parentJoint
+        flange = d.oMi[parent].translation
+        v = oMtcp.rotation.T @ (oMtcp.translation - flange)
+        ax = int(np.argmax(np.abs(v)))
+        approach = np.zeros(3)
+        approach[ax] = np.sign(v[ax])
+        # heading: the remaining TCP axis most aligned with world +x at the neutral pose
+        others = [i for i in range(3) if i != ax]
+        dots = [oMtcp.rotation[0, i] for i in others]
+        hx = others[int(np.argmax(np.abs(dots)))]
+        heading = np.zeros(3)
+        heading[hx] = 1.0
+        return approach, heading
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def reset(self, state: RobotState, tick: int = 0) -> None:
+        self.tg.reset(state.joint_pos)
+        self._gripper_cmd = float(state.gripper)
+        self.tick = tick
+
+    def tcp_rotation_for(self, p: np.ndarray) -> np.ndarray:
+        return tcp_down_rotation(float(np.arctan2(p[1], p[0])), self.approach_axis, self.heading_axis)
+
+    def gravity_angle(self, q: np.ndarray) -> float:
+        """Angle [rad] between the TCP approach axis and gravity: 0 when the gripper points straight down."""
+        R = self.kin.fk(q).rotation
+        c = float(np.clip(-(R @ self.approach_axis)[2], -1.0, 1.0))
+        return float(np.arccos(c))
+
+    def hold(self) -> TrajectoryStep:
+        return self.tg.step(self.tg.q)
+
+    # -- one control tick ---------------------------------------------------------------------
+    def step(self, state: RobotState, action: np.ndarray, t: float) -> TickOutput:
+        ik_cfg = self.profile.ik
+        faults: list[FaultEvent] = []
+        tick = self.tick
+        self.tick += 1
+        self.sw.start()
+        tcp_now = self.kin.tcp_position(state.joint_pos)
+        a, kind, detail = validate_action(action, ACTION_DIM)
+        self.sw.lap("safety")
+        if a is None:
+            faults.append(self.faults.record(tick, t, kind, detail))
+            traj = self.hold()
+            self.sw.lap("ruckig")
+            return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
+
+        target, clamped = clamp_workspace(tcp_now + a[:3] * self.profile.limits.ee_step, self.ws_min, self.ws_max)
+        oMdes = pin.SE3(self.tcp_rotation_for(target), target)
+        ik = self.kin.solve(
+            oMdes,
+            state.joint_pos,
+            max_iters=ik_cfg.max_iters,
+            eps_pos=ik_cfg.eps_pos,
+            eps_rot=ik_cfg.eps_rot,
+            damping=ik_cfg.damping,
+            step=ik_cfg.step,
+            rot_weight=ik_cfg.rot_weight,
+        )
+        self.sw.lap("ik")
+        q_prev = self.tg.q.copy()  # the set-point sent last tick
+        if ik.success:
+            traj = self.tg.step(ik.q)
+        else:
+            faults.append(
+                self.faults.record(
+                    tick, t, "ik_failure", f"target {np.round(target, 4).tolist()} residual {ik.pos_err * 1e3:.2f} mm / {ik.rot_err:.3f} rad"
+                )
+            )
+            traj = self.hold()
+        self.sw.lap("ruckig")
+        if not traj.ok:
+            faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
+        kind, detail = check_setpoint(traj.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)
+        if kind is not None:
+            faults.append(self.faults.record(tick, t, kind, detail))
+            traj = self.hold()
+        # gripper: rate-limited toward open/closed
+        g_goal = self.gripper_closed if a[3] > 0 else self.gripper_open
+        g_step = self.profile.limits.gripper_speed * self.ctrl_dt
+        self._gripper_cmd = float(self._gripper_cmd + np.clip(g_goal - self._gripper_cmd, -g_step, g_step))
+        self.sw.lap("safety")
+        return TickOutput(JointCommand(traj.q, self._gripper_cmd), target, tcp_now, ik, traj, faults, clamped)

@@ -1,0 +1,101 @@
+"""Arm kinematics on Pinocchio, built from the same MJCF file the MuJoCo scene includes.
+
+IK is damped least squares (after Pinocchio's ``examples/inverse-kinematics.py``), warm-started
+from the current configuration, bounded in iterations and joint-limit aware (every iterate is
+projected back into the limits). It always reports whether it converged and the residual: a
+caller never receives a silent wrong answer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+ARM_JOINTS = tuple(f"joint_{i}" for i in range(1, 7))
+
+
+@dataclass(frozen=True)
+class IKResult:
+    q: np.ndarray  # [6] best configuration found (within limits)
+    success: bool
+    pos_err: float  # [m] residual position error
+    rot_err: float  # [rad] residual orientation error
+    iters: int
+
+
+class ArmKinematics:
+    def __init__(self, mjcf_path: str | Path, tcp_frame: str = "tcp") -> None:
+        full = pin.buildModelFromMJCF(str(mjcf_path))
+        lock = [full.getJointId(n) for n in full.names[1:] if n not in ARM_JOINTS]
+        self.model = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
+        names = list(self.model.names[1:])
+        if names != list(ARM_JOINTS):
+            raise ValueError(f"{mjcf_path}: expected arm joints {ARM_JOINTS}, got {names}")
+        self.data = self.model.createData()
+        if not self.model.existFrame(tcp_frame):
+            raise ValueError(f"{mjcf_path}: no frame '{tcp_frame}'")
+        self.tcp_id = self.model.getFrameId(tcp_frame)
+        self.q_min = self.model.lowerPositionLimit.copy()
+        self.q_max = self.model.upperPositionLimit.copy()
+        self.v_max = self.model.velocityLimit.copy()
+
+    def fk(self, q: np.ndarray) -> pin.SE3:
+        """oMtcp: the TCP pose in the base (world) frame."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.data.oMf[self.tcp_id].copy()
+
+    def tcp_position(self, q: np.ndarray) -> np.ndarray:
+        return self.fk(q).translation.copy()
+
+    def solve(
+        self,
+        oMdes: pin.SE3,
+        q0: np.ndarray,
+        *,
+        max_iters: int = 60,
+        eps_pos: float = 1e-4,
+        eps_rot: float = 1e-3,
+        damping: float = 1e-4,
+        step: float = 1.0,
+        rot_weight: float = 0.5,
+    ) -> IKResult:
+        model, data, fid = self.model, self.data, self.tcp_id
+        q = np.clip(np.asarray(q0, float), self.q_min, self.q_max)
+        w = np.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
+        best = (np.inf, q.copy(), np.inf, np.inf)
+        pos_err = rot_err = np.inf
+        it = 0
+        for it in range(1, max_iters + 1):
+            pin.forwardKinematics(model, data, q)
+            pin.updateFramePlacement(model, data, fid)
+            oMtcp = data.oMf[fid]
+            # error expressed in the world frame, origin at the TCP (LOCAL_WORLD_ALIGNED)
+            dp = oMdes.translation - oMtcp.translation
+            dr = pin.log3(oMdes.rotation @ oMtcp.rotation.T)
+            pos_err, rot_err = float(np.linalg.norm(dp)), float(np.linalg.norm(dr))
+            score = pos_err + 0.05 * rot_err
+            if score < best[0]:
+                best = (score, q.copy(), pos_err, rot_err)
+            if pos_err < eps_pos and rot_err < eps_rot:
+                return IKResult(q.copy(), True, pos_err, rot_err, it)
+            J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+            err = np.concatenate([dp, dr]) * w
+            Jw = J * w[:, None]
+            dq = Jw.T @ np.linalg.solve(Jw @ Jw.T + damping * np.eye(6), err)
+            q = np.clip(q + step * dq, self.q_min, self.q_max)
+        _, q_best, pos_err, rot_err = best
+        return IKResult(q_best, False, pos_err, rot_err, it)
+
+
+def tcp_down_rotation(yaw: float, approach_axis: np.ndarray, heading_axis: np.ndarray) -> np.ndarray:
+    """oRtcp with the TCP's ``approach_axis`` (a unit axis of the TCP frame) pointing along gravity
+    and its ``heading_axis`` pointing horizontally at angle ``yaw``: the gripper kept vertical."""
+    down = np.array([0.0, 0.0, -1.0])
+    heading = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    # world directions of two TCP axes are fixed; complete both triads and map one onto the other
+    world = np.column_stack([down, heading, np.cross(down, heading)])
+    local = np.column_stack([approach_axis, heading_axis, np.cross(approach_axis, heading_axis)])
+    return world @ local.T

@@ -1,0 +1,69 @@
+"""Safety layer: validate actions and set-points, record faults, never stop the loop.
+
+Any NaN/inf action, IK failure or limit violation turns into a *hold* (the trajectory target is
+set to the current set-point, so the arm comes to a jerk-limited stop) plus a :class:`FaultEvent`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    tick: int
+    t: float  # [s] loop time
+    kind: str  # "nan_action", "bad_action_shape", "ik_failure", "joint_limit", "velocity_limit", "trajectory"
+    detail: str
+
+
+@dataclass
+class FaultLog:
+    events: list[FaultEvent] = field(default_factory=list)
+
+    def record(self, tick: int, t: float, kind: str, detail: str) -> FaultEvent:
+        ev = FaultEvent(tick, t, kind, detail)
+        self.events.append(ev)
+        return ev
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for e in self.events:
+            out[e.kind] = out.get(e.kind, 0) + 1
+        return out
+
+
+def validate_action(action: np.ndarray, dim: int) -> tuple[np.ndarray | None, str | None, str]:
+    """Return (clipped action, None, "") or (None, fault kind, detail)."""
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (dim,):
+        return None, "bad_action_shape", f"expected shape ({dim},), got {a.shape}"
+    if not np.all(np.isfinite(a)):
+        return None, "nan_action", f"non-finite action {np.array2string(a, precision=3)}"
+    return np.clip(a, -1.0, 1.0), None, ""
+
+
+def check_setpoint(
+    q: np.ndarray, q_prev: np.ndarray, dt: float, q_min: np.ndarray, q_max: np.ndarray, v_max: np.ndarray
+) -> tuple[str | None, str]:
+    """Joint and velocity limits on a set-point about to be sent. Tolerances cover float round-off only."""
+    if not np.all(np.isfinite(q)):
+        return "trajectory", "non-finite set-point"
+    tol = 1e-9
+    bad = np.flatnonzero((q < q_min - tol) | (q > q_max + tol))
+    if bad.size:
+        j = int(bad[0])
+        return "joint_limit", f"joint_{j + 1} set-point {q[j]:.4f} outside [{q_min[j]:.4f}, {q_max[j]:.4f}]"
+    v = np.abs(q - q_prev) / dt
+    bad = np.flatnonzero(v > v_max * (1 + 1e-6) + 1e-9)
+    if bad.size:
+        j = int(bad[0])
+        return "velocity_limit", f"joint_{j + 1} {v[j]:.3f} rad/s above {v_max[j]:.3f}"
+    return None, ""
+
+
+def clamp_workspace(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, bool]:
+    c = np.clip(p, lo, hi)
+    return c, bool(np.any(c != p))

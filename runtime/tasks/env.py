@@ -1,0 +1,62 @@
+"""Gymnasium environments for the Ned2 Grab and Put skills.
+
+``vias/NedGrab-v0`` and ``vias/NedPut-v0`` run a :class:`~vias.runtime.cell.NedCell` on the
+MuJoCo twin: the same model, IK, Ruckig, safety layer and action semantics as the runtime. See
+:mod:`vias.runtime.tasks.ned` for the observation layout, reward and success.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from ..cell import NedCell
+from ..config import Profile, load_profile
+from ..controller import ACTION_DIM
+from . import ned
+
+
+class NedSkillEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+
+    def __init__(self, task: str = "grab", profile: str | Profile = "ned_sim", max_ticks: int | None = None, render_mode: str | None = None) -> None:
+        if task not in ned.TASKS:
+            raise ValueError(f"unknown task {task!r} (known: {', '.join(ned.TASKS)})")
+        self.task = task
+        self.profile = load_profile(profile) if isinstance(profile, str) else profile
+        if self.profile.backend.type != "mujoco":
+            raise ValueError("training environments run on the MuJoCo twin (backend.type = 'mujoco')")
+        self.max_ticks = max_ticks or self.profile.task.max_ticks
+        self.render_mode = render_mode
+        self.cell = NedCell(self.profile)
+        self.cell.open()
+        hi = np.full(ned.OBS_DIM, np.inf, dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-hi, hi, dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+        self._ticks = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._ticks = 0
+        self.cell.ctrl.faults.events.clear()
+        obs = self.cell.reset(self.task, self.np_random)
+        return obs, {"success": False}
+
+    def step(self, action):
+        r = self.cell.step(np.asarray(action, dtype=np.float64))
+        self._ticks += 1
+        truncated = self._ticks >= self.max_ticks and not r.success
+        info = {"success": r.success, "faults": len(r.tick.faults)}
+        return r.obs, r.reward, r.success, truncated, info
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            lg = self.profile.logging
+            return self.cell.backend.render("workspace_cam", lg.camera_width, lg.camera_height)
+        return None
+
+    def close(self):
+        self.cell.close()
+
+    def describe(self, obs: np.ndarray) -> str:
+        return ned.describe_observation(obs, self.task)

@@ -1,0 +1,152 @@
+"""Grab and Put on the Ned2: observation layout, initial states, reward and success.
+
+Used by both the Gymnasium environments (training) and the runtime loop (execution), so the
+observation a policy sees in training is built by the same function as on the robot.
+
+Observation, 23 floats (``OBS_LAYOUT``), base frame, SI units, after the seed paper::
+
+    obs[0:3]    block position                      # 3  [m]
+    obs[3:6]    TCP (end-effector) position         # 3  [m]
+    obs[6:9]    placement point position            # 3  [m]
+    obs[9]      TCP gravity-aligned angle           # 1  [rad] approach axis vs gravity, 0 = pointing down
+    obs[10:16]  arm joint positions                 # 6  [rad]
+    obs[16:22]  arm joint velocities                # 6  [rad/s]
+    obs[22]     gripper opening (per finger)        # 1  [m] 0 = closed, 0.02 = open
+
+Grab: start from a fixed home pose (small joint noise), gripper open, block at a randomized spot
+on the table. Success: the block is lifted ``LIFT_HEIGHT`` above its rest height, held between
+the fingers (opening between ``GRIP_MIN`` and ``GRIP_MAX``) and within ``HOLD_RADIUS`` of the TCP.
+
+Put: start holding the block off the table (the state Grab ends in), placement point randomized.
+Success: the block rests on the table within ``PLACE_RADIUS`` (horizontal) of the placement point
+and the gripper is open.
+
+Reward (dense, per tick): ``-distance`` between the quantity being driven and its goal (TCP to
+block for Grab, block to the point above the placement for Put), plus a small grasp term for Grab,
+and ``SUCCESS_BONUS`` on the success tick, which ends the episode.
+
+Success predicates use only what ``RobotState`` carries (joint state, gripper, perceived object
+positions), so they are computed identically in sim and on hardware.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..backends.base import RobotState
+
+OBS_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("block_pos", 3),
+    ("tcp_pos", 3),
+    ("place_pos", 3),
+    ("tcp_gravity_angle", 1),
+    ("joint_pos", 6),
+    ("joint_vel", 6),
+    ("gripper", 1),
+)
+OBS_DIM = sum(n for _, n in OBS_LAYOUT)
+assert OBS_DIM == 23
+
+BLOCK_HALF = 0.0125  # [m] half side of the cube
+LIFT_HEIGHT = 0.03  # [m]
+GRIP_MIN, GRIP_MAX = 0.004, 0.0135  # [m] per-finger opening when closed on the 25 mm cube
+HOLD_RADIUS = 0.02  # [m]
+PLACE_RADIUS = 0.02  # [m]
+SUCCESS_BONUS = 10.0
+GRIPPER_OPEN = 0.02
+
+# workspace regions (base frame, metres)
+BLOCK_REGION = ((0.20, 0.30), (-0.07, 0.07))
+PLACE_REGION = ((0.18, 0.26), (0.12, 0.18))
+PUT_START_HEIGHT = (0.05, 0.10)  # TCP height range for Put's initial held pose
+
+
+def build_observation(state: RobotState, tcp_pos: np.ndarray, tcp_gravity_angle: float) -> np.ndarray:
+    obs = np.empty(OBS_DIM, dtype=np.float32)
+    obs[0:3] = state.objects["block"]  # 3
+    obs[3:6] = tcp_pos  # 3
+    obs[6:9] = state.objects["place_point"]  # 3
+    obs[9] = tcp_gravity_angle  # 1
+    obs[10:16] = state.joint_pos  # 6
+    obs[16:22] = state.joint_vel  # 6
+    obs[22] = state.gripper  # 1
+    return obs
+
+
+def split_observation(obs: np.ndarray) -> dict[str, np.ndarray]:
+    out, i = {}, 0
+    for name, n in OBS_LAYOUT:
+        out[name] = np.asarray(obs[i : i + n])
+        i += n
+    return out
+
+
+def is_held(obs: np.ndarray) -> bool:
+    o = split_observation(obs)
+    g = float(o["gripper"][0])
+    return GRIP_MIN <= g <= GRIP_MAX and float(np.linalg.norm(o["block_pos"] - o["tcp_pos"])) < HOLD_RADIUS
+
+
+def grab_success(obs: np.ndarray) -> bool:
+    o = split_observation(obs)
+    return is_held(obs) and float(o["block_pos"][2]) > BLOCK_HALF + LIFT_HEIGHT
+
+
+def put_success(obs: np.ndarray) -> bool:
+    o = split_observation(obs)
+    d_xy = float(np.linalg.norm(o["block_pos"][:2] - o["place_pos"][:2]))
+    on_table = float(o["block_pos"][2]) < BLOCK_HALF + 0.004
+    return d_xy < PLACE_RADIUS and on_table and float(o["gripper"][0]) > 0.015
+
+
+def grab_reward(obs: np.ndarray, success: bool) -> float:
+    o = split_observation(obs)
+    d = float(np.linalg.norm(o["tcp_pos"] - o["block_pos"]))
+    lift = max(0.0, float(o["block_pos"][2]) - BLOCK_HALF)
+    r = -d + (0.25 + 5.0 * min(lift, LIFT_HEIGHT + 0.01) if is_held(obs) else 0.0)
+    return r + (SUCCESS_BONUS if success else 0.0)
+
+
+def put_reward(obs: np.ndarray, success: bool) -> float:
+    o = split_observation(obs)
+    goal = o["place_pos"].copy()
+    goal[2] = BLOCK_HALF
+    d = float(np.linalg.norm(o["block_pos"] - goal))
+    return -d + (SUCCESS_BONUS if success else 0.0)
+
+
+@dataclass(frozen=True)
+class TaskDef:
+    name: str
+    success: callable
+    reward: callable
+
+
+TASKS = {
+    "grab": TaskDef("grab", grab_success, grab_reward),
+    "put": TaskDef("put", put_success, put_reward),
+}
+
+
+def describe_observation(obs: np.ndarray, task: str | None = None) -> str:
+    """A short natural-language description of a Ned observation (used in critic prompts)."""
+    o = split_observation(obs)
+    b, p, t = o["block_pos"], o["place_pos"], o["tcp_pos"]
+    cm = lambda v: f"({v[0] * 100:.1f}, {v[1] * 100:.1f}, {v[2] * 100:.1f}) cm"  # noqa: E731
+    d_block = float(np.linalg.norm(t - b)) * 100
+    d_place = float(np.linalg.norm(b[:2] - p[:2])) * 100
+    g = float(o["gripper"][0])
+    grip = "open" if g > 0.015 else ("closed on the block" if is_held(obs) else "closed")
+    tilt = np.degrees(float(o["tcp_gravity_angle"][0]))
+    lines = []
+    if task:
+        lines.append(f"Task: {task}.")
+    lines += [
+        f"The block is at {cm(b)}, {max(0.0, (b[2] - BLOCK_HALF) * 100):.1f} cm above the table.",
+        f"The gripper centre is at {cm(t)}, {d_block:.1f} cm from the block, tilted {tilt:.0f} degrees from vertical.",
+        f"The gripper is {grip}.",
+        f"The placement point is at {cm(p)}, {d_place:.1f} cm (horizontally) from the block.",
+    ]
+    return " ".join(lines)
