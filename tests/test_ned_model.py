@@ -344,6 +344,8 @@ def test_stable_at_rest_holding_home(mj):
     # position servos without gravity feed-forward sag a little under gravity (kp 300 on joint_2)
     assert np.abs(data.qpos[adr] - HOME).max() < 0.02
     assert np.abs(data.qpos[qadr(model, FINGERS)]).max() < 1e-3
+    blk = model.jnt_qposadr[model.joint("block_free").id]
+    np.testing.assert_allclose(data.qpos[blk:blk + 3], [0.25, 0.0, 0.0125], atol=1e-3)  # block rests on the table
 
 
 def test_grasp_and_lift_block(mj):
