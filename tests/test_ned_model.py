@@ -315,6 +315,8 @@ def test_limits_match_table(mj, pmodel):
         jid = pm.getJointId(n)
         k = pm.idx_qs[jid]
         np.testing.assert_allclose([pm.lowerPositionLimit[k], pm.upperPositionLimit[k]], rng, atol=1e-12)
+        np.testing.assert_allclose(model.jnt_actfrcrange[model.joint(n).id], [-eff, eff])
+        assert pm.effortLimit[pm.idx_vs[jid]] == pytest.approx(eff)
 
 
 # ----------------------------------------------------------------------------------------------

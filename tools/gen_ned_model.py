@@ -199,14 +199,15 @@ def build_ned2() -> str:
 
     ind = "      "
     closes = []
-    for i, (jname, xyz, rpy, lo, hi, _vel, _eff) in enumerate(JOINTS):
+    for i, (jname, xyz, rpy, lo, hi, _vel, eff) in enumerate(JOINTS):
         link = LINKS[i + 1]
         quat = fmt(*mat_to_quat(rpy_matrix(*rpy)))
         kp, kv, damping, armature = GAINS[jname]
         a(f'{ind}<body name="{link}" pos="{fmt(*xyz)}" quat="{quat}">\n')
         ind2 = ind + "  "
+        # actuatorfrcrange: MuJoCo clamps the joint's total actuator force; Pinocchio reads it as effortLimit
         a(f'{ind2}<joint name="{jname}" range="{fmt(math.radians(lo), math.radians(hi))}" '
-          f'damping="{fmt(damping)}" armature="{fmt(armature)}"/>\n')
+          f'actuatorfrcrange="{fmt(-eff, eff)}" damping="{fmt(damping)}" armature="{fmt(armature)}"/>\n')
         a(_inertial(link, ind2))
         for g in geoms[link]:
             a(f"{ind2}{g}\n")
@@ -220,7 +221,7 @@ def build_ned2() -> str:
         a(f'{ind}<body name="finger_{side}_link" pos="{_tool_xform((FINGER_ROOT_X, 0, 0))}" quat="{tool_quat}">\n')
         i3 = ind + "  "
         a(f'{i3}<joint name="finger_{side}" class="ned_gripper" axis="0 {fmt(sgn)} 0" '
-          f'damping="{fmt(FINGER_DAMPING)}" armature="{fmt(FINGER_ARMATURE)}"/>\n')
+          f'actuatorfrcrange="{fmt(-FINGER_FORCE, FINGER_FORCE)}" damping="{fmt(FINGER_DAMPING)}" armature="{fmt(FINGER_ARMATURE)}"/>\n')
         a(f'{i3}<inertial pos="{fmt(0.022, sgn * 0.005, 0)}" mass="{fmt(FINGER_MASS)}" '
           f'diaginertia="{fmt(*box_inertia(FINGER_MASS, (0.045, 0.008, 0.016)))}"/>\n')
         a(f'{i3}<geom name="finger_{side}_bar" class="ned_gripper" type="box" pos="{fmt(0.0225, sgn * 0.0055, 0)}" '

@@ -27,43 +27,43 @@
       <geom name="base_foot" type="box" pos="0 0 0.01" size="0.08 0.08 0.01"/>
       <geom name="base_body" type="cylinder" pos="0 0 0.0555" size="0.065 0.0455"/>
       <body name="shoulder_link" pos="0 3.7961e-05 0.1013" quat="1 0 0 0">
-        <joint name="joint_1" range="-2.950130034646015 2.950130034646015" damping="1" armature="0.05"/>
+        <joint name="joint_1" range="-2.950130034646015 2.950130034646015" actuatorfrcrange="-10 10" damping="1" armature="0.05"/>
         <inertial pos="0 0 0.035" mass="0.5" diaginertia="0.000604166666667 0.000604166666667 0.000675"/>
         <geom name="shoulder_body" type="cylinder" pos="0 0 0.03" size="0.05 0.03"/>
         <geom name="shoulder_hub" type="cylinder" fromto="0 0.045 0.065 0 -0.045 0.065" size="0.04"/>
         <body name="arm_link" pos="0 0 0.065" quat="0.5 0.5 -0.5 0.5">
-          <joint name="joint_2" range="-2.09003177926321 0.610167106497218" damping="1" armature="0.05"/>
+          <joint name="joint_2" range="-2.09003177926321 0.610167106497218" actuatorfrcrange="-10 10" damping="1" armature="0.05"/>
           <inertial pos="0.11 -0.006 0" mass="0.7" diaginertia="0.00042 0.003059058333333 0.003059058333333"/>
           <geom name="arm_beam" type="capsule" fromto="0.02 -0.003 0 0.2 -0.009 0" size="0.03"/>
           <geom name="arm_elbow_hub" type="cylinder" fromto="0.221 -0.012 -0.04 0.221 -0.012 0.04" size="0.035"/>
           <body name="elbow_link" pos="0.221 -0.012 0" quat="0.707106781186548 0 0 -0.707106781186547">
-            <joint name="joint_3" range="-1.340063799681246 1.570098195094099" damping="1" armature="0.05"/>
+            <joint name="joint_3" range="-1.340063799681246 1.570098195094099" actuatorfrcrange="-7 7" damping="1" armature="0.05"/>
             <inertial pos="0.035 0.016 0" mass="0.25" diaginertia="0.000127083333333 0.000177083333333 0.000154166666667"/>
             <geom name="elbow_body" type="capsule" fromto="0 0 0 0.045 0.0325 0" size="0.03"/>
             <body name="forearm_link" pos="0.065 0.0325 0" quat="0.707106781186548 0 0.707106781186547 0">
-              <joint name="joint_4" range="-2.09003177926321 2.09003177926321" damping="0.3" armature="0.02"/>
+              <joint name="joint_4" range="-2.09003177926321 2.09003177926321" actuatorfrcrange="-7 7" damping="0.3" armature="0.02"/>
               <inertial pos="0 0 0.085" mass="0.4" diaginertia="0.001046666666667 0.001046666666667 0.000166666666667"/>
               <geom name="forearm_beam" type="capsule" fromto="0 0 0.01 0 0 0.145" size="0.026"/>
               <body name="wrist_link" pos="0 0 0.17" quat="0.707106781186547 0 -0.707106781186548 0">
-                <joint name="joint_5" range="-1.920036710118962 1.050164610924988" damping="0.3" armature="0.02"/>
+                <joint name="joint_5" range="-1.920036710118962 1.050164610924988" actuatorfrcrange="-6 6" damping="0.3" armature="0.02"/>
                 <inertial pos="0.008 0.004 0" mass="0.15" diaginertia="5.0625e-05 5.0625e-05 5.0625e-05"/>
                 <geom name="wrist_hub" type="cylinder" fromto="0 0 -0.027 0 0 0.027" size="0.024"/>
                 <geom name="wrist_neck" type="capsule" fromto="0 0 0 0.0197 0.00925 0" size="0.018"/>
                 <body name="hand_link" pos="0.0197 0.00925 0" quat="0.707106781186548 0 0.707106781186547 0">
-                  <joint name="joint_6" range="-2.53002928369098 2.53002928369098" damping="0.2" armature="0.02"/>
+                  <joint name="joint_6" range="-2.53002928369098 2.53002928369098" actuatorfrcrange="-5 5" damping="0.2" armature="0.02"/>
                   <inertial pos="0 0 0.035" mass="0.15" diaginertia="7.625e-05 9e-05 7.625e-05"/>
                   <geom name="hand_flange" class="ned_gripper" type="cylinder" fromto="0 0 0 0 0 0.0215" size="0.02"/>
                   <geom name="gripper_palm" class="ned_gripper" type="box" pos="0 0 0.0365" quat="0.5 -0.5 -0.5 -0.5" size="0.015 0.032 0.018"/>
                   <site name="tool" pos="0 0 0.0215" quat="0.5 -0.5 -0.5 -0.5"/>
                   <site name="tcp" pos="0 0 0.0865" quat="0.5 -0.5 -0.5 -0.5"/>
                   <body name="finger_left_link" pos="0 0 0.0515" quat="0.5 -0.5 -0.5 -0.5">
-                    <joint name="finger_left" class="ned_gripper" axis="0 1 0" damping="0.5" armature="0.01"/>
+                    <joint name="finger_left" class="ned_gripper" axis="0 1 0" actuatorfrcrange="-10 10" damping="0.5" armature="0.01"/>
                     <inertial pos="0.022 0.005 0" mass="0.015" diaginertia="4e-07 2.85125e-06 2.61125e-06"/>
                     <geom name="finger_left_bar" class="ned_gripper" type="box" pos="0.0225 0.0055 0" size="0.0225 0.0025 0.008"/>
                     <geom name="finger_left_pad" class="ned_pad" pos="0.035 0.0015 0" size="0.01 0.0015 0.01"/>
                   </body>
                   <body name="finger_right_link" pos="0 0 0.0515" quat="0.5 -0.5 -0.5 -0.5">
-                    <joint name="finger_right" class="ned_gripper" axis="0 -1 0" damping="0.5" armature="0.01"/>
+                    <joint name="finger_right" class="ned_gripper" axis="0 -1 0" actuatorfrcrange="-10 10" damping="0.5" armature="0.01"/>
                     <inertial pos="0.022 -0.005 0" mass="0.015" diaginertia="4e-07 2.85125e-06 2.61125e-06"/>
                     <geom name="finger_right_bar" class="ned_gripper" type="box" pos="0.0225 -0.0055 0" size="0.0225 0.0025 0.008"/>
                     <geom name="finger_right_pad" class="ned_pad" pos="0.035 -0.0015 0" size="0.01 0.0015 0.01"/>
