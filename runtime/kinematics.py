@@ -17,6 +17,24 @@ import pinocchio as pin
 ARM_JOINTS = tuple(f"joint_{i}" for i in range(1, 7))
 
 
+def published_velocity_limits(mjcf_path: str | Path) -> np.ndarray:
+    """Per-joint max velocity [rad/s] from the model's ``<custom><numeric name="max_vel_joint_i">``.
+
+    MJCF has no joint velocity limit and Pinocchio's MJCF parser leaves them infinite, so the
+    model file stores the published figures as custom numerics; read them with MuJoCo's parser.
+    """
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(mjcf_path))
+    try:
+        v = np.array([m.numeric(f"max_vel_{j}").data[0] for j in ARM_JOINTS])
+    except KeyError as e:
+        raise ValueError(f"{mjcf_path}: missing <numeric name='max_vel_...'>: {e}") from None
+    if not np.all(np.isfinite(v)) or np.any(v <= 0):
+        raise ValueError(f"{mjcf_path}: velocity limits must be positive and finite, got {v}")
+    return v
+
+
 @dataclass(frozen=True)
 class IKResult:
     q: np.ndarray  # [6] best configuration found (within limits)
@@ -40,7 +58,7 @@ class ArmKinematics:
         self.tcp_id = self.model.getFrameId(tcp_frame)
         self.q_min = self.model.lowerPositionLimit.copy()
         self.q_max = self.model.upperPositionLimit.copy()
-        self.v_max = self.model.velocityLimit.copy()
+        self.v_max = published_velocity_limits(mjcf_path)
 
     def fk(self, q: np.ndarray) -> pin.SE3:
         """oMtcp: the TCP pose in the base (world) frame."""
@@ -49,6 +67,12 @@ class ArmKinematics:
 
     def tcp_position(self, q: np.ndarray) -> np.ndarray:
         return self.fk(q).translation.copy()
+
+    def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(position [3], rotation [3, 3]) of the TCP in the base frame."""
+        pin.forwardKinematics(self.model, self.data, q)
+        oMtcp = pin.updateFramePlacement(self.model, self.data, self.tcp_id)
+        return oMtcp.translation.copy(), oMtcp.rotation.copy()
 
     def solve(
         self,
@@ -68,23 +92,25 @@ class ArmKinematics:
         best = (np.inf, q.copy(), np.inf, np.inf)
         pos_err = rot_err = np.inf
         it = 0
+        eye6 = damping * np.eye(6)
+        R_des, p_des = oMdes.rotation, oMdes.translation
         for it in range(1, max_iters + 1):
-            pin.forwardKinematics(model, data, q)
-            pin.updateFramePlacement(model, data, fid)
-            oMtcp = data.oMf[fid]
-            # error expressed in the world frame, origin at the TCP (LOCAL_WORLD_ALIGNED)
-            dp = oMdes.translation - oMtcp.translation
-            dr = pin.log3(oMdes.rotation @ oMtcp.rotation.T)
+            # one pass computes joint placements and Jacobians; the frame is updated from them
+            pin.computeJointJacobians(model, data, q)
+            oMtcp = pin.updateFramePlacement(model, data, fid)
+            # error in the world frame at the TCP (LOCAL_WORLD_ALIGNED)
+            dp = p_des - oMtcp.translation
+            dr = pin.log3(R_des @ oMtcp.rotation.T)
             pos_err, rot_err = float(np.linalg.norm(dp)), float(np.linalg.norm(dr))
+            if pos_err < eps_pos and rot_err < eps_rot:
+                return IKResult(q.copy(), True, pos_err, rot_err, it)
             score = pos_err + 0.05 * rot_err
             if score < best[0]:
                 best = (score, q.copy(), pos_err, rot_err)
-            if pos_err < eps_pos and rot_err < eps_rot:
-                return IKResult(q.copy(), True, pos_err, rot_err, it)
-            J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+            J = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
             err = np.concatenate([dp, dr]) * w
             Jw = J * w[:, None]
-            dq = Jw.T @ np.linalg.solve(Jw @ Jw.T + damping * np.eye(6), err)
+            dq = Jw.T @ np.linalg.solve(Jw @ Jw.T + eye6, err)
             q = np.clip(q + step * dq, self.q_min, self.q_max)
         _, q_best, pos_err, rot_err = best
         return IKResult(q_best, False, pos_err, rot_err, it)

@@ -1,0 +1,108 @@
+"""The policy seam: self-contained ONNX files run with ONNX Runtime.
+
+Contract
+--------
+- input ``obs``: float32 ``[1, N]`` (the batch dimension may be symbolic);
+- output ``actions``: float32 ``[1, A]``;
+- normalisation and clipping are inside the graph (the runtime feeds raw observations);
+- metadata (``onnx`` ``metadata_props``) records the layout and semantics; see ``REQUIRED_METADATA``.
+
+Loading validates the file against what the caller expects and refuses a mismatch with a reason.
+Sessions use one intra-op and one inter-op thread and sequential execution, so results are
+deterministic run to run on the same machine.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+REQUIRED_METADATA = ("vias.task", "vias.obs_layout", "vias.obs_dim", "vias.action_dim", "vias.action_semantics")
+
+
+class PolicyError(ValueError):
+    """A policy file is missing or does not match what the runtime expects."""
+
+
+class Policy(Protocol):
+    task: str
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """What the caller expects; compared with the file's metadata at load time."""
+
+    task: str
+    obs_layout: tuple[tuple[str, int], ...]
+    action_dim: int
+    action_semantics: str
+
+
+def _session_options():
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    return so
+
+
+class OnnxPolicy:
+    def __init__(self, path: str | Path, expect: PolicySpec | None = None) -> None:
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.exists():
+            raise PolicyError(f"{self.path}: policy file not found")
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=_session_options(), providers=["CPUExecutionProvider"])
+        except Exception as e:  # ORT raises several types for a bad file
+            raise PolicyError(f"{self.path}: not a loadable ONNX model ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.metadata = dict(meta)
+        missing = [k for k in REQUIRED_METADATA if k not in meta]
+        if missing:
+            raise PolicyError(f"{self.path}: missing metadata {', '.join(missing)}")
+        self.task = meta["vias.task"]
+        self.obs_layout = tuple((str(n), int(k)) for n, k in json.loads(meta["vias.obs_layout"]))
+        self.obs_dim = int(meta["vias.obs_dim"])
+        self.action_dim = int(meta["vias.action_dim"])
+        self.action_semantics = meta["vias.action_semantics"]
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if [i.name for i in inputs] != ["obs"]:
+            raise PolicyError(f"{self.path}: expected one input named 'obs', got {[i.name for i in inputs]}")
+        if "actions" not in [o.name for o in outputs]:
+            raise PolicyError(f"{self.path}: expected an output named 'actions', got {[o.name for o in outputs]}")
+        inp = inputs[0]
+        if inp.type != "tensor(float)":
+            raise PolicyError(f"{self.path}: input 'obs' must be float32, got {inp.type}")
+        if len(inp.shape) != 2 or (isinstance(inp.shape[1], int) and inp.shape[1] != self.obs_dim):
+            raise PolicyError(f"{self.path}: input 'obs' shape {inp.shape} does not match obs_dim {self.obs_dim}")
+        if sum(k for _, k in self.obs_layout) != self.obs_dim:
+            raise PolicyError(f"{self.path}: obs_layout sums to {sum(k for _, k in self.obs_layout)}, not obs_dim {self.obs_dim}")
+        if expect is not None:
+            self.check(expect)
+        self._buf = np.zeros((1, self.obs_dim), dtype=np.float32)
+
+    def check(self, expect: PolicySpec) -> None:
+        if self.task != expect.task:
+            raise PolicyError(f"{self.path}: policy is for task '{self.task}', expected '{expect.task}'")
+        if self.obs_layout != tuple(expect.obs_layout):
+            raise PolicyError(f"{self.path}: observation layout {list(self.obs_layout)} does not match the runtime's {list(expect.obs_layout)}")
+        if self.action_dim != expect.action_dim:
+            raise PolicyError(f"{self.path}: action_dim {self.action_dim}, expected {expect.action_dim}")
+        if self.action_semantics != expect.action_semantics:
+            raise PolicyError(f"{self.path}: action semantics '{self.action_semantics}' differ from the runtime's '{expect.action_semantics}'")
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        self._buf[0] = obs
+        return self.session.run(["actions"], {"obs": self._buf})[0][0]

@@ -1,0 +1,197 @@
+"""Train PPO (Stable-Baselines3) on a Ned2 skill and export a self-contained ONNX policy.
+
+    vias-train-ppo --task grab --total-timesteps 300000 --seed 0
+
+Reads top to bottom: arguments, seeding, environments, the learner, training with periodic
+evaluation (CSV), export to ONNX with normalisation inside, evaluation of the exported file through
+the same environment (this is the success rate recorded in the file's metadata).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from vias.runtime.config import REPO_ROOT
+from vias.runtime.controller import ACTION_DIM, ACTION_SEMANTICS
+from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
+from vias.runtime.tasks.env import NedSkillEnv
+
+from .export import export_ppo
+
+
+@dataclass
+class Args:
+    task: Literal["grab", "put"] = "grab"
+    """skill to learn"""
+    total_timesteps: int = 300_000
+    """environment steps (ticks at 25 Hz) over all parallel envs"""
+    seed: int = 0
+    """seeds torch, numpy, the env resets and PPO's sampling"""
+    n_envs: int = 4
+    """environments stepped in lock-step in one process (DummyVecEnv: deterministic)"""
+    n_steps: int = 256
+    """rollout length per env per update"""
+    batch_size: int = 256
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.98
+    gae_lambda: float = 0.95
+    ent_coef: float = 0.0
+    net_arch: tuple[int, ...] = (64, 64)
+    max_ticks: int = 100
+    """episode length in training [ticks]"""
+    eval_every: int = 10_000
+    """evaluate the deterministic policy every N env steps (0: never)"""
+    eval_episodes: int = 10
+    final_eval_episodes: int = 50
+    """episodes for the exported file's success rate (seeds 10_000 + i)"""
+    out: str = ""
+    """ONNX path; default models/policies/<task>_ppo.onnx"""
+    run_dir: str = ""
+    """where curves and the SB3 checkpoint go; default runs/train/<task>_ppo_seed<seed>"""
+    export: bool = True
+    progress: bool = True
+
+
+class EvalCurve(BaseCallback):
+    """Every ``every`` env steps: deterministic episodes on a separate env; one CSV row each."""
+
+    def __init__(self, args: Args, csv_path: Path) -> None:
+        super().__init__()
+        self.args, self.csv_path = args, csv_path
+        self.next_eval = 0
+        self.rows: list[dict] = []
+
+    def _on_step(self) -> bool:
+        if self.args.eval_every and self.num_timesteps >= self.next_eval:
+            self.next_eval += self.args.eval_every
+            vec = self.model.get_env()
+            ret, succ = evaluate(lambda o: self.model.predict(vec.normalize_obs(o), deterministic=True)[0], self.args, self.args.eval_episodes, seed0=50_000)
+            row = {"timesteps": self.num_timesteps, "mean_return": ret, "success_rate": succ}
+            self.rows.append(row)
+            write_csv(self.csv_path, self.rows)
+            if self.args.progress:
+                print(f"[{self.args.task}] step {self.num_timesteps:>8d}  return {ret:8.2f}  success {succ:.2f}", flush=True)
+        return True
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def evaluate(act, args: Args, episodes: int, seed0: int) -> tuple[float, float]:
+    """Mean episode return and success rate of ``act(obs) -> action`` over seeded episodes."""
+    env = NedSkillEnv(args.task, max_ticks=args.max_ticks)
+    returns, successes = [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed0 + i)
+        total, done, info = 0.0, False, {"success": False}
+        while not done:
+            obs, r, term, trunc, info = env.step(act(obs))
+            total += r
+            done = term or trunc
+        returns.append(total)
+        successes.append(float(info["success"]))
+    env.close()
+    return float(np.mean(returns)), float(np.mean(successes))
+
+
+def make_env(args: Args):
+    return make_vec_env(NedSkillEnv, n_envs=args.n_envs, seed=args.seed, vec_env_cls=DummyVecEnv, env_kwargs={"task": args.task, "max_ticks": args.max_ticks})
+
+
+def build_ppo(args: Args, venv, algo_cls=PPO, **extra) -> PPO:
+    return algo_cls(
+        "MlpPolicy",
+        venv,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        n_epochs=args.n_epochs,
+        learning_rate=args.learning_rate,
+        gamma=args.gamma,
+        gae_lambda=args.gae_lambda,
+        ent_coef=args.ent_coef,
+        policy_kwargs={"net_arch": list(args.net_arch)},
+        seed=args.seed,
+        device="cpu",
+        verbose=0,
+        **extra,
+    )
+
+
+def seed_everything(seed: int) -> None:
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+
+
+def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict | None = None, **algo_kwargs) -> dict:
+    seed_everything(args.seed)
+    run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_{algo_name}_seed{args.seed}")
+    out = Path(args.out or REPO_ROOT / "models" / "policies" / f"{args.task}_{algo_name}.onnx")
+    venv = VecNormalize(make_env(args), norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=args.gamma)
+    model = build_ppo(args, venv, algo_cls, **algo_kwargs)
+    curve = EvalCurve(args, run_dir / "curve.csv")
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=args.total_timesteps, callback=curve, progress_bar=False)
+    train_s = time.perf_counter() - t0
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model.save(run_dir / "model.zip")
+    venv.save(str(run_dir / "vecnormalize.pkl"))
+    result = {"task": args.task, "algo": algo_name, "seed": args.seed, "timesteps": args.total_timesteps, "train_seconds": round(train_s, 1), "run_dir": str(run_dir)}
+    if args.export:
+        from vias.runtime.policy import OnnxPolicy
+
+        command = "vias-train-ppo " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith("vias-train-ppo") else shlex.join(sys.argv)
+        meta = {
+            "vias.task": args.task,
+            "vias.obs_layout": [list(x) for x in OBS_LAYOUT],
+            "vias.obs_dim": str(OBS_DIM),
+            "vias.action_dim": str(ACTION_DIM),
+            "vias.action_semantics": ACTION_SEMANTICS,
+            "vias.env_id": ENV_IDS[args.task],
+            "vias.algo": algo_name,
+            "vias.command": command,
+            "vias.seed": str(args.seed),
+            "vias.total_timesteps": str(args.total_timesteps),
+            "vias.args": asdict(args),
+            **(extra_metadata or {}),
+        }
+        export_ppo(model, venv, out, meta)
+        policy = OnnxPolicy(out)
+        ret, succ = evaluate(policy, args, args.final_eval_episodes, seed0=10_000)
+        meta["vias.eval_success_rate"] = f"{succ:.3f}"
+        meta["vias.eval_mean_return"] = f"{ret:.3f}"
+        meta["vias.eval_protocol"] = f"{args.final_eval_episodes} randomized episodes, seeds 10000..{10000 + args.final_eval_episodes - 1}, exported ONNX policy, max_ticks {args.max_ticks}"
+        export_ppo(model, venv, out, meta)
+        result.update({"onnx": str(out), "eval_success_rate": succ, "eval_mean_return": ret})
+    (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2))
+    return result
+
+
+def main() -> None:
+    train(tyro.cli(Args))
+
+
+if __name__ == "__main__":
+    main()
