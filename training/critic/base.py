@@ -116,3 +116,36 @@ class Critic(Protocol):
     def stats(self) -> dict[str, float]:
         """Accounting so far: queries, cache_hits, invalid, retries, tokens_in, tokens_out, cost_usd."""
         ...
+
+
+# --- Optional hooks and the LLM-as-policy seam (added with the critic backends) -----------------
+
+
+@runtime_checkable
+class ConfusableDomain(Protocol):
+    """Optional extra a :class:`CriticDomain` may implement.
+
+    ``confusable_variants(item)`` returns items that a reader could mistake ``item`` for: the same
+    situation with a similarly named object substituted ("plate" for "place mat", "blue drawer"
+    for "blue door"). The simulated critic's ``confusion_rate`` uses it: with that probability it
+    answers the privileged value of one of these variants instead of the item's own. A domain
+    without the method (or returning an empty list) is never confused.
+    """
+
+    def confusable_variants(self, item: CriticItem) -> list[CriticItem]: ...
+
+
+@runtime_checkable
+class ActionChooser(Protocol):
+    """LLM-as-policy: pick one of several candidate actions (the household baselines use this).
+
+    ``choose`` returns the 0-based index of the chosen candidate and the provenance of the answer.
+    An invalid answer never raises: the fallback index 0 is returned with ``parsed=False``.
+    ``Provenance.value`` holds the chosen index as a float.
+    """
+
+    backend_name: str
+
+    def choose(self, observation: Any, candidate_actions: Sequence[Any]) -> tuple[int, Provenance]: ...
+
+    def stats(self) -> dict[str, float]: ...

@@ -1,0 +1,131 @@
+"""Real LLM backends behind one small interface, :class:`ChatBackend`.
+
+Each adapter imports its SDK only when constructed, turns the SDK's exceptions into three kinds
+(:class:`TransientError`: retry; :class:`RequestFailed`: give up on this request, items fall back;
+:class:`BackendConfigError`: stop, the configuration is wrong) and returns the answer text with
+token counts. Retrying, batching, caching and parsing live in the critic, not here, and the SDKs'
+own retries are switched off so that exactly one policy (ours, bounded and counted) applies.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import os
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+
+class BackendConfigError(RuntimeError):
+    """Start-up or configuration problem: missing key or package, rejected key, unknown model."""
+
+
+class TransientError(Exception):
+    """Worth retrying: rate limit, timeout, connection reset, 5xx."""
+
+    def __init__(self, message: str, retry_after_s: float | None = None):
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
+class RequestFailed(Exception):
+    """Not worth retrying (e.g. 400 Bad Request); the request's items get the fallback."""
+
+
+@dataclass(frozen=True)
+class Completion:
+    text: str
+    tokens_in: int = 0
+    tokens_out: int = 0
+
+
+class ChatBackend(Protocol):
+    provider: str  # "openai", "anthropic", "gemini"
+    model: str
+
+    def complete(self, system: str, user: str, *, max_tokens: int) -> Completion: ...
+
+
+@dataclass(frozen=True)
+class BackendOptions:
+    api_key: str | None = None
+    base_url: str | None = None
+    timeout_s: float = 60.0
+
+
+def require_package(spec: str, module: str, pip_name: str):
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise BackendConfigError(
+            f"critic backend {spec!r} needs the Python package {pip_name!r}, which is not importable "
+            f"({exc}). Install it with: pip install 'vias[llm]'  (or: pip install {pip_name})"
+        ) from exc
+
+
+def resolve_key(spec: str, explicit: str | None, env_names: tuple[str, ...]) -> str:
+    if explicit:
+        return explicit
+    for name in env_names:
+        value = os.environ.get(name, "").strip()
+        if value:
+            return value
+    names = " or ".join(env_names)
+    raise BackendConfigError(
+        f"critic backend {spec!r} needs an API key: set {names} (or pass api_key=... to make_critic). "
+        "Without a key use a simulated critic, e.g. spec 'sim-noisy'."
+    )
+
+
+def parse_retry_after(headers) -> float | None:
+    """Seconds from a Retry-After (or retry-after-ms) header, if any."""
+    if headers is None:
+        return None
+    try:
+        ms = headers.get("retry-after-ms")
+        if ms is not None:
+            return max(0.0, float(ms) / 1000.0)
+        value = headers.get("retry-after")
+    except Exception:  # noqa: BLE001 - headers objects differ between SDKs; a bad one means "no hint"
+        return None
+    if value is None:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+        return max(0.0, when.timestamp() - time.time())
+    except (TypeError, ValueError):
+        return None
+
+
+def classify_status(status: int | None, message: str, headers=None) -> Exception:
+    """The exception kind for an HTTP error status."""
+    if status in (401, 403):
+        return BackendConfigError(f"the backend rejected the credentials (HTTP {status}): {message}")
+    if status == 404:
+        return BackendConfigError(f"the backend does not know this model or endpoint (HTTP 404): {message}")
+    if status in (408, 409, 429) or (status is not None and status >= 500):
+        return TransientError(f"HTTP {status}: {message}", parse_retry_after(headers))
+    return RequestFailed(f"HTTP {status}: {message}")
+
+
+def make_backend(provider: str, model: str, options: BackendOptions) -> ChatBackend:
+    spec = f"{provider}:{model}"
+    if provider == "openai":
+        from vias.training.critic.backends.openai_backend import OpenAIBackend
+
+        return OpenAIBackend(spec, model, options)
+    if provider == "anthropic":
+        from vias.training.critic.backends.anthropic_backend import AnthropicBackend
+
+        return AnthropicBackend(spec, model, options)
+    if provider == "gemini":
+        from vias.training.critic.backends.gemini_backend import GeminiBackend
+
+        return GeminiBackend(spec, model, options)
+    raise ValueError(f"unknown critic provider {provider!r}")

@@ -1,0 +1,63 @@
+"""OpenAI Chat Completions, and any OpenAI-compatible server (vLLM, llama.cpp, Ollama) via base_url."""
+
+from __future__ import annotations
+
+import os
+
+from vias.training.critic.backends import (
+    BackendConfigError,
+    BackendOptions,
+    Completion,
+    RequestFailed,
+    TransientError,
+    classify_status,
+    require_package,
+    resolve_key,
+)
+
+LOCAL_SERVER_KEY = "not-needed"  # local OpenAI-compatible servers ignore the key but the SDK wants one
+
+
+class OpenAIBackend:
+    provider = "openai"
+
+    def __init__(self, spec: str, model: str, options: BackendOptions):
+        openai = require_package(spec, "openai", "openai")
+        self._openai = openai
+        self.model = model
+        self.base_url = options.base_url or os.environ.get("OPENAI_BASE_URL") or None
+        if self.base_url and not (options.api_key or os.environ.get("OPENAI_API_KEY")):
+            api_key = LOCAL_SERVER_KEY
+        else:
+            api_key = resolve_key(spec, options.api_key, ("OPENAI_API_KEY",))
+        # max_retries=0: the critic's own bounded, counted retry policy is the only one.
+        self._client = openai.OpenAI(api_key=api_key, base_url=self.base_url, timeout=options.timeout_s, max_retries=0)
+
+    def complete(self, system: str, user: str, *, max_tokens: int) -> Completion:
+        openai = self._openai
+        try:
+            r = self._client.chat.completions.create(
+                model=self.model,
+                messages=[{"role": "system", "content": system}, {"role": "user", "content": user}],
+                temperature=0,  # the paper: temperature 0; Chat Completions has no top-k to disable
+                max_tokens=max_tokens,
+            )
+        except openai.APIStatusError as exc:
+            raise classify_status(exc.status_code, str(exc), exc.response.headers) from exc
+        except openai.APIConnectionError as exc:  # includes APITimeoutError
+            raise TransientError(f"{type(exc).__name__}: {exc}") from exc
+        except openai.APIError as exc:  # e.g. a malformed response body
+            raise RequestFailed(f"{type(exc).__name__}: {exc}") from exc
+        if not r.choices:
+            return Completion("", *_usage(r))
+        return Completion(r.choices[0].message.content or "", *_usage(r))
+
+
+def _usage(r) -> tuple[int, int]:
+    u = getattr(r, "usage", None)
+    if u is None:
+        return 0, 0
+    return int(u.prompt_tokens or 0), int(u.completion_tokens or 0)
+
+
+__all__ = ["OpenAIBackend", "BackendConfigError"]

@@ -1,0 +1,229 @@
+"""SQLite answer cache shared by all critic backends.
+
+Why SQLite in WAL mode: several training processes (seeds, sweeps) often share one cache file;
+WAL lets them read concurrently while one writes, each write is an atomic transaction, and a
+process killed mid-write leaves the previous state intact (the half-written transaction is rolled
+back on the next open). A JSON file or pickle would need a lock and a rewrite per answer.
+
+Rows are keyed by (backend, model, template_version, sha256(prompt)). A row is inserted only
+after a complete answer has been received and parsed, with all rows of one batched answer in a
+single transaction, so an interrupted run never leaves a partial row that a later run would use.
+Transport failures (timeouts, 5xx after the retry bound) are never cached; a complete but
+unparseable answer is, because asking again at temperature 0 returns the same text and costs
+money again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sqlite3
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS answers (
+    backend TEXT NOT NULL,
+    model TEXT NOT NULL,
+    template_version TEXT NOT NULL,
+    prompt_sha256 TEXT NOT NULL,
+    prompt TEXT NOT NULL,
+    raw_answer TEXT NOT NULL,
+    value REAL,              -- NULL: the answer was invalid, the fallback is used
+    parsed INTEGER NOT NULL, -- 1: value parsed, 0: fallback
+    reason TEXT NOT NULL,
+    tokens_in INTEGER NOT NULL,
+    tokens_out INTEGER NOT NULL,
+    created_unix REAL NOT NULL,
+    PRIMARY KEY (backend, model, template_version, prompt_sha256)
+);
+"""
+
+
+class CacheError(RuntimeError):
+    """The cache file can not be used (corrupt, not a SQLite file, wrong schema, bad import)."""
+
+
+def prompt_sha256(prompt: str) -> str:
+    return hashlib.sha256(prompt.encode("utf-8")).hexdigest()
+
+
+@dataclass(frozen=True)
+class CacheRow:
+    backend: str
+    model: str
+    template_version: str
+    prompt_sha256: str
+    prompt: str
+    raw_answer: str
+    value: float | None
+    parsed: bool
+    reason: str
+    tokens_in: int
+    tokens_out: int
+    created_unix: float = 0.0
+
+    @staticmethod
+    def make(backend: str, model: str, template_version: str, prompt: str, raw_answer: str,
+             value: float | None, reason: str = "", tokens_in: int = 0, tokens_out: int = 0) -> CacheRow:
+        return CacheRow(backend, model, template_version, prompt_sha256(prompt), prompt, raw_answer,
+                        value, value is not None, reason, int(tokens_in), int(tokens_out), time.time())
+
+
+_COLUMNS = tuple(CacheRow.__dataclass_fields__)
+
+
+class CriticCache:
+    """One SQLite file (or ``None``: an in-memory cache for this process only)."""
+
+    def __init__(self, path: str | os.PathLike | None):
+        self.path = None if path is None else Path(path)
+        self._lock = threading.Lock()
+        where = ":memory:" if self.path is None else str(self.path)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._conn = sqlite3.connect(where, timeout=30.0, check_same_thread=False, isolation_level=None)
+            if self.path is not None:
+                self._conn.execute("PRAGMA journal_mode=WAL")
+                self._conn.execute("PRAGMA synchronous=NORMAL")
+            check = self._conn.execute("PRAGMA quick_check").fetchone()
+            if check is None or check[0] != "ok":
+                raise CacheError(f"critic cache {where} failed PRAGMA quick_check: {check}")
+            self._conn.executescript(_SCHEMA)
+            self._check_schema(where)
+        except sqlite3.DatabaseError as exc:
+            raise CacheError(
+                f"critic cache {where} is corrupt or not a SQLite database ({exc}); "
+                "move it aside or delete it to start a fresh cache"
+            ) from exc
+
+    def _check_schema(self, where: str) -> None:
+        row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        if row is None:
+            self._conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        elif row[0] != str(SCHEMA_VERSION):
+            raise CacheError(f"critic cache {where} has schema version {row[0]}, this code reads {SCHEMA_VERSION}")
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    def __enter__(self) -> CriticCache:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def get_many(self, backend: str, model: str, template_version: str, prompts: Iterable[str]) -> dict[str, CacheRow]:
+        """Cached rows for the given prompts, keyed by prompt."""
+        by_hash = {prompt_sha256(p): p for p in prompts}
+        out: dict[str, CacheRow] = {}
+        if not by_hash:
+            return out
+        hashes = list(by_hash)
+        with self._lock:
+            for start in range(0, len(hashes), 500):
+                chunk = hashes[start : start + 500]
+                marks = ",".join("?" * len(chunk))
+                rows = self._conn.execute(
+                    f"SELECT {','.join(_COLUMNS)} FROM answers WHERE backend=? AND model=? AND template_version=? "
+                    f"AND prompt_sha256 IN ({marks})",
+                    (backend, model, template_version, *chunk),
+                ).fetchall()
+                for r in rows:
+                    row = _row(r)
+                    # The hash is the key; the stored prompt guards against a (theoretical) collision.
+                    if row.prompt == by_hash[row.prompt_sha256]:
+                        out[row.prompt] = row
+        return out
+
+    def put_many(self, rows: Iterable[CacheRow]) -> int:
+        """Insert all rows in one transaction; on any error nothing is written."""
+        n = 0
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                for row in rows:
+                    self._conn.execute(
+                        f"INSERT OR REPLACE INTO answers ({','.join(_COLUMNS)}) VALUES ({','.join('?' * len(_COLUMNS))})",
+                        _values(row),
+                    )
+                    n += 1
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+        return n
+
+    def count(self) -> int:
+        with self._lock:
+            return int(self._conn.execute("SELECT COUNT(*) FROM answers").fetchone()[0])
+
+    def iter_rows(self) -> Iterator[CacheRow]:
+        with self._lock:
+            rows = self._conn.execute(
+                f"SELECT {','.join(_COLUMNS)} FROM answers ORDER BY backend, model, template_version, prompt_sha256"
+            ).fetchall()
+        for r in rows:
+            yield _row(r)
+
+    def export_jsonl(self, out_path: str | os.PathLike) -> int:
+        n = 0
+        tmp = Path(f"{out_path}.partial")
+        with tmp.open("w", encoding="utf-8") as fh:
+            for row in self.iter_rows():
+                fh.write(json.dumps(asdict(row), ensure_ascii=False, sort_keys=True) + "\n")
+                n += 1
+        tmp.replace(out_path)  # a crashed export never looks like a complete one
+        return n
+
+    def import_jsonl(self, in_path: str | os.PathLike) -> tuple[int, int]:
+        """Add rows from an export. Existing keys are kept. Returns (added, already_present)."""
+        rows = []
+        with open(in_path, encoding="utf-8") as fh:
+            for lineno, line in enumerate(fh, 1):
+                if not line.strip():
+                    continue
+                try:
+                    d = json.loads(line)
+                    row = CacheRow(**{k: d[k] for k in _COLUMNS})
+                except (json.JSONDecodeError, KeyError, TypeError) as exc:
+                    raise CacheError(f"{in_path}:{lineno}: not a critic cache row ({exc})") from exc
+                if row.prompt_sha256 != prompt_sha256(row.prompt):
+                    raise CacheError(f"{in_path}:{lineno}: prompt_sha256 does not match the prompt")
+                rows.append(row)
+        before = self.count()
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                for row in rows:
+                    self._conn.execute(
+                        f"INSERT OR IGNORE INTO answers ({','.join(_COLUMNS)}) VALUES ({','.join('?' * len(_COLUMNS))})",
+                        _values(row),
+                    )
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+        added = self.count() - before
+        return added, len(rows) - added
+
+
+def _values(row: CacheRow) -> tuple:
+    return (row.backend, row.model, row.template_version, row.prompt_sha256, row.prompt, row.raw_answer,
+            row.value, int(bool(row.parsed)), row.reason, int(row.tokens_in), int(row.tokens_out),
+            float(row.created_unix))
+
+
+def _row(r: tuple) -> CacheRow:
+    d = dict(zip(_COLUMNS, r))
+    d["parsed"] = bool(d["parsed"])
+    return CacheRow(**d)

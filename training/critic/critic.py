@@ -1,0 +1,349 @@
+"""The critic pipeline shared by every backend: render, look up, batch, ask, parse, cache, count.
+
+Only the "ask" step differs between backends. :class:`SimulatedAnswerer` answers from the
+domain's privileged value through the noise model; :class:`LLMAnswerer` sends the request to a
+real service with bounded retries. Both hand back raw text, which goes through the same parser
+and the same fallback, so a simulated run exercises exactly the code path a paid run uses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import random
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from vias.training.critic.accounting import CriticStats
+from vias.training.critic.backends import BackendConfigError, ChatBackend, RequestFailed
+from vias.training.critic.base import (
+    FALLBACK_VALUE,
+    ConfusableDomain,
+    CriticDomain,
+    CriticItem,
+    CriticMode,
+    CriticResult,
+    Provenance,
+)
+from vias.training.critic.cache import CacheRow, CriticCache
+from vias.training.critic.noise import NoiseModel, draw, format_answer, item_rng, noisy_value
+from vias.training.critic.parsing import ParsedValue, parse_batch, parse_choice
+from vias.training.critic.prompts import ChoicePromptBuilder, PromptBuilder
+from vias.training.critic.retry import RetriesExhausted, RetryPolicy, call_with_retries
+from vias.training.critic.templates import TEMPLATE_VERSION
+
+CHOICE_TEMPLATE_VERSION = f"{TEMPLATE_VERSION}+choose"
+FALLBACK_INDEX = 0
+
+
+@dataclass(frozen=True)
+class BatchAnswer:
+    text: str | None  # None: no complete answer arrived (request failed after retries)
+    tokens_in: int = 0
+    tokens_out: int = 0
+    latency_s: float = 0.0
+    failure: str = ""
+
+
+class Answerer(Protocol):
+    cache_backend: str  # the cache key's "backend" column
+    cache_model: str  # the cache key's "model" column
+    concurrent: bool  # worth running batches in parallel threads
+
+    def answer(self, items: Sequence[CriticItem], system: str, user: str, prompts: Sequence[str]) -> BatchAnswer: ...
+
+
+class SimulatedAnswerer:
+    """Answers like an LLM would, from privileged simulator state plus seeded noise. Not an LLM."""
+
+    cache_backend = "simulated"
+    concurrent = False
+
+    def __init__(self, domain: CriticDomain, mode: CriticMode, noise: NoiseModel, seed: int, label: str,
+                 stats: CriticStats | None = None):
+        self.domain, self.mode, self.noise, self.seed, self.label = domain, CriticMode(mode), noise, int(seed), label
+        self.stats = stats
+        # The seed is part of the key: two seeds give two different noisy critics.
+        self.cache_model = f"{label}|{noise.describe()}|seed={self.seed}"
+
+    def item_answer(self, item: CriticItem, prompt: str) -> str:
+        """The text answer for one item; a pure function of (seed, label, prompt, item)."""
+        d = draw(self.noise, item_rng(self.seed, self.label, prompt))
+        target = item
+        if d.confused and isinstance(self.domain, ConfusableDomain):
+            variants = list(self.domain.confusable_variants(item))
+            if variants:
+                target = variants[min(len(variants) - 1, int(d.variant_u * len(variants)))]
+        base = float(self.domain.privileged_value(target, self.mode))
+        return format_answer(self.noise, noisy_value(self.noise, base, d), d)
+
+    def answer(self, items, system, user, prompts) -> BatchAnswer:
+        lines = [f"{i + 1}: {self.item_answer(item, p)}" for i, (item, p) in enumerate(zip(items, prompts))]
+        if self.stats is not None:
+            self.stats.add(backend_calls=1)  # one simulated "request" per batch, as a real backend would see
+        return BatchAnswer("\n".join(lines))
+
+
+class LLMAnswerer:
+    """Sends one batched request to a real backend, with the bounded retry policy."""
+
+    concurrent = True
+
+    def __init__(self, backend: ChatBackend, policy: RetryPolicy, stats: CriticStats, seed: int,
+                 max_tokens_base: int = 24, max_tokens_per_item: int = 12):
+        self.backend, self.policy, self.stats, self.seed = backend, policy, stats, int(seed)
+        self.cache_backend = backend.provider
+        self.cache_model = backend.model
+        self.max_tokens_base, self.max_tokens_per_item = max_tokens_base, max_tokens_per_item
+
+    def ask(self, system: str, user: str, *, max_tokens: int, jitter_key: str) -> BatchAnswer:
+        # Jitter is seeded per request so that test timings and retry counts are reproducible.
+        rng = random.Random(hashlib.sha256(f"{self.seed}:{jitter_key}".encode()).digest())
+
+        def on_attempt(k: int) -> None:
+            self.stats.add(backend_calls=1, retries=1 if k else 0)
+
+        t0 = time.perf_counter()
+        try:
+            c = call_with_retries(lambda: self.backend.complete(system, user, max_tokens=max_tokens),
+                                  self.policy, rng, on_attempt=on_attempt)
+        except (RetriesExhausted, RequestFailed) as exc:
+            dt = time.perf_counter() - t0
+            self.stats.add(failed_requests=1, latency_s=dt)
+            return BatchAnswer(None, latency_s=dt, failure=f"request failed: {exc}")
+        dt = time.perf_counter() - t0
+        self.stats.add(tokens_in=c.tokens_in, tokens_out=c.tokens_out, latency_s=dt)
+        return BatchAnswer(c.text, c.tokens_in, c.tokens_out, dt)
+
+    def answer(self, items, system, user, prompts) -> BatchAnswer:
+        max_tokens = self.max_tokens_base + self.max_tokens_per_item * len(items)
+        return self.ask(system, user, max_tokens=max_tokens, jitter_key=prompts[0])
+
+
+def _split(total: int, n: int) -> list[int]:
+    """Share a batch's token count between its items (for per-item provenance and cache rows)."""
+    q, r = divmod(int(total), n)
+    return [q + (1 if i < r else 0) for i in range(n)]
+
+
+class PromptCritic:
+    """A :class:`~vias.training.critic.base.Critic` built from a prompt builder, a cache and an answerer."""
+
+    def __init__(self, domain: CriticDomain, mode: CriticMode, answerer: Answerer, *, backend_name: str,
+                 model: str, cache: CriticCache, stats: CriticStats, batch_size: int = 16, max_concurrency: int = 4):
+        if batch_size < 1 or max_concurrency < 1:
+            raise ValueError("batch_size and max_concurrency must be >= 1")
+        self.mode = CriticMode(mode)
+        self.backend_name = backend_name
+        self.model = model
+        self.domain = domain
+        self.prompts = PromptBuilder(domain, self.mode)
+        self.prompts.system  # noqa: B018 - render once now: a bad domain or template fails at start-up
+        self.answerer = answerer
+        self.cache = cache
+        self._stats = stats
+        self.batch_size = int(batch_size)
+        self.max_concurrency = int(max_concurrency)
+
+    def stats(self) -> dict[str, float]:
+        return self._stats.as_dict()
+
+    @property
+    def counters(self) -> CriticStats:
+        return self._stats
+
+    def summary_table(self) -> str:
+        return self._stats.summary_table()
+
+    def close(self) -> None:
+        self.cache.close()
+
+    def _provenance(self, prompt: str, raw: str | None, parsed: ParsedValue | None, *, cache_hit: bool,
+                    latency_s: float = 0.0, tokens_in: int = 0, tokens_out: int = 0, reason: str = "") -> Provenance:
+        ok = parsed is not None and parsed.ok
+        return Provenance(
+            prompt=prompt, raw_answer=raw, value=float(parsed.value) if ok else FALLBACK_VALUE, parsed=ok,
+            cache_hit=cache_hit, backend=self.backend_name, model=self.model, template_version=TEMPLATE_VERSION,
+            latency_s=latency_s, tokens_in=tokens_in, tokens_out=tokens_out,
+            reason="" if ok else (reason or (parsed.reason if parsed else "no answer")),
+        )
+
+    def _from_row(self, row: CacheRow) -> Provenance:
+        parsed = ParsedValue(row.value, row.reason, row.raw_answer)
+        return self._provenance(row.prompt, row.raw_answer, parsed, cache_hit=True, tokens_in=row.tokens_in,
+                                tokens_out=row.tokens_out, reason=row.reason)
+
+    def _run_batch(self, batch: list[tuple[str, CriticItem]]) -> tuple[list[Provenance], list[CacheRow]]:
+        prompts = [p for p, _ in batch]
+        items = [it for _, it in batch]
+        ans = self.answerer.answer(items, self.prompts.system, self.prompts.user(items), prompts)
+        n = len(batch)
+        if ans.text is None:  # transport failure: every item falls back, nothing is cached
+            return [self._provenance(p, None, None, cache_hit=False, latency_s=ans.latency_s / n,
+                                     reason=ans.failure) for p in prompts], []
+        parsed = parse_batch(ans.text, n)
+        t_in, t_out = _split(ans.tokens_in, n), _split(ans.tokens_out, n)
+        provs = [self._provenance(p, pv.raw, pv, cache_hit=False, latency_s=ans.latency_s / n,
+                                  tokens_in=ti, tokens_out=to) for p, pv, ti, to in zip(prompts, parsed, t_in, t_out)]
+        wrong_count = n > 0 and all(not pv.ok and pv.reason.startswith("wrong item count") for pv in parsed)
+        rows = [] if wrong_count else [
+            CacheRow.make(self.answerer.cache_backend, self.answerer.cache_model, TEMPLATE_VERSION, p, pv.raw,
+                          pv.value, pv.reason, ti, to)
+            for p, pv, ti, to in zip(prompts, parsed, t_in, t_out)
+        ]
+        return provs, rows
+
+    def evaluate(self, items: Sequence[CriticItem]) -> CriticResult:
+        items = list(items)
+        prompts = [self.prompts.item_prompt(it) for it in items]
+        first: dict[str, CriticItem] = {}
+        for p, it in zip(prompts, items):
+            first.setdefault(p, it)
+        known: dict[str, Provenance] = {
+            p: self._from_row(row)
+            for p, row in self.cache.get_many(self.answerer.cache_backend, self.answerer.cache_model,
+                                              TEMPLATE_VERSION, first).items()
+        }
+        pending = [(p, it) for p, it in first.items() if p not in known]
+        batches = [pending[i : i + self.batch_size] for i in range(0, len(pending), self.batch_size)]
+        fresh: dict[str, Provenance] = {}
+        if len(batches) > 1 and self.answerer.concurrent and self.max_concurrency > 1:
+            with ThreadPoolExecutor(max_workers=min(self.max_concurrency, len(batches))) as pool:
+                futures = [pool.submit(self._run_batch, b) for b in batches]
+                for fut in as_completed(futures):
+                    self._collect(fut.result(), fresh)
+        else:
+            for b in batches:
+                self._collect(self._run_batch(b), fresh)
+        # Items answered without a new request (cache, or a duplicate within this call) are hits.
+        provs, seen = [], set()
+        for p in prompts:
+            if p in fresh and p not in seen:
+                provs.append(fresh[p])
+            else:
+                src = fresh.get(p) or known[p]
+                provs.append(src if src.cache_hit else _as_hit(src))
+            seen.add(p)
+        self._stats.add(queries=len(items), cache_hits=sum(pr.cache_hit for pr in provs),
+                        invalid=sum(not pr.parsed for pr in provs))
+        return CriticResult(np.array([pr.value for pr in provs], dtype=np.float32), provs)
+
+    def _collect(self, result: tuple[list[Provenance], list[CacheRow]], fresh: dict[str, Provenance]) -> None:
+        provs, rows = result
+        if rows:
+            self.cache.put_many(rows)
+        for pr in provs:
+            fresh[pr.prompt] = pr
+
+
+def _as_hit(p: Provenance) -> Provenance:
+    from dataclasses import replace
+
+    return replace(p, cache_hit=True, latency_s=0.0)
+
+
+# --- LLM as policy ---------------------------------------------------------------------------
+
+
+class _ChooserBase:
+    def __init__(self, domain: CriticDomain, *, backend_name: str, model: str, cache: CriticCache,
+                 stats: CriticStats, cache_backend: str, cache_model: str):
+        self.domain = domain
+        self.backend_name = backend_name
+        self.model = model
+        self.prompts = ChoicePromptBuilder(domain)
+        self.prompts.system  # noqa: B018 - fail at start-up on a bad domain or template
+        self.cache = cache
+        self._stats = stats
+        self._cache_key = (cache_backend, cache_model, CHOICE_TEMPLATE_VERSION)
+
+    def stats(self) -> dict[str, float]:
+        return self._stats.as_dict()
+
+    @property
+    def counters(self) -> CriticStats:
+        return self._stats
+
+    def summary_table(self) -> str:
+        return self._stats.summary_table()
+
+    def close(self) -> None:
+        self.cache.close()
+
+    def _ask(self, observation: Any, candidates: Sequence[Any], prompt: str) -> BatchAnswer:
+        raise NotImplementedError
+
+    def choose(self, observation: Any, candidate_actions: Sequence[Any]) -> tuple[int, Provenance]:
+        candidates = list(candidate_actions)
+        if not candidates:
+            raise ValueError("choose() needs at least one candidate action")
+        prompt = self.prompts.prompt(observation, candidates)
+        backend, model, version = self._cache_key
+        row = self.cache.get_many(backend, model, version, [prompt]).get(prompt)
+        if row is not None:
+            index = int(row.value) if row.parsed and row.value is not None else FALLBACK_INDEX
+            prov = Provenance(prompt, row.raw_answer, float(index), row.parsed, True, self.backend_name, self.model,
+                              version, 0.0, row.tokens_in, row.tokens_out, row.reason)
+        else:
+            ans = self._ask(observation, candidates, prompt)
+            if ans.text is None:
+                index, ok, reason = FALLBACK_INDEX, False, ans.failure
+            else:
+                pc = parse_choice(ans.text, len(candidates))
+                index, ok, reason = (pc.index, True, "") if pc.index is not None else (FALLBACK_INDEX, False, pc.reason)
+                self.cache.put_many([CacheRow.make(backend, model, version, prompt, ans.text,
+                                                   float(index) if ok else None, reason, ans.tokens_in, ans.tokens_out)])
+            prov = Provenance(prompt, ans.text, float(index), ok, False, self.backend_name, self.model, version,
+                              ans.latency_s, ans.tokens_in, ans.tokens_out, reason)
+        self._stats.add(queries=1, cache_hits=int(prov.cache_hit), invalid=int(not prov.parsed))
+        return index, prov
+
+
+class LLMActionChooser(_ChooserBase):
+    def __init__(self, domain: CriticDomain, answerer: LLMAnswerer, **kw: Any):
+        super().__init__(domain, cache_backend=answerer.cache_backend, cache_model=answerer.cache_model, **kw)
+        self.answerer = answerer
+
+    def _ask(self, observation, candidates, prompt) -> BatchAnswer:
+        return self.answerer.ask(self.prompts.system, self.prompts.user(observation, candidates),
+                                 max_tokens=16, jitter_key=prompt)
+
+
+class SimulatedActionChooser(_ChooserBase):
+    """Picks the argmax of the simulated Q critic's noisy answers (same seed, same noise, same values)."""
+
+    def __init__(self, domain: CriticDomain, noise: NoiseModel, seed: int, label: str, **kw: Any):
+        self.q_answerer = SimulatedAnswerer(domain, CriticMode.Q, noise, seed, label)
+        super().__init__(domain, cache_backend="simulated", cache_model=self.q_answerer.cache_model, **kw)
+        self.q_prompts = PromptBuilder(domain, CriticMode.Q)
+        self.noise, self.seed, self.label = noise, int(seed), label
+
+    def candidate_values(self, observation: Any, candidates: Sequence[Any]) -> list[float]:
+        """The noisy Q value the simulated critic reports for each candidate (fallback if invalid)."""
+        out = []
+        for a in candidates:
+            item = CriticItem(observation, a)
+            parsed = parse_batch(self.q_answerer.item_answer(item, self.q_prompts.item_prompt(item)), 1)[0]
+            out.append(parsed.value if parsed.ok else FALLBACK_VALUE)
+        return out
+
+    def _ask(self, observation, candidates, prompt) -> BatchAnswer:
+        values = self.candidate_values(observation, candidates)
+        best = int(np.argmax(values))  # first maximum on ties
+        self._stats.add(backend_calls=1)
+        u = item_rng(self.seed, f"{self.label}+choose", prompt).random(2)
+        if u[0] < self.noise.invalid_rate:
+            from vias.training.critic.noise import INVALID_ANSWERS
+
+            return BatchAnswer(INVALID_ANSWERS[int(u[1] * len(INVALID_ANSWERS))])
+        return BatchAnswer(str(best + 1))
+
+
+__all__ = [
+    "BackendConfigError", "LLMActionChooser", "LLMAnswerer", "PromptCritic", "SimulatedActionChooser",
+    "SimulatedAnswerer",
+]

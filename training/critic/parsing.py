@@ -1,0 +1,118 @@
+"""Parsing critic answers. Total functions: any text in, a value in [0, 1] or a reason out.
+
+The paper's rule (III.A): keep numeric answers in [0, 1], discard anything non-numeric or out of
+range and substitute a fallback. The parser is deliberately strict: an answer with several
+numbers in it ("0.3, maybe 0.6") is ambiguous and discarded rather than guessed at, because a
+wrong value shapes training silently while a fallback is at least counted.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+_NUMBER = re.compile(
+    r"(?<![0-9A-Za-z_.])[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?(?![0-9A-Za-z_])",
+    re.ASCII,
+)
+# "1: 0.4", "Item 2 = 0.9", "3) 0.1", "4. 0.5", "- 5: 0.2"; a bare "0.7" is not an index line
+# because a period only separates when whitespace follows it.
+_INDEX_LINE = re.compile(
+    r"^\s*(?:[-*]\s*)?(?:item\s*)?#?([0-9]{1,6})\s*(?::|\)|=|\.(?=\s)|-(?=\s))\s*(.*)$",
+    re.ASCII | re.IGNORECASE,
+)
+
+
+@dataclass(frozen=True)
+class ParsedValue:
+    value: float | None  # None: invalid, use the fallback
+    reason: str = ""  # why it is invalid
+    raw: str = ""  # the part of the answer this value was read from
+
+    @property
+    def ok(self) -> bool:
+        return self.value is not None
+
+
+def parse_value(text: str | None) -> ParsedValue:
+    """One value in [0, 1] from free text, or invalid."""
+    if text is None:
+        return ParsedValue(None, "no answer", "")
+    tokens = _NUMBER.findall(text)
+    if not tokens:
+        return ParsedValue(None, "non-numeric answer", text)
+    values = {_to_float(t) for t in tokens}
+    if len(values) > 1:
+        return ParsedValue(None, f"ambiguous answer ({len(tokens)} numbers)", text)
+    (value,) = values
+    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
+        return ParsedValue(None, f"out of range [0, 1]: {tokens[0]}", text)
+    return ParsedValue(float(value), "", text)
+
+
+def parse_batch(text: str | None, n_items: int) -> list[ParsedValue]:
+    """Per-item values from one batched answer of numbered lines ``<i>: <value>``.
+
+    The indices must be exactly 1..n_items, each once; otherwise the whole answer is rejected
+    (every item invalid, reason "wrong item count"), since a missing or duplicated line means the
+    remaining lines can not be trusted to be aligned with the items. A single-item request may
+    also be answered with a bare number.
+    """
+    if n_items < 1:
+        raise ValueError("n_items must be >= 1")
+    text = "" if text is None else text
+    indexed: dict[int, list[str]] = {}
+    for line in text.splitlines():
+        m = _INDEX_LINE.match(line.replace("*", "").replace("`", ""))
+        if m:
+            indexed.setdefault(int(m.group(1)), []).append(m.group(2))
+    if n_items == 1 and not indexed:
+        return [parse_value(text)]
+    found = sorted(i for i, rest in indexed.items() for _ in rest)
+    if found != list(range(1, n_items + 1)):
+        reason = f"wrong item count: expected answers for items 1..{n_items}, got {found[:20]}"
+        return [ParsedValue(None, reason, text) for _ in range(n_items)]
+    out = []
+    for i in range(1, n_items + 1):
+        (rest,) = indexed[i]
+        parsed = parse_value(rest)
+        out.append(ParsedValue(parsed.value, parsed.reason, rest))
+    return out
+
+
+@dataclass(frozen=True)
+class ParsedChoice:
+    index: int | None  # 0-based; None: invalid, use the fallback index
+    reason: str = ""
+
+
+def parse_choice(text: str | None, n_candidates: int) -> ParsedChoice:
+    """A 1-based action number from free text, returned 0-based, or invalid.
+
+    Accepted: an answer that starts with the number ("2", "2. grab plate"), or one that contains
+    exactly one number ("I pick action 2").
+    """
+    if text is None:
+        return ParsedChoice(None, "no answer")
+    matches = list(_NUMBER.finditer(text))
+    if not matches:
+        return ParsedChoice(None, "non-numeric answer")
+    stripped = text.lstrip(" \t\r\n*#`([")
+    first = matches[0]
+    if len(matches) > 1 and not stripped.startswith(first.group(0)):
+        return ParsedChoice(None, f"ambiguous answer ({len(matches)} numbers)")
+    value = _to_float(first.group(0))
+    if not math.isfinite(value) or value != int(value):
+        return ParsedChoice(None, f"not an action number: {first.group(0)}")
+    number = int(value)
+    if not 1 <= number <= n_candidates:
+        return ParsedChoice(None, f"action number {number} outside 1..{n_candidates}")
+    return ParsedChoice(number - 1)
+
+
+def _to_float(token: str) -> float:
+    try:
+        return float(token)
+    except (ValueError, OverflowError):  # pragma: no cover - the regex only admits float syntax
+        return math.nan
