@@ -19,7 +19,7 @@ from .controller import ArmController, Stopwatch, TickOutput
 from .kinematics import ArmKinematics
 from .tasks import ned
 
-HOME_TCP = np.array([0.25, 0.0, 0.15])  # [m] Grab's start: above the block region, gripper down
+HOME_TCP = np.array([0.25, 0.0, 0.08])  # [m] Grab's start: above the block region, gripper down
 # Seed configuration for the home IK solve (elbow up, wrist down); refined once by IK at start-up.
 HOME_SEED = np.array([0.0, -0.35, -0.55, 0.0, -0.65, 0.0])
 
@@ -111,8 +111,8 @@ class NedCell:
         return self.observe(self.state)
 
     def observe(self, state: RobotState) -> np.ndarray:
-        tcp = self.kin.tcp_position(state.joint_pos)
-        return ned.build_observation(state, tcp, self.ctrl.gravity_angle(state.joint_pos))
+        tcp, R = self.kin.tcp_pose(state.joint_pos)
+        return ned.build_observation(state, tcp, self.ctrl.gravity_angle_of(R))
 
     def step(self, action: np.ndarray) -> StepResult:
         out = self.ctrl.step(self.state, action, self.t)

@@ -112,8 +112,10 @@ class ArmController:
 
     def gravity_angle(self, q: np.ndarray) -> float:
         """Angle [rad] between the TCP approach axis and gravity: 0 when the gripper points straight down."""
-        R = self.kin.fk(q).rotation
-        c = float(np.clip(-(R @ self.approach_axis)[2], -1.0, 1.0))
+        return self.gravity_angle_of(self.kin.fk(q).rotation)
+
+    def gravity_angle_of(self, oRtcp: np.ndarray) -> float:
+        c = float(np.clip(-(oRtcp @ self.approach_axis)[2], -1.0, 1.0))
         return float(np.arccos(c))
 
     def hold(self) -> TrajectoryStep:

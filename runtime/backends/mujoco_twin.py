@@ -16,6 +16,7 @@ ARM_JOINTS = tuple(f"joint_{i}" for i in range(1, 7))
 FINGER_JOINTS = ("finger_left", "finger_right")
 ARM_ACTUATORS = tuple(f"act_joint_{i}" for i in range(1, 7))
 FINGER_ACTUATORS = ("act_finger_left", "act_finger_right")
+REF_SEGMENTS = 4
 
 
 class MujocoTwin(Backend):
@@ -144,11 +145,18 @@ class MujocoTwin(Backend):
         g_new = float(np.clip(command.gripper, self.finger_range[0], self.finger_range[1]))
         q_old, g_old = self._last_cmd.joint_pos, self._last_cmd.gripper
         n = max(1, int(round(dt / m.opt.timestep)))
-        for k in range(1, n + 1):
-            a = k / n
+        # the reference ramps in REF_SEGMENTS pieces (100 Hz at 25 Hz control over 500 Hz physics),
+        # each run as one mj_step call with nstep: fine enough to avoid steps in the reference,
+        # coarse enough to keep Python out of the physics loop
+        seg = max(1, n // REF_SEGMENTS)
+        done = 0
+        while done < n:
+            k = min(seg, n - done)
+            a = (done + k) / n
             d.ctrl[self.arm_act] = q_old + a * (q_new - q_old)
             d.ctrl[self.finger_act] = g_old + a * (g_new - g_old)
-            mujoco.mj_step(m, d)
+            mujoco.mj_step(m, d, k)
+            done += k
         applied = JointCommand(q_new, g_new)
         self._last_cmd = applied
         return applied

@@ -58,9 +58,9 @@ SUCCESS_BONUS = 10.0
 GRIPPER_OPEN = 0.02
 
 # workspace regions (base frame, metres)
-BLOCK_REGION = ((0.20, 0.30), (-0.07, 0.07))
-PLACE_REGION = ((0.18, 0.26), (0.12, 0.18))
-PUT_START_HEIGHT = (0.05, 0.10)  # TCP height range for Put's initial held pose
+BLOCK_REGION = ((0.22, 0.28), (-0.04, 0.04))
+PLACE_REGION = ((0.20, 0.25), (0.10, 0.14))
+PUT_START_HEIGHT = (0.045, 0.08)  # TCP height range for Put's initial held pose (Grab's end state)
 
 
 def build_observation(state: RobotState, tcp_pos: np.ndarray, tcp_gravity_angle: float) -> np.ndarray:
@@ -105,7 +105,7 @@ def grab_reward(obs: np.ndarray, success: bool) -> float:
     o = split_observation(obs)
     d = float(np.linalg.norm(o["tcp_pos"] - o["block_pos"]))
     lift = max(0.0, float(o["block_pos"][2]) - BLOCK_HALF)
-    r = -d + (0.25 + 5.0 * min(lift, LIFT_HEIGHT + 0.01) if is_held(obs) else 0.0)
+    r = -d + (1.0 + 20.0 * min(lift, LIFT_HEIGHT + 0.01) if is_held(obs) else 0.0)
     return r + (SUCCESS_BONUS if success else 0.0)
 
 

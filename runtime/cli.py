@@ -1,0 +1,69 @@
+"""``vias-runtime``: run a profile's policies on its backend and write a Rerun log.
+
+    vias-runtime --profile ned_sim                 # Ned twin: Grab then Put, as fast as possible
+    vias-runtime --profile ned_sim --realtime      # paced to wall-clock time
+    vias-runtime --profile hw_profiles/my.toml     # a profile given by path
+
+Bad input (profile, policy file, backend) ends with one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import tyro
+
+
+@dataclass
+class Args:
+    profile: str = "ned_sim"
+    """profile name in hw_profiles/ or a path to a TOML file"""
+    seed: int | None = None
+    """overrides the profile's task.seed (episode randomization)"""
+    episodes: int | None = None
+    """overrides the profile's task.episodes"""
+    realtime: bool = False
+    """pace a simulated backend to wall-clock time"""
+    rrd: str | None = None
+    """where to write the Rerun recording (default: the profile's logging.rrd_path)"""
+    spawn_viewer: bool = False
+    """also stream live to a spawned Rerun viewer"""
+    no_log: bool = False
+    """disable Rerun logging"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(Args, args=argv)
+    from .backends import BackendError
+    from .config import REPO_ROOT, ProfileError, load_profile
+    from .loop import run
+    from .policy import PolicyError
+
+    try:
+        profile = load_profile(args.profile)
+        seed = profile.task.seed if args.seed is None else args.seed
+        rrd = None
+        if not args.no_log and profile.logging.enabled:
+            rrd = args.rrd or str(REPO_ROOT / profile.logging.rrd_path.format(profile=profile.name, seed=seed))
+        if args.no_log:
+            import dataclasses
+
+            profile = dataclasses.replace(profile, logging=dataclasses.replace(profile.logging, enabled=False))
+        summary = run(
+            profile,
+            seed=seed,
+            episodes=args.episodes,
+            realtime=args.realtime or None,
+            rrd_path=rrd,
+            spawn=args.spawn_viewer or profile.logging.spawn_viewer,
+        )
+    except (ProfileError, PolicyError, BackendError, FileNotFoundError) as e:
+        print(f"vias-runtime: error: {e}", file=sys.stderr)
+        return 2
+    print(summary.format())
+    return 130 if summary.interrupted else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,211 @@
+"""The runtime control loop: run the profile's task sequence with its ONNX policies.
+
+Time: the loop owns time. ``t`` advances by ``ctrl_dt`` per tick and every component receives it.
+On a simulated backend nothing in the loop reads the wall clock (so two runs with one seed are
+bit-identical); it runs as fast as it can or, with ``realtime``, sleeps to track wall-clock time.
+On a hardware backend it paces on ``time.monotonic`` and counts deadline misses and jitter.
+
+Faults never stop the loop (see :mod:`vias.runtime.safety`); Ctrl-C or an exception stops it,
+and the Rerun recording is flushed and closed either way.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cell import NedCell
+from .config import Profile
+from .controller import ACTION_DIM, ACTION_SEMANTICS, Stopwatch
+from .policy import OnnxPolicy, PolicySpec
+from .recorder import RunRecorder
+from .tasks.ned import OBS_LAYOUT
+
+
+@dataclass
+class TaskOutcome:
+    episode: int
+    task: str
+    success: bool
+    ticks: int
+
+
+@dataclass
+class RunSummary:
+    profile: str
+    backend: str
+    seed: int
+    episodes: int = 0
+    outcomes: list[TaskOutcome] = field(default_factory=list)
+    ticks: int = 0
+    sim_time: float = 0.0
+    wall_time: float = 0.0
+    faults: dict[str, int] = field(default_factory=dict)
+    deadline_misses: int = 0
+    jitter_ms_p99: float = 0.0
+    rrd_path: str | None = None
+    interrupted: bool = False
+    error: str | None = None
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_time / self.wall_time if self.wall_time > 0 else float("nan")
+
+    def success_rate(self, task: str) -> tuple[int, int]:
+        rows = [o for o in self.outcomes if o.task == task]
+        return sum(o.success for o in rows), len(rows)
+
+    def format(self) -> str:
+        lines = [f"vias-runtime: profile {self.profile} (backend {self.backend}), seed {self.seed}"]
+        lines.append(f"  episodes        {self.episodes}")
+        for task in dict.fromkeys(o.task for o in self.outcomes):
+            s, n = self.success_rate(task)
+            lines.append(f"  success {task:<7} {s}/{n}")
+        lines.append(f"  ticks           {self.ticks}  ({self.sim_time:.2f} s of loop time)")
+        lines.append(f"  real-time factor {self.real_time_factor:.1f}x  ({self.wall_time:.2f} s wall)")
+        faults = ", ".join(f"{k}={v}" for k, v in sorted(self.faults.items())) or "none"
+        lines.append(f"  faults          {faults}")
+        if self.backend_is_hw:
+            lines.append(f"  deadline misses {self.deadline_misses}, jitter p99 {self.jitter_ms_p99:.3f} ms")
+        if self.interrupted:
+            lines.append("  interrupted     yes (Ctrl-C); the log was flushed and closed")
+        if self.error:
+            lines.append(f"  stopped by      {self.error}")
+        lines.append(f"  rerun log       {self.rrd_path or '(logging disabled)'}")
+        return "\n".join(lines)
+
+    backend_is_hw: bool = False
+
+
+class Pacer:
+    """Sleeps to keep tick k at ``start + k * ctrl_dt`` of the monotonic clock; counts misses."""
+
+    def __init__(self, ctrl_dt: float) -> None:
+        self.ctrl_dt = ctrl_dt
+        self.start = time.monotonic()
+        self.k = 0
+        self.misses = 0
+        self.lateness: list[float] = []
+
+    def wait(self) -> None:
+        self.k += 1
+        deadline = self.start + self.k * self.ctrl_dt
+        now = time.monotonic()
+        if now > deadline:
+            self.misses += 1
+        else:
+            time.sleep(deadline - now)
+        self.lateness.append(max(0.0, time.monotonic() - deadline))
+
+
+def load_policies(profile: Profile) -> dict[str, OnnxPolicy]:
+    out = {}
+    for task in dict.fromkeys(profile.task.sequence):
+        path = profile.resolve(getattr(profile.policy, task))
+        out[task] = OnnxPolicy(path, expect=PolicySpec(task, OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS))
+    return out
+
+
+def run(
+    profile: Profile,
+    *,
+    seed: int,
+    episodes: int | None = None,
+    realtime: bool | None = None,
+    rrd_path: str | None = None,
+    spawn: bool = False,
+    stopwatch: Stopwatch | None = None,
+    policies: dict | None = None,
+) -> RunSummary:
+    """Run ``episodes`` episodes of the task sequence. Each episode resets the (simulated) cell."""
+    lg = profile.logging
+    episodes = profile.task.episodes if episodes is None else episodes
+    policies = policies if policies is not None else load_policies(profile)
+    cell = NedCell(profile, stopwatch=stopwatch)
+    sw = cell.sw
+    hw = not cell.backend.simulated
+    pace = hw or (profile.backend.realtime if realtime is None else realtime)
+    summary = RunSummary(profile.name, cell.backend.name, seed, rrd_path=rrd_path if lg.enabled else None, backend_is_hw=hw)
+    recorder = RunRecorder(rrd_path, recording_id=f"{profile.name}-seed{seed}", flush_ticks=lg.flush_ticks, spawn=spawn) if lg.enabled else None
+    cam_every = max(1, int(round(1.0 / (lg.camera_hz * profile.rates.ctrl_dt)))) if lg.camera_hz > 0 else 0
+    can_render = hasattr(cell.backend, "render")
+    pacer = None
+    n_faults_logged = 0
+    wall0 = time.perf_counter()
+    try:
+        cell.open(seed)
+        if recorder:
+            recorder.log_static(_profile_text(profile), [f"joint_{i}" for i in range(1, 7)], list(profile.task.sequence))
+        rng = np.random.default_rng(seed)
+        pacer = Pacer(profile.rates.ctrl_dt) if pace else None
+        tick = 0
+        for ep in range(episodes):
+            summary.episodes = ep + 1
+            obs = None
+            for ti, task in enumerate(profile.task.sequence):
+                obs = cell.reset(task, rng) if ti == 0 else cell.begin(task)
+                if recorder:
+                    recorder.log_event(tick, cell.t, "task", f"episode {ep}: start {task}", level="INFO")
+                success, k = False, 0
+                for k in range(1, profile.task.max_ticks + 1):
+                    action = policies[task](obs)
+                    sw.lap("policy")
+                    res = cell.step(action)
+                    if recorder:
+                        recorder.log_tick(tick, cell.t, obs, action, res, ti)
+                        for ev in res.tick.faults:
+                            recorder.log_event(ev.tick, ev.t, ev.kind, ev.detail)
+                        if cam_every and tick % cam_every == 0:
+                            path = _tcp_path(cell) if res.tick.traj is not None else None
+                            recorder.log_scene(tick, cell.t, res, path)
+                            if can_render:
+                                recorder.log_image(tick, cell.t, cell.backend.render("workspace_cam", lg.camera_width, lg.camera_height))
+                    sw.lap("logging")
+                    n_faults_logged += len(res.tick.faults)
+                    obs = res.obs
+                    tick += 1
+                    if pacer:
+                        pacer.wait()
+                    sw.start()
+                    if res.success:
+                        success = True
+                        break
+                summary.outcomes.append(TaskOutcome(ep, task, success, k))
+                summary.ticks = tick
+                if recorder:
+                    recorder.log_event(tick, cell.t, "task", f"episode {ep}: {task} {'succeeded' if success else 'failed'} after {k} ticks", level="INFO")
+                if not success:
+                    break  # the next skill needs this one's end state
+    except KeyboardInterrupt:
+        summary.interrupted = True
+    except Exception as e:  # keep the log readable, then report
+        summary.error = f"{type(e).__name__}: {e}"
+        if recorder:
+            recorder.log_event(summary.ticks, cell.t, "error", summary.error, level="ERROR")
+        raise
+    finally:
+        summary.wall_time = time.perf_counter() - wall0
+        summary.sim_time = cell.t
+        summary.faults = cell.ctrl.faults.counts()
+        if pacer:
+            summary.deadline_misses = pacer.misses
+            summary.jitter_ms_p99 = float(np.percentile(pacer.lateness, 99) * 1e3) if pacer.lateness else 0.0
+        if recorder:
+            recorder.close()
+        cell.close()
+    return summary
+
+
+def _tcp_path(cell: NedCell, n: int = 8) -> np.ndarray:
+    qs = cell.ctrl.tg.sample(n)
+    return np.array([cell.kin.tcp_position(q) for q in qs])
+
+
+def _profile_text(profile: Profile) -> str:
+    try:
+        with open(profile.path) as f:
+            return f"```toml\n{f.read()}\n```"
+    except OSError:
+        return str(profile)
