@@ -1,0 +1,211 @@
+"""The real SDK clients (openai, anthropic, google-genai) against local fake servers.
+
+Every test runs for all three wire protocols. SDK-internal retries are off (max_retries=0 /
+HttpRetryOptions(attempts=1)), so the request counts seen by the server are the critic's own
+retry policy at work.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import MODELS, PROVIDERS, Reply, corridor_truth
+
+from vias.training.critic import BackendConfigError, CriticMode, make_critic
+from vias.training.critic.prompts import join_prompt
+
+FAST = dict(api_key="test-key", timeout_s=0.3, max_retries=2, backoff_base_s=0.01, backoff_max_s=0.2)
+
+
+def critic_for(provider, server, domain, mode=CriticMode.V, **kw):
+    opts = {**FAST, **kw}
+    return make_critic(f"{provider}:{MODELS[provider]}", domain, mode, base_url=server.base_url(provider), **opts)
+
+
+def truths(domain, items, mode):
+    return np.array([domain.privileged_value(it, mode) for it in items])
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_batched_success_parses_each_item(provider, server, domain):
+    items = domain.items(CriticMode.Q)  # 20 items
+    critic = critic_for(provider, server, domain, CriticMode.Q, batch_size=8, max_concurrency=3,
+                        price_per_mtok_usd=(2.0, 8.0))
+    res = critic.evaluate(items)
+    assert server.hits == 3  # ceil(20 / 8) batched requests
+    assert sorted(r.user.count("Item ") for r in server.requests) == [4, 8, 8]
+    np.testing.assert_allclose(res.values, truths(domain, items, CriticMode.Q), atol=6e-4)
+    assert all(p.parsed and not p.cache_hit for p in res.provenance)
+    assert all(p.backend == f"{provider}:{MODELS[provider]}" for p in res.provenance)
+    s = critic.stats()
+    assert (s["queries"], s["backend_calls"], s["retries"], s["invalid"]) == (20, 3, 0, 0)
+    assert (s["tokens_in"], s["tokens_out"]) == (300, 30)  # the fake server reports 100 / 10 per request
+    assert sum(p.tokens_in for p in res.provenance) == 300
+    assert s["cost_usd"] == pytest.approx((300 * 2.0 + 30 * 8.0) / 1e6)
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_request_is_the_logged_prompt_at_temperature_zero(provider, server, domain):
+    item = domain.items(CriticMode.V)[3]
+    critic = critic_for(provider, server, domain)
+    prov = critic.evaluate([item]).provenance[0]
+    (req,) = server.requests
+    assert join_prompt(req.system, req.user) == prov.prompt
+    assert "Three annotated examples" in req.system and req.system.count("Value: ") == 3
+    if provider == "openai":
+        assert req.body["temperature"] == 0 and "top_k" not in req.body
+    elif provider == "gemini":
+        assert req.body["generationConfig"]["temperature"] == 0 and "topK" not in req.body["generationConfig"]
+    else:  # anthropic 2.x has no sampling parameters; nothing is sent
+        assert "temperature" not in req.body and "top_k" not in req.body
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_429_with_retry_after_is_retried_then_succeeds(provider, server, domain):
+    server.script = [Reply(status=429, headers={"retry-after": "0.1"})] * 2
+    critic = critic_for(provider, server, domain)
+    items = domain.items(CriticMode.V)[:3]
+    t0 = time.perf_counter()
+    res = critic.evaluate(items)
+    elapsed = time.perf_counter() - t0
+    assert server.hits == 3
+    assert critic.stats()["retries"] == 2 and critic.stats()["backend_calls"] == 3
+    assert elapsed >= 0.2  # Retry-After (0.1 s) honoured twice, though the backoff base is 0.01 s
+    np.testing.assert_allclose(res.values, truths(domain, items, CriticMode.V), atol=6e-4)
+    assert critic.stats()["invalid"] == 0
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_500_retries_to_the_bound_then_falls_back(provider, server, domain, tmp_path):
+    server.default = Reply(status=500)
+    critic = critic_for(provider, server, domain, cache_path=tmp_path / "c.sqlite")
+    res = critic.evaluate(domain.items(CriticMode.V)[:4])
+    assert server.hits == 3  # first try + max_retries=2
+    assert np.all(res.values == 0.0)
+    assert all(not p.parsed and p.raw_answer is None and "request failed" in p.reason for p in res.provenance)
+    s = critic.stats()
+    assert (s["retries"], s["failed_requests"], s["invalid"]) == (2, 1, 4)
+    assert critic.cache.count() == 0  # a failure is not an answer: never cached
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_timeout_is_retried_then_falls_back(provider, server, domain):
+    server.default = Reply(sleep_s=0.8)
+    critic = critic_for(provider, server, domain, max_retries=1)
+    t0 = time.perf_counter()
+    res = critic.evaluate(domain.items(CriticMode.V)[:2])
+    elapsed = time.perf_counter() - t0
+    assert server.hits == 2 and critic.stats()["retries"] == 1
+    assert all(not p.parsed for p in res.provenance) and np.all(res.values == 0.0)
+    assert elapsed < 2.0  # two 0.3 s client timeouts, not two 0.8 s server sleeps and SDK retries
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_timeout_then_success(provider, server, domain):
+    server.script = [Reply(sleep_s=0.8)]
+    critic = critic_for(provider, server, domain)
+    items = domain.items(CriticMode.V)[:2]
+    res = critic.evaluate(items)
+    assert critic.stats()["retries"] == 1 and critic.stats()["invalid"] == 0
+    np.testing.assert_allclose(res.values, truths(domain, items, CriticMode.V), atol=6e-4)
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+@pytest.mark.parametrize(
+    "text, n_items, reason",
+    [
+        ("I think the robot is doing great!", 1, "non-numeric"),
+        ("I think the robot is doing great!", 2, "wrong item count"),
+        ("1: high\n2: very low", 2, "non-numeric"),
+        ("1: 1.7\n2: -0.2", 2, "out of range"),
+        ("1: 70%\n2: 0.4", 2, "out of range"),
+    ],
+)
+def test_bad_answers_fall_back_per_item(provider, text, n_items, reason, server, domain):
+    server.default = Reply(text=text)
+    critic = critic_for(provider, server, domain)
+    res = critic.evaluate(domain.items(CriticMode.V)[:n_items])
+    bad = [p for p in res.provenance if not p.parsed]
+    assert bad and all(reason in p.reason for p in bad)
+    assert all(res.values[i] == 0.0 for i, p in enumerate(res.provenance) if not p.parsed)
+    assert critic.stats()["invalid"] == len(bad) and critic.stats()["retries"] == 0
+    if text.startswith("1: 70%"):  # the valid line of a partly bad answer is still used
+        assert res.provenance[1].parsed and res.values[1] == pytest.approx(0.4)
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_wrong_item_count_rejects_that_batch_only(provider, server, domain, tmp_path):
+    # The second request answers 3 lines for 4 items; the others are answered correctly.
+    server.script = [Reply(), Reply(text="1: 0.5\n2: 0.5\n3: 0.5"), Reply()]
+    items = domain.items(CriticMode.V)[:10]
+    critic = critic_for(provider, server, domain, batch_size=4, max_concurrency=1, cache_path=tmp_path / "c.sqlite")
+    res = critic.evaluate(items)
+    parsed = [p.parsed for p in res.provenance]
+    assert parsed == [True] * 4 + [False] * 4 + [True] * 2
+    assert all("wrong item count" in p.reason for p in res.provenance[4:8])
+    assert critic.stats()["invalid"] == 4
+    assert critic.cache.count() == 6  # the rejected batch is not cached, so a rerun asks again
+    res2 = critic.evaluate(items)
+    assert server.hits == 4 and all(p.parsed for p in res2.provenance)
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_warm_cache_rerun_makes_zero_backend_calls(provider, server, domain, tmp_path):
+    items = domain.items(CriticMode.Q)
+    path = tmp_path / "critic.sqlite"
+    first = critic_for(provider, server, domain, CriticMode.Q, cache_path=path, batch_size=5).evaluate(items)
+    hits_after_first = server.hits
+    assert hits_after_first == 4
+    again = critic_for(provider, server, domain, CriticMode.Q, cache_path=path, batch_size=7)
+    second = again.evaluate(list(reversed(items)))
+    assert server.hits == hits_after_first  # zero new requests
+    np.testing.assert_array_equal(second.values, first.values[::-1])
+    s = again.stats()
+    assert (s["backend_calls"], s["cache_hits"], s["tokens_in"], s["cost_usd"]) == (0, 20, 0, 0.0)
+    assert all(p.cache_hit for p in second.provenance)
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_rejected_key_is_a_clear_error_not_a_fallback(provider, server, domain):
+    server.default = Reply(status=401)
+    critic = critic_for(provider, server, domain)
+    with pytest.raises(BackendConfigError, match="credentials"):
+        critic.evaluate(domain.items(CriticMode.V)[:1])
+    assert server.hits == 1
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_missing_key_is_a_startup_error(provider, domain):
+    with pytest.raises(BackendConfigError, match="API key") as err:
+        make_critic(f"{provider}:{MODELS[provider]}", domain, CriticMode.V)
+    assert {"openai": "OPENAI_API_KEY", "anthropic": "ANTHROPIC_API_KEY", "gemini": "GEMINI_API_KEY"}[provider] in str(
+        err.value)
+
+
+@pytest.mark.parametrize("provider, module", [("openai", "openai"), ("anthropic", "anthropic"),
+                                              ("gemini", "google.genai")])
+def test_missing_package_is_a_startup_error(provider, module, domain, monkeypatch):
+    monkeypatch.setitem(sys.modules, module, None)  # makes `import module` raise ImportError
+    with pytest.raises(BackendConfigError, match="pip install") as err:
+        make_critic(f"{provider}:{MODELS[provider]}", domain, CriticMode.V, api_key="k")
+    assert "vias[llm]" in str(err.value)
+
+
+def test_openai_compatible_local_server_needs_no_key(server, domain, monkeypatch):
+    monkeypatch.setenv("OPENAI_BASE_URL", server.base_url("openai"))
+    critic = make_critic("openai:llama-3.1-8b-instruct", domain, CriticMode.V, timeout_s=0.5)
+    item = domain.items(CriticMode.V)[5]
+    res = critic.evaluate([item])
+    assert res.provenance[0].parsed
+    assert res.values[0] == pytest.approx(corridor_truth(domain, server.requests[0].user), abs=6e-4)
+    assert critic.stats()["cost_known"] == 0.0  # a local server: no price is assumed
+
+
+def test_unknown_spec_and_override_are_rejected(domain):
+    with pytest.raises(ValueError, match="critic spec"):
+        make_critic("gpt-4o", domain, CriticMode.V)
+    with pytest.raises(TypeError, match="unknown override 'temperature'"):
+        make_critic("openai:gpt-4o", domain, CriticMode.V, api_key="k", temperature=0.7)
