@@ -1,0 +1,112 @@
+"""The answer parser: examples of each rule, and properties over arbitrary text."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vias.training.critic.parsing import parse_batch, parse_choice, parse_value
+
+SETTINGS = settings(max_examples=200, deadline=None, derandomize=True)
+
+
+@pytest.mark.parametrize("text, value", [
+    ("0.7", 0.7), (" 0.70\n", 0.7), ("Value: 0.25", 0.25), ("1", 1.0), ("0", 0.0), ("1.0", 1.0),
+    (".5", 0.5), ("0.7.", 0.7), ("The value is 0.42.", 0.42), ("5e-1", 0.5), ("**0.9**", 0.9),
+])
+def test_valid_values(text, value):
+    p = parse_value(text)
+    assert p.ok and p.value == pytest.approx(value)
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("", "non-numeric"), ("high", "non-numeric"), ("N/A", "non-numeric"), ("nan", "non-numeric"),
+    ("inf", "non-numeric"), ("1.5", "out of range"), ("-0.1", "out of range"), ("70%", "out of range"),
+    ("1e999", "out of range"), ("0.3 or maybe 0.6", "ambiguous"), ("between 0 and 1: 0.4", "ambiguous"),
+    ("gpt4 says yes", "non-numeric"),
+])
+def test_invalid_values(text, reason):
+    p = parse_value(text)
+    assert not p.ok and p.value is None and reason in p.reason
+
+
+def test_parse_value_none():
+    assert parse_value(None).reason == "no answer"
+
+
+def test_batch_examples():
+    assert [p.value for p in parse_batch("1: 0.1\n2: 0.2\n3: 0.3", 3)] == [0.1, 0.2, 0.3]
+    # numbering styles, surrounding prose, markdown, out-of-order lines
+    text = "Here are my estimates:\n**Item 2:** 0.5\n1) 0.25\n- 3. 0.75\nDone."
+    assert [p.value for p in parse_batch(text, 3)] == [0.25, 0.5, 0.75]
+    assert parse_batch("0.6", 1)[0].value == 0.6  # a bare number answers a single item
+    one_bad = parse_batch("1: 0.2\n2: lots", 2)
+    assert one_bad[0].value == 0.2 and not one_bad[1].ok and "non-numeric" in one_bad[1].reason
+
+
+@pytest.mark.parametrize("text", ["1: 0.1\n2: 0.2", "1: 0.1\n2: 0.2\n3: 0.3\n4: 0.4", "1: 0.1\n1: 0.2\n3: 0.3",
+                                  "2: 0.1\n3: 0.2\n4: 0.3", "0.1\n0.2\n0.3", "0.1, 0.2, 0.3"])
+def test_batch_wrong_count_rejects_every_item(text):
+    out = parse_batch(text, 3)
+    assert len(out) == 3 and all(not p.ok and "wrong item count" in p.reason for p in out)
+
+
+def test_choice_examples():
+    assert parse_choice("2", 3).index == 1
+    assert parse_choice("2. grab plate (then put it on table 1)", 3).index == 1  # leading number wins
+    assert parse_choice("I would pick action 3", 3).index == 2
+    for text, reason in [("grab plate", "non-numeric"), ("4", "outside"), ("0", "outside"), ("1.5", "not an action"),
+                         ("either 1 or 2", "ambiguous")]:
+        c = parse_choice(text, 3)
+        assert c.index is None and reason in c.reason
+
+
+@SETTINGS
+@given(st.text())
+def test_parse_value_is_total_and_in_range(text):
+    p = parse_value(text)
+    if p.ok:
+        assert isinstance(p.value, float) and math.isfinite(p.value) and 0.0 <= p.value <= 1.0
+    else:
+        assert p.value is None and p.reason
+
+
+@SETTINGS
+@given(st.text(), st.integers(min_value=1, max_value=20))
+def test_parse_batch_is_total_and_in_range(text, n):
+    out = parse_batch(text, n)
+    assert len(out) == n
+    for p in out:
+        assert (p.value is None and p.reason) or (p.value is not None and 0.0 <= p.value <= 1.0)
+
+
+@SETTINGS
+@given(st.text(), st.integers(min_value=1, max_value=10))
+def test_parse_choice_is_total_and_in_range(text, n):
+    c = parse_choice(text, n)
+    assert (c.index is None and c.reason) or (isinstance(c.index, int) and 0 <= c.index < n)
+
+
+@SETTINGS
+@given(st.lists(st.integers(min_value=0, max_value=1000), min_size=1, max_size=16), st.randoms(use_true_random=False),
+       st.sampled_from(["{i}: {v}", "Item {i}: {v}", "{i}) {v}", "{i}. {v}", "  {i} = {v}"]))
+def test_well_formed_batches_round_trip_in_any_line_order(millis, rnd, style):
+    values = [m / 1000 for m in millis]
+    lines = [style.format(i=i + 1, v=f"{v:.3f}") for i, v in enumerate(values)]
+    rnd.shuffle(lines)
+    out = parse_batch("\n".join(lines), len(values))
+    assert [p.value for p in out] == pytest.approx(values)
+
+
+@SETTINGS
+@given(st.lists(st.integers(min_value=0, max_value=1000), min_size=2, max_size=16), st.data())
+def test_dropping_or_duplicating_a_line_rejects_the_batch(millis, data):
+    lines = [f"{i + 1}: {m / 1000:.3f}" for i, m in enumerate(millis)]
+    k = data.draw(st.integers(min_value=0, max_value=len(lines) - 1))
+    broken = lines[:k] + lines[k + 1:] if data.draw(st.booleans()) else lines + [lines[k]]
+    random.Random(0).shuffle(broken)
+    assert all(not p.ok for p in parse_batch("\n".join(broken), len(millis)))
