@@ -90,10 +90,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     c = sub.add_parser("cache", help="export, import or inspect a critic cache (SQLite)")
-    c.add_argument("action", choices=("export", "import", "info"))
-    c.add_argument("file", nargs="?", help="JSONL file to write (export) or read (import)")
-    c.add_argument("--cache", required=True, help="path of the SQLite cache file")
-    c.set_defaults(func=_cmd_cache)
+    csub = c.add_subparsers(dest="action", required=True)
+    for action, help_text in (("export", "write every row to a JSONL file"),
+                              ("import", "add the rows of a JSONL export (existing keys are kept)"),
+                              ("info", "count rows per backend, model and template version")):
+        ca = csub.add_parser(action, help=help_text)
+        ca.add_argument("--cache", required=True, help="path of the SQLite cache file")
+        if action != "info":
+            ca.add_argument("file", help="JSONL file to write (export) or read (import)")
+        ca.set_defaults(func=_cmd_cache)
 
     a = sub.add_parser("audit", help="correlation, calibration and cost of the critic used in a run")
     a.add_argument("path", help="a run directory (searched for critic_log*.jsonl) or one log file")
@@ -115,8 +120,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "cache" and args.action in ("export", "import") and not args.file:
-        parser.error(f"cache {args.action} needs a JSONL file argument")
     try:
         return int(args.func(args))
     except (CacheError, BackendConfigError, TemplateError, FileNotFoundError, ValueError) as exc:

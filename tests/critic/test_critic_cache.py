@@ -1,0 +1,162 @@
+"""The SQLite answer cache: keys, atomic writes, corruption, export/import, warm reruns."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from vias.training.critic import CacheError, CriticCache, CriticMode, make_critic
+from vias.training.critic.cache import CacheRow
+from vias.training.critic.cli import main as cli_main
+from vias.training.critic.critic import BatchAnswer
+
+
+def rows(n, backend="openai", model="gpt-4o"):
+    return [CacheRow.make(backend, model, "v1", f"prompt {i}", f"{i}: 0.5", 0.5, "", 10, 1) for i in range(n)]
+
+
+def test_roundtrip_and_key_parts(tmp_path):
+    with CriticCache(tmp_path / "c.sqlite") as cache:
+        cache.put_many(rows(3))
+        got = cache.get_many("openai", "gpt-4o", "v1", ["prompt 0", "prompt 2", "prompt 9"])
+        assert sorted(got) == ["prompt 0", "prompt 2"]
+        assert got["prompt 0"].value == 0.5 and got["prompt 0"].tokens_in == 10
+        # every part of the key matters
+        assert not cache.get_many("anthropic", "gpt-4o", "v1", ["prompt 0"])
+        assert not cache.get_many("openai", "gpt-4o-mini", "v1", ["prompt 0"])
+        assert not cache.get_many("openai", "gpt-4o", "v2", ["prompt 0"])
+
+
+def test_file_is_in_wal_mode(tmp_path):
+    path = tmp_path / "c.sqlite"
+    CriticCache(path).close()
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_failed_write_leaves_no_partial_rows(tmp_path):
+    cache = CriticCache(tmp_path / "c.sqlite")
+
+    def half_then_crash():
+        yield from rows(2)
+        raise RuntimeError("interrupted mid-batch")
+
+    with pytest.raises(RuntimeError):
+        cache.put_many(half_then_crash())
+    assert cache.count() == 0
+    cache.put_many(rows(2))  # the connection is still usable afterwards
+    assert cache.count() == 2
+
+
+def test_killed_writer_leaves_no_partial_rows(tmp_path):
+    """A process SIGKILLed inside a write transaction: the next open sees nothing of it."""
+    path = tmp_path / "c.sqlite"
+    child = textwrap.dedent(f"""
+        import sys, time
+        from vias.training.critic.cache import CriticCache, CacheRow
+        cache = CriticCache({str(path)!r})
+        def rows():
+            for i in range(3):
+                yield CacheRow.make("openai", "gpt-4o", "v1", f"p{{i}}", "0.5", 0.5)
+            print("inside", flush=True)
+            time.sleep(60)
+        cache.put_many(rows())
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "inside"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    with CriticCache(path) as cache:
+        assert cache.count() == 0
+
+
+def test_interrupted_evaluate_keeps_only_complete_batches(domain, tmp_path):
+    critic = make_critic("sim-clean", domain, CriticMode.V, cache_path=tmp_path / "c.sqlite", batch_size=4)
+    real = critic.answerer.answer
+    calls = []
+
+    def flaky(items, system, user, prompts) -> BatchAnswer:
+        calls.append(len(items))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(items, system, user, prompts)
+
+    critic.answerer.answer = flaky
+    with pytest.raises(KeyboardInterrupt):
+        critic.evaluate(domain.items(CriticMode.V))
+    assert critic.cache.count() == 4  # the first batch only
+
+
+@pytest.mark.parametrize("content", [b"this is not a database" * 100, b"SQLite format 3\x00" + b"\xff" * 4000])
+def test_corrupt_file_is_a_clear_error_with_the_path(tmp_path, content):
+    path = tmp_path / "broken.sqlite"
+    path.write_bytes(content)
+    with pytest.raises(CacheError, match="broken.sqlite") as err:
+        CriticCache(path)
+    assert "delete it" in str(err.value)
+
+
+def test_warm_simulated_rerun_makes_no_calls_and_same_values(domain, tmp_path):
+    path = tmp_path / "c.sqlite"
+    items = domain.items(CriticMode.Q)
+    cold = make_critic("sim-noisy", domain, CriticMode.Q, seed=4, cache_path=path, batch_size=3)
+    a = cold.evaluate(items)
+    cold.close()
+    warm = make_critic("sim-noisy", domain, CriticMode.Q, seed=4, cache_path=path, batch_size=16)
+    b = warm.evaluate(items)
+    np.testing.assert_array_equal(a.values, b.values)
+    assert warm.stats()["backend_calls"] == 0 and warm.stats()["cache_hits"] == 20
+    assert [p.raw_answer for p in a.provenance] == [p.raw_answer for p in b.provenance]
+    # another seed is another critic: it shares the file but none of the rows
+    other = make_critic("sim-noisy", domain, CriticMode.Q, seed=5, cache_path=path)
+    other.evaluate(items)
+    assert other.stats()["cache_hits"] == 0
+
+
+def test_export_import_via_cli(domain, tmp_path, capsys):
+    src, dst, dump = tmp_path / "a.sqlite", tmp_path / "b.sqlite", tmp_path / "dump.jsonl"
+    items = domain.items(CriticMode.V)
+    ref = make_critic("sim-poor", domain, CriticMode.V, cache_path=src).evaluate(items)
+    assert cli_main(["cache", "export", "--cache", str(src), str(dump)]) == 0
+    lines = dump.read_text().splitlines()
+    assert len(lines) == 10 and {"prompt", "raw_answer", "value", "tokens_in"} <= set(json.loads(lines[0]))
+    assert cli_main(["cache", "import", "--cache", str(dst), str(dump)]) == 0
+    assert "imported 10 new rows" in capsys.readouterr().out
+    assert cli_main(["cache", "import", "--cache", str(dst), str(dump)]) == 0
+    assert "imported 0 new rows" in capsys.readouterr().out
+    critic = make_critic("sim-poor", domain, CriticMode.V, cache_path=dst)
+    np.testing.assert_array_equal(critic.evaluate(items).values, ref.values)
+    assert critic.stats()["backend_calls"] == 0
+    assert cli_main(["cache", "info", "--cache", str(dst)]) == 0
+    assert "10 rows" in capsys.readouterr().out
+
+
+def test_import_rejects_a_tampered_row(tmp_path, capsys):
+    dump = tmp_path / "dump.jsonl"
+    with CriticCache(tmp_path / "a.sqlite") as cache:
+        cache.put_many(rows(2))
+        cache.export_jsonl(dump)
+    row = json.loads(dump.read_text().splitlines()[0])
+    row["prompt"] = "a different prompt"
+    dump.write_text(json.dumps(row) + "\n")
+    assert cli_main(["cache", "import", "--cache", str(tmp_path / "b.sqlite"), str(dump)]) == 2
+    assert "prompt_sha256 does not match" in capsys.readouterr().err
+    with CriticCache(tmp_path / "b.sqlite") as cache:
+        assert cache.count() == 0
+
+
+def test_cli_reports_a_corrupt_cache(tmp_path, capsys):
+    bad = tmp_path / "bad.sqlite"
+    bad.write_bytes(b"garbage" * 1000)
+    assert cli_main(["cache", "info", "--cache", str(bad)]) == 2
+    assert str(bad) in capsys.readouterr().err
