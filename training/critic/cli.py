@@ -49,9 +49,20 @@ def _cmd_audit(args: argparse.Namespace) -> int:
         print(f"calibration plot written to {args.plot}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(report.as_dict(), fh, indent=2, default=lambda x: None)
+            json.dump(_finite(report.as_dict()), fh, indent=2)
         print(f"audit written to {args.json}")
     return 0
+
+
+def _finite(x):
+    """NaN (e.g. a correlation with too few records) becomes null: the file stays strict JSON."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return x
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

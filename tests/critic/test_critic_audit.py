@@ -1,0 +1,133 @@
+"""The critic log format, the audit numbers, and the vias-critic command line."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vias.training.critic import CriticLogWriter, CriticMode, make_critic, read_critic_log
+from vias.training.critic.audit import N_BINS, audit_path, audit_records, spearman
+from vias.training.critic.cli import main as cli_main
+
+
+def write_log(path, fs, learned=None, returns=None, **kw):
+    with CriticLogWriter(path) as log:
+        for i, f in enumerate(fs):
+            log.write(i, f, learned_value=None if learned is None else learned[i],
+                      observed_return=None if returns is None else returns[i], **kw)
+    return log.path
+
+
+def test_writer_records_provenance_fields(domain, tmp_path):
+    critic = make_critic("sim-poor", domain, CriticMode.V, seed=0)
+    res = critic.evaluate(domain.items(CriticMode.V))
+    with CriticLogWriter(tmp_path / "run") as log:
+        log.write_result(5, res, learned_values=[0.5] * 10, observed_returns=[None] * 9 + [1.0])
+    assert log.path == tmp_path / "run" / "critic_log.jsonl"
+    recs = read_critic_log(tmp_path / "run")
+    assert len(recs) == 10 and set(recs[0]) == {"step", "f", "learned_value", "observed_return", "cache_hit",
+                                                "parsed", "backend", "tokens_in", "tokens_out"}
+    assert [r["f"] for r in recs] == [p.value for p in res.provenance]
+    assert [r["parsed"] for r in recs] == [p.parsed for p in res.provenance]
+    assert recs[0]["backend"] == "simulated:sim-poor" and recs[0]["step"] == 5
+    assert recs[0]["observed_return"] is None and recs[9]["observed_return"] == 1.0
+    with pytest.raises(ValueError, match="learned_values"):
+        CriticLogWriter(tmp_path / "x").write_result(0, res, learned_values=[0.0])
+
+
+def test_correlations_and_calibration_bins(tmp_path):
+    rng = np.random.default_rng(0)
+    f = rng.uniform(0, 1, 500)
+    ret = 2.0 * f + 1.0  # a perfectly calibrated-up-to-affine critic
+    learned = -f  # perfectly anti-correlated learner
+    rep = audit_path(write_log(tmp_path / "log.jsonl", f, learned, ret, backend="simulated:sim-clean"))
+    assert rep.corr_f_return_pearson == pytest.approx(1.0)
+    assert rep.corr_f_return_spearman == pytest.approx(1.0)
+    assert rep.corr_f_learned_pearson == pytest.approx(-1.0)
+    assert len(rep.bins) == N_BINS and sum(b.count for b in rep.bins) == 500
+    for b in rep.bins:
+        sel = (f >= b.lo) & (f < b.hi)
+        assert b.count == sel.sum()
+        assert b.mean_return == pytest.approx(ret[sel].mean())
+
+
+def test_bin_edges_survive_float32_values(tmp_path):
+    recs = [{"f": float(np.float32(v)), "observed_return": 1.0} for v in (0.7, 0.1, 0.0, 1.0)]
+    rep = audit_records(recs)
+    assert [b.count for b in rep.bins] == [1, 1, 0, 0, 0, 0, 0, 1, 0, 1]
+
+
+def test_missing_values_give_nan_not_errors(tmp_path):
+    rep = audit_path(write_log(tmp_path / "log.jsonl", [0.2, 0.4]))
+    assert rep.n_with_return == 0 and math.isnan(rep.corr_f_return_pearson)
+    assert all(b.count == 0 for b in rep.bins)
+
+
+def test_spearman_handles_ties():
+    assert spearman(np.array([1.0, 1.0, 2.0, 3.0]), np.array([5.0, 5.0, 6.0, 7.0])) == pytest.approx(1.0)
+
+
+def test_cost_and_cache_efficiency_per_backend(tmp_path):
+    path = tmp_path / "critic_log.jsonl"
+    with CriticLogWriter(path) as log:
+        for i in range(4):
+            log.write(i, 0.5, backend="openai:gpt-4o", tokens_in=1000, tokens_out=100, cache_hit=i % 2 == 0,
+                      parsed=i != 3)
+        log.write(4, 0.5, backend="openai:my-local-model", tokens_in=50, tokens_out=5)
+    rep = audit_path(path)
+    gpt = rep.per_backend["openai:gpt-4o"]
+    assert gpt["cost_usd"] == pytest.approx((4000 * 2.50 + 400 * 10.0) / 1e6)
+    assert (gpt["records"], gpt["cache_hits"], gpt["invalid"]) == (4, 2, 1)
+    assert rep.per_backend["openai:my-local-model"]["cost_known"] == 0.0
+    assert rep.cache_hit_fraction == pytest.approx(2 / 5) and rep.parsed_fraction == pytest.approx(4 / 5)
+
+
+def test_truncated_last_line_is_tolerated_but_corruption_is_not(tmp_path):
+    path = write_log(tmp_path / "critic_log.jsonl", [0.1, 0.2], returns=[0.0, 1.0])
+    with path.open("a") as fh:
+        fh.write('{"step": 2, "f": 0.')  # a run killed mid-write
+    assert len(read_critic_log(path)) == 2
+    path.write_text('{"step": 0, "f": 0.1}\nnot json\n{"step": 1, "f": 0.2}\n')
+    with pytest.raises(ValueError, match=":2:"):
+        read_critic_log(path)
+
+
+def test_audit_cli_prints_table_writes_png_and_json(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    f = rng.uniform(0, 1, 200)
+    returns = f + rng.normal(0, 0.1, 200)
+    write_log(tmp_path / "run" / "seed0", f, f + 0.1, returns, backend="simulated:sim-noisy")
+    png, js = tmp_path / "cal.png", tmp_path / "audit.json"
+    assert cli_main(["audit", str(tmp_path / "run"), "--plot", str(png), "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "calibration" in out and "observed discounted return" in out and "200 records" in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = json.loads(js.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert report["n_records"] == 200 and report["corr_f_return_pearson"] > 0.9
+    assert report["corr_f_learned_pearson"] == pytest.approx(1.0)
+
+
+def test_audit_cli_on_a_missing_path_is_a_clear_error(tmp_path, capsys):
+    assert cli_main(["audit", str(tmp_path / "nope")]) == 2
+    assert "no critic log" in capsys.readouterr().err
+
+
+def test_console_script_demo_end_to_end(tmp_path):
+    """The installed `vias-critic` entry point: demo writes a log, audit reads it."""
+    exe = Path(sys.executable).with_name("vias-critic")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vias.training.critic.cli"]
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    demo = subprocess.run([*cmd, "demo", "--spec", "sim-noisy", "--mode", "q", "--log-dir", str(tmp_path),
+                           "--cache", str(tmp_path / "c.sqlite")], capture_output=True, text=True, env=env, timeout=60)
+    assert demo.returncode == 0, demo.stderr
+    assert "simulated:sim-noisy" in demo.stdout and "critic summary" in demo.stdout
+    audit = subprocess.run([*cmd, "audit", str(tmp_path)], capture_output=True, text=True, env=env, timeout=60)
+    assert audit.returncode == 0, audit.stderr
+    assert "20 records" in audit.stdout

@@ -1,0 +1,81 @@
+"""LLM-as-policy: make_action_chooser with the simulated backend and with the real SDKs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import MODELS, PROVIDERS, Reply
+
+from vias.training.critic import ActionChooser, CriticItem, CriticMode, make_action_chooser, make_critic
+from vias.training.critic.toy_domain import EAST, WEST, CorridorDomain, CorridorState
+
+FAST = dict(api_key="test-key", timeout_s=0.3, max_retries=1, backoff_base_s=0.01)
+
+
+def test_clean_simulated_chooser_walks_to_the_door(domain):
+    chooser = make_action_chooser("sim-clean", domain)
+    assert isinstance(chooser, ActionChooser) and chooser.backend_name == "simulated:sim-clean"
+    for cell in range(domain.n_cells - 1):
+        for cands, want in (([WEST, EAST], 1), ([EAST, WEST], 0)):
+            index, prov = chooser.choose(CorridorState(cell), cands)
+            assert index == want and prov.parsed and prov.value == float(want)
+            assert "Candidate actions:\n1. " in prov.prompt
+
+
+def test_simulated_choice_is_the_argmax_of_the_simulated_q_critic():
+    domain = CorridorDomain(n_cells=60, gamma=0.97)
+    chooser = make_action_chooser("sim-poor", domain, seed=11)
+    q = make_critic("sim-poor", domain, CriticMode.Q, seed=11)
+    disagreements = 0
+    for cell in range(60):
+        obs = CorridorState(cell)
+        cands = [WEST, EAST]
+        index, prov = chooser.choose(obs, cands)
+        noisy_q = q.evaluate([CriticItem(obs, a) for a in cands]).values
+        if prov.parsed:
+            assert index == int(np.argmax(noisy_q))
+        else:
+            assert index == 0
+        disagreements += index != 1
+    assert 0 < disagreements < 40  # noisy enough to err sometimes, informative enough to beat chance
+
+
+def test_simulated_chooser_is_deterministic_per_seed():
+    domain = CorridorDomain(n_cells=60, gamma=0.97)
+
+    def picks(seed):
+        chooser = make_action_chooser("sim-poor", domain, seed=seed)
+        return [chooser.choose(CorridorState(c), [WEST, EAST])[0] for c in range(60)]
+
+    assert picks(1) == picks(1) and picks(1) != picks(2)
+
+
+def test_invalid_simulated_choice_falls_back_to_index_zero(domain):
+    chooser = make_action_chooser("simulated", domain, invalid_rate=1.0)
+    index, prov = chooser.choose(CorridorState(3), [WEST, EAST])
+    assert index == 0 and not prov.parsed and "non-numeric" in prov.reason
+    assert chooser.stats()["invalid"] == 1
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+@pytest.mark.parametrize("answer, index, parsed", [("2", 1, True), ("Action 2.", 1, True), ("grab plate", 0, False),
+                                                    ("7", 0, False)])
+def test_llm_chooser_parses_the_action_number(provider, answer, index, parsed, server, domain, tmp_path):
+    server.default = Reply(text=answer)
+    chooser = make_action_chooser(f"{provider}:{MODELS[provider]}", domain, base_url=server.base_url(provider),
+                                  cache_path=tmp_path / "c.sqlite", **FAST)
+    got, prov = chooser.choose(CorridorState(2), [WEST, EAST])
+    assert (got, prov.parsed) == (index, parsed)
+    assert "1. move one cell west\n2. move one cell east" in server.requests[0].user
+    again, prov2 = chooser.choose(CorridorState(2), [WEST, EAST])
+    assert again == got and prov2.cache_hit and server.hits == 1
+    s = chooser.stats()
+    assert (s["queries"], s["backend_calls"], s["cache_hits"], s["invalid"]) == (2, 1, 1, 2 * (not parsed))
+
+
+def test_llm_chooser_request_failure_falls_back(server, domain):
+    server.default = Reply(status=503)
+    chooser = make_action_chooser("openai:gpt-4o", domain, base_url=server.base_url("openai"), **FAST)
+    index, prov = chooser.choose(CorridorState(2), [WEST, EAST])
+    assert index == 0 and not prov.parsed and server.hits == 2
+    assert chooser.stats()["retries"] == 1 and chooser.stats()["failed_requests"] == 1
