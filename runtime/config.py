@@ -100,10 +100,10 @@ class Profile:
     backend: BackendConfig
     rates: RatesConfig
     limits: LimitsConfig
-    ik: IKConfig
     policy: PolicyConfig
     task: TaskConfig
-    logging: LoggingConfig
+    ik: IKConfig = field(default_factory=IKConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
     path: str = ""  # where it was loaded from (set by the loader, not by the file)
 
     def resolve(self, rel: str) -> Path:

@@ -140,14 +140,16 @@ def read_scalars(path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]
     from rerun.chunk import RrdReader
 
     ticks, vals = [], []
+    entity = "/" + entity.lstrip("/")
     for chunk in RrdReader(str(path)).stream():
         if chunk.entity_path != entity:
             continue
-        d = chunk.to_record_batch().to_pydict()
-        if "tick" not in d:
+        rb = chunk.to_record_batch()
+        names = rb.schema.names
+        if "tick" not in names:
             continue
-        key = next(k for k in d if k.startswith("Scalars"))
-        ticks += d["tick"]
-        vals += d[key]
+        key = next(k for k in names if k.startswith("Scalars"))
+        ticks += rb.column("tick").to_pylist()
+        vals += rb.column(key).to_pylist()
     order = np.argsort(ticks, kind="stable")
     return np.asarray(ticks)[order], np.asarray(vals, dtype=np.float64)[order]

@@ -9,6 +9,7 @@ about exactly that trap). The action is the Gaussian mean: the deterministic pol
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,22 @@ def export_ppo(model, vecnorm, path: str | Path, metadata: dict[str, object]) ->
         mean, var, clip, eps = np.zeros(n), np.ones(n) - 1e-8, np.inf, 1e-8
     module = ExportablePolicy(model.policy, mean, var, clip, eps).eval()
     dummy = torch.zeros(1, model.observation_space.shape[0], dtype=torch.float32)
+    with warnings.catch_warnings():
+        # the TorchScript exporter is deprecated, but the dynamo one needs onnxscript; this small
+        # MLP exports identically with either, and the torch-vs-ORT test guards the result
+        warnings.simplefilter("ignore", DeprecationWarning)
+        _export(module, dummy, path)
+    m = onnx.load(str(path))
+    del m.metadata_props[:]
+    for k, v in metadata.items():
+        entry = m.metadata_props.add()
+        entry.key, entry.value = k, v if isinstance(v, str) else json.dumps(v)
+    onnx.checker.check_model(m)
+    onnx.save(m, str(path))
+    return path
+
+
+def _export(module: nn.Module, dummy: torch.Tensor, path: Path) -> None:
     torch.onnx.export(
         module,
         (dummy,),
@@ -54,14 +71,6 @@ def export_ppo(model, vecnorm, path: str | Path, metadata: dict[str, object]) ->
         opset_version=17,
         dynamo=False,
     )
-    m = onnx.load(str(path))
-    del m.metadata_props[:]
-    for k, v in metadata.items():
-        entry = m.metadata_props.add()
-        entry.key, entry.value = k, v if isinstance(v, str) else json.dumps(v)
-    onnx.checker.check_model(m)
-    onnx.save(m, str(path))
-    return path
 
 
 def torch_actions(model, vecnorm, obs: np.ndarray) -> np.ndarray:

@@ -53,6 +53,8 @@ class Args:
     gae_lambda: float = 0.95
     ent_coef: float = 0.0
     net_arch: tuple[int, ...] = (64, 64)
+    log_std_init: float = -1.0
+    """initial log std of the Gaussian policy (std 0.37 on actions in [-1, 1])"""
     max_ticks: int = 100
     """episode length in training [ticks]"""
     eval_every: int = 10_000
@@ -130,7 +132,7 @@ def build_ppo(args: Args, venv, algo_cls=PPO, **extra) -> PPO:
         gamma=args.gamma,
         gae_lambda=args.gae_lambda,
         ent_coef=args.ent_coef,
-        policy_kwargs={"net_arch": list(args.net_arch)},
+        policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init},
         seed=args.seed,
         device="cpu",
         verbose=0,

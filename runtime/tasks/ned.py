@@ -21,9 +21,11 @@ Put: start holding the block off the table (the state Grab ends in), placement p
 Success: the block rests on the table within ``PLACE_RADIUS`` (horizontal) of the placement point
 and the gripper is open.
 
-Reward (dense, per tick): ``-distance`` between the quantity being driven and its goal (TCP to
-block for Grab, block to the point above the placement for Put), plus a small grasp term for Grab,
-and ``SUCCESS_BONUS`` on the success tick, which ends the episode.
+Reward (dense, per tick, never positive before success): ``-distance`` between the quantity being
+driven and its goal (TCP to block for Grab; block to its resting pose on the placement point for
+Put); Grab adds a penalty while the block is not held and one proportional to the missing lift.
+``SUCCESS_BONUS`` comes on the success tick, which ends the episode. Because no tick before success
+earns a positive reward, lingering never beats finishing.
 
 Success predicates use only what ``RobotState`` carries (joint state, gripper, perceived object
 positions), so they are computed identically in sim and on hardware.
@@ -105,7 +107,8 @@ def grab_reward(obs: np.ndarray, success: bool) -> float:
     o = split_observation(obs)
     d = float(np.linalg.norm(o["tcp_pos"] - o["block_pos"]))
     lift = max(0.0, float(o["block_pos"][2]) - BLOCK_HALF)
-    r = -d + (1.0 + 20.0 * min(lift, LIFT_HEIGHT + 0.01) if is_held(obs) else 0.0)
+    # every term is a penalty, so ending the episode by succeeding is always worth it
+    r = -d - (0.0 if is_held(obs) else 0.25) - 5.0 * max(0.0, LIFT_HEIGHT - lift)
     return r + (SUCCESS_BONUS if success else 0.0)
 
 

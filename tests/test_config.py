@@ -1,0 +1,69 @@
+"""Profiles: typed validation with one-line errors naming the file and the field."""
+
+import pytest
+
+from vias.runtime.config import PROFILE_DIR, ProfileError, load_profile
+
+
+def write(tmp_path, text, name="p.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+def base_text():
+    return (PROFILE_DIR / "ned_sim.toml").read_text()
+
+
+def test_ned_sim_loads_by_name_and_by_path():
+    a = load_profile("ned_sim")
+    b = load_profile(str(PROFILE_DIR / "ned_sim.toml"))
+    assert a.rates.ctrl_dt == pytest.approx(0.04) and a.rates.sim_dt == pytest.approx(0.002)
+    assert a.n_substeps == 20
+    assert a.backend.type == "mujoco"
+    assert a.task.sequence == ["grab", "put"]
+    assert a == b or (a.robot == b.robot and a.limits == b.limits)
+
+
+@pytest.mark.parametrize(
+    "edit, field",
+    [
+        (lambda s: s.replace("[rates]\n", "[rates]\nctrl_hz = 25\n"), "rates.ctrl_hz"),  # unknown
+        (lambda s: s.replace("sim_dt = 0.002", ""), "rates.sim_dt"),  # missing
+        (lambda s: s.replace("ctrl_dt = 0.04", 'ctrl_dt = "fast"'), "rates.ctrl_dt"),  # mistyped
+        (lambda s: s.replace('type = "mujoco"', "type = 3"), "backend.type"),
+        (lambda s: s.replace("joint_acc = [6.0,", 'joint_acc = ["x",'), "limits.joint_acc[0]"),
+        (lambda s: s.replace("episodes = 5", "episodes = true"), "task.episodes"),
+        (lambda s: s.replace("ctrl_dt = 0.04", "ctrl_dt = 0.0041"), "rates.ctrl_dt"),  # not a multiple
+        (lambda s: s.replace('sequence = ["grab", "put"]', 'sequence = ["grab", "fly"]'), "task.sequence"),
+        (lambda s: s + "\n[extra]\nx = 1\n", "extra"),
+    ],
+)
+def test_bad_field_gives_one_line_naming_file_and_field(tmp_path, edit, field):
+    path = write(tmp_path, edit(base_text()))
+    with pytest.raises(ProfileError) as e:
+        load_profile(path)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert msg.startswith(path)
+    assert f"'{field}'" in msg
+
+
+def test_missing_table(tmp_path):
+    text = base_text()
+    start = text.index("[ik]")
+    end = text.index("[policy]")
+    # [ik] has defaults for every field, so removing it is fine; removing [rates] is not
+    load_profile(write(tmp_path, text[:start] + text[end:]))
+    start, end = text.index("[rates]"), text.index("[limits]")
+    with pytest.raises(ProfileError, match="missing field 'rates'"):
+        load_profile(write(tmp_path, text[:start] + text[end:], "q.toml"))
+
+
+def test_invalid_toml_and_unknown_names(tmp_path):
+    with pytest.raises(ProfileError, match="not valid TOML"):
+        load_profile(write(tmp_path, "[rates\nctrl_dt = 1"))
+    with pytest.raises(ProfileError, match="no such profile.*known: .*ned_sim"):
+        load_profile("no_such_profile")
+    with pytest.raises(ProfileError, match="not found"):
+        load_profile(str(tmp_path / "absent.toml"))

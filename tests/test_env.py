@@ -1,0 +1,110 @@
+"""Grab/Put Gymnasium environments: API conformance, no NaN, solvable, same pipeline as the runtime."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import vias.runtime.tasks  # noqa: F401  (registers the envs)
+from vias.runtime.cell import NedCell
+from vias.runtime.tasks import ENV_IDS, ned
+from vias.runtime.tasks.env import NedSkillEnv
+
+
+def scripted(task):
+    """A hand-written controller using only the observation: proves the task is solvable."""
+
+    def grab(obs):
+        o = ned.split_observation(obs)
+        d = o["block_pos"] - o["tcp_pos"]
+        if o["gripper"][0] < 0.0135 and np.linalg.norm(d) < 0.012:
+            return np.r_[0, 0, 1, 1]
+        if np.linalg.norm(d[:2]) > 0.004:
+            return np.r_[np.clip(np.r_[d[:2], d[2] + 0.03] / 0.015, -1, 1), -1]
+        if d[2] < -0.003:
+            return np.r_[np.clip(d / 0.015, -1, 1), -1]
+        return np.r_[0, 0, 0, 1]
+
+    def put(obs):
+        o = ned.split_observation(obs)
+        goal = o["place_pos"].copy()
+        goal[2] = ned.BLOCK_HALF
+        d = goal - o["block_pos"]
+        if np.linalg.norm(d[:2]) > 0.004:
+            return np.r_[np.clip(np.r_[d[:2], 0] / 0.015, -1, 1), 1]
+        if d[2] < -0.001:
+            return np.r_[np.clip(d / 0.015, -1, 1), 1]
+        return np.r_[0, 0, 0, -1]
+
+    return {"grab": grab, "put": put}[task]
+
+
+@pytest.mark.parametrize("task", ["grab", "put"])
+def test_check_env(task):
+    env = gym.make(ENV_IDS[task])
+    check_env(env.unwrapped, skip_render_check=False)
+    assert env.observation_space.shape == (23,)
+    assert env.action_space.shape == (4,)
+    env.close()
+
+
+@pytest.mark.parametrize("task", ["grab", "put"])
+def test_random_rollouts_have_no_nan_and_layout_matches(task):
+    env = NedSkillEnv(task, max_ticks=40)
+    rng = np.random.default_rng(1)
+    for ep in range(3):
+        obs, _ = env.reset(seed=ep)
+        for _ in range(40):
+            obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+            assert np.all(np.isfinite(obs)) and np.isfinite(r)
+            o = ned.split_observation(obs)
+            assert 0.0 <= o["gripper"][0] <= 0.0201
+            if term or trunc:
+                break
+    env.close()
+
+
+@pytest.mark.parametrize("task", ["grab", "put"])
+def test_scripted_controller_solves_the_task(task):
+    env = NedSkillEnv(task)
+    pol = scripted(task)
+    wins = 0
+    for ep in range(5):
+        obs, _ = env.reset(seed=100 + ep)
+        for _ in range(env.max_ticks):
+            obs, r, term, trunc, info = env.step(pol(obs))
+            if term or trunc:
+                break
+        wins += info["success"]
+        if info["success"]:
+            assert r > ned.SUCCESS_BONUS - 1.0  # the success tick carries the bonus
+    assert wins == 5
+    env.close()
+
+
+def test_same_seed_same_episode():
+    a, b = NedSkillEnv("grab"), NedSkillEnv("grab")
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    np.testing.assert_array_equal(oa, ob)
+    act = np.array([0.3, -0.2, -0.5, 1.0], dtype=np.float32)
+    for _ in range(20):
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+    np.testing.assert_array_equal(oa, ob)
+    assert ra == rb
+
+
+def test_env_uses_the_runtime_cell():
+    env = NedSkillEnv("grab")
+    assert isinstance(env.cell, NedCell)  # one code path: the runtime's cell, controller and backend
+    env.close()
+
+
+def test_describe_observation_mentions_the_scene():
+    env = NedSkillEnv("put")
+    obs, _ = env.reset(seed=3)
+    text = env.describe(obs)
+    assert "block" in text and "placement point" in text and "closed on the block" in text
+    assert text.startswith("Task: put.")
+    env.close()

@@ -1,0 +1,50 @@
+"""Damped least-squares IK: convergence on reachable targets, honest failure on unreachable ones."""
+
+import numpy as np
+import pinocchio as pin
+
+from vias.runtime.cell import NedCell
+from vias.runtime.config import load_profile
+from vias.runtime.kinematics import ArmKinematics
+
+
+def kin():
+    p = load_profile("ned_sim")
+    return ArmKinematics(p.resolve(p.robot.kinematics), p.robot.tcp_frame)
+
+
+def test_warm_started_ik_converges_on_reachable_targets():
+    """Targets are FK of configurations near a random start, so each is reachable by construction."""
+    k = kin()
+    rng = np.random.default_rng(0)
+    n, ok = 300, 0
+    failures = []
+    for i in range(n):
+        q0 = rng.uniform(k.q_min * 0.8, k.q_max * 0.8)
+        q_goal = np.clip(q0 + rng.normal(0, 0.05, 6), k.q_min, k.q_max)
+        res = k.solve(k.fk(q_goal), q0, max_iters=60, eps_pos=1e-4, eps_rot=1e-3)
+        if res.success:
+            ok += 1
+            oMtcp = k.fk(res.q)
+            assert np.linalg.norm(oMtcp.translation - k.fk(q_goal).translation) < 1e-4
+            assert np.all(res.q >= k.q_min) and np.all(res.q <= k.q_max)
+        else:
+            failures.append((i, res.pos_err))
+    assert ok / n >= 0.99, f"converged on {ok}/{n}; first failures {failures[:5]}"
+
+
+def test_unreachable_target_reports_failure_with_residual():
+    k = kin()
+    q0 = np.zeros(6)
+    far = pin.SE3(np.eye(3), np.array([1.5, 0.0, 0.2]))  # beyond the ~0.5 m reach
+    res = k.solve(far, q0, max_iters=60)
+    assert not res.success
+    assert res.pos_err > 0.5
+    assert np.all(res.q >= k.q_min) and np.all(res.q <= k.q_max)
+
+
+def test_home_pose_is_gripper_down():
+    cell = NedCell(load_profile("ned_sim"))
+    p, R = cell.kin.tcp_pose(cell.q_home)
+    np.testing.assert_allclose(p, [0.25, 0.0, 0.08], atol=1e-5)
+    assert cell.ctrl.gravity_angle_of(R) < 1e-3

@@ -1,0 +1,162 @@
+"""The runtime end to end: CLI, Rerun log, determinism, faults, interruption, bad input."""
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vias.runtime.config import PROFILE_DIR, REPO_ROOT, load_profile
+from vias.runtime.loop import load_policies, run
+from vias.runtime.recorder import read_scalars
+
+SHIPPED = all((REPO_ROOT / "models" / "policies" / f"{t}_ppo.onnx").exists() for t in ("grab", "put"))
+
+
+def cli(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "vias.runtime.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
+
+
+@pytest.fixture(scope="module")
+def tiny_profile(tmp_path_factory):
+    """ned_sim with freshly trained tiny policies (independent of the shipped files)."""
+    from vias.training.ppo_ned import Args, train
+
+    tmp = tmp_path_factory.mktemp("rt")
+    paths = {}
+    for task in ("grab", "put"):
+        a = Args(task=task, total_timesteps=128, n_envs=1, n_steps=128, batch_size=64, n_epochs=1, max_ticks=10,
+                 eval_every=0, final_eval_episodes=1, out=str(tmp / f"{task}.onnx"), run_dir=str(tmp / task), progress=False)
+        paths[task] = train(a)["onnx"]
+    text = (PROFILE_DIR / "ned_sim.toml").read_text()
+    text = text.replace('grab = "models/policies/grab_ppo.onnx"', f'grab = "{paths["grab"]}"')
+    text = text.replace('put = "models/policies/put_ppo.onnx"', f'put = "{paths["put"]}"')
+    text = text.replace("max_ticks = 100", "max_ticks = 30")
+    p = tmp / "tiny.toml"
+    p.write_text(text)
+    return p
+
+
+def test_two_runs_same_seed_give_bit_identical_logged_trajectories(tiny_profile, tmp_path):
+    prof = load_profile(str(tiny_profile))
+    a = run(prof, seed=0, episodes=2, rrd_path=str(tmp_path / "a.rrd"))
+    b = run(prof, seed=0, episodes=2, rrd_path=str(tmp_path / "b.rrd"))
+    c = run(prof, seed=1, episodes=2, rrd_path=str(tmp_path / "c.rrd"))
+    assert a.ticks == b.ticks > 0
+    for entity in ("joints/position", "joints/command", "tcp/position", "policy/action", "block/position"):
+        ta, va = read_scalars(tmp_path / "a.rrd", entity)
+        tb, vb = read_scalars(tmp_path / "b.rrd", entity)
+        assert len(ta) == a.ticks
+        np.testing.assert_array_equal(ta, tb)
+        np.testing.assert_array_equal(va, vb)  # bit-identical
+    _, vc = read_scalars(tmp_path / "c.rrd", "block/position")
+    assert vc.shape != va.shape or not np.array_equal(vc, va)  # another seed is another run
+
+
+def test_log_contains_everything(tiny_profile, tmp_path):
+    from rerun.chunk import RrdReader
+
+    prof = load_profile(str(tiny_profile))
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "r.rrd"))
+    entities = {c.entity_path for c in RrdReader(str(tmp_path / "r.rrd")).stream()}
+    for e in ("/joints/position", "/joints/velocity", "/joints/command", "/tcp/position", "/tcp/target",
+              "/policy/observation", "/policy/action", "/trajectory/setpoint_velocity", "/camera/workspace_cam",
+              "/world/tcp", "/world/planned_tcp_path", "/events/task", "/run/profile"):
+        assert e in entities, e
+    _, obs = read_scalars(tmp_path / "r.rrd", "policy/observation")
+    assert obs.shape == (s.ticks, 23)
+
+
+def test_nan_policy_is_held_logged_and_the_loop_survives(tiny_profile, tmp_path):
+    prof = load_profile(str(tiny_profile))
+    real = load_policies(prof)
+    calls = {"n": 0}
+
+    class Flaky:
+        task = "grab"
+
+        def __call__(self, obs):
+            calls["n"] += 1
+            return np.full(4, np.nan, np.float32) if calls["n"] % 3 == 0 else real["grab"](obs)
+
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "n.rrd"), policies={"grab": Flaky(), "put": real["put"]})
+    assert s.faults.get("nan_action", 0) >= 5
+    assert s.ticks >= 30
+    from rerun.chunk import RrdReader
+
+    assert "/events/nan_action" in {c.entity_path for c in RrdReader(str(tmp_path / "n.rrd")).stream()}
+    _, q = read_scalars(tmp_path / "n.rrd", "joints/command")
+    assert np.all(np.isfinite(q))
+
+
+def test_interrupted_run_leaves_a_readable_log(tiny_profile, tmp_path):
+    prof = load_profile(str(tiny_profile))
+    prof = dataclasses.replace(prof, logging=dataclasses.replace(prof.logging, flush_ticks=1000))
+    real = load_policies(prof)
+    calls = {"n": 0}
+
+    class CtrlC:
+        task = "grab"
+
+        def __call__(self, obs):
+            calls["n"] += 1
+            if calls["n"] == 18:
+                raise KeyboardInterrupt
+            return real["grab"](obs)
+
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "i.rrd"), policies={"grab": CtrlC(), "put": real["put"]})
+    assert s.interrupted and s.ticks == 0 or s.interrupted
+    ticks, q = read_scalars(tmp_path / "i.rrd", "joints/position")
+    assert len(ticks) == 17 and q.shape == (17, 6)  # everything before Ctrl-C, flushed at close
+
+
+def test_mirror_mock_profile_runs_the_whole_pipeline(tiny_profile, tmp_path):
+    prof = load_profile(str(tiny_profile))
+    prof = dataclasses.replace(prof, backend=dataclasses.replace(prof.backend, type="mirror_mock"))
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "m.rrd"))
+    assert s.backend == "mirror_mock" and s.ticks > 0
+    _, q = read_scalars(tmp_path / "m.rrd", "joints/position")
+    _, cmd = read_scalars(tmp_path / "m.rrd", "joints/command")
+    np.testing.assert_array_equal(q, cmd)  # the mock mirrors commands to states
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--profile", "nope"], "no such profile"),
+        (["--profile", "BAD"], "unknown field 'rates.ctrl_hz'"),
+        (["--profile", "MISSING_POLICY"], "policy file not found"),
+        (["--profile", "WRONG_POLICY"], "policy is for task 'put', expected 'grab'"),
+    ],
+)
+def test_bad_input_gives_one_clear_line(args, needle, tmp_path, tiny_profile):
+    text = tiny_profile.read_text()
+    if args[1] == "BAD":
+        p = tmp_path / "bad.toml"
+        p.write_text(text.replace("[rates]\n", "[rates]\nctrl_hz = 25\n"))
+        args = ["--profile", str(p)]
+    elif args[1] == "MISSING_POLICY":
+        p = tmp_path / "missing.toml"
+        p.write_text(text.replace(str(tiny_profile.parent / "grab.onnx"), str(tmp_path / "nowhere.onnx")))
+        args = ["--profile", str(p)]
+    elif args[1] == "WRONG_POLICY":
+        p = tmp_path / "wrong.toml"
+        p.write_text(text.replace(str(tiny_profile.parent / "grab.onnx"), str(tiny_profile.parent / "put.onnx")))
+        args = ["--profile", str(p)]
+    r = cli(*args, "--no-log")
+    assert r.returncode == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vias-runtime: error:") and needle in err[0], r.stderr
+
+
+@pytest.mark.skipif(not SHIPPED, reason="shipped policies not trained yet")
+def test_cli_ned_sim_with_shipped_policies(tmp_path):
+    rrd = tmp_path / "demo.rrd"
+    r = cli("--profile", "ned_sim", "--seed", "0", "--episodes", "2", "--rrd", str(rrd))
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    for word in ("episodes", "success grab", "success put", "ticks", "real-time factor", "faults", str(rrd)):
+        assert word in out, out
+    assert rrd.exists() and rrd.stat().st_size > 10_000

@@ -1,0 +1,96 @@
+"""PPO training: same seed -> identical weights; exported ONNX agrees with torch; metadata complete."""
+
+import dataclasses
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import VecNormalize
+
+from vias.runtime.policy import OnnxPolicy, PolicyError, PolicySpec
+from vias.runtime.controller import ACTION_DIM, ACTION_SEMANTICS
+from vias.runtime.tasks import OBS_LAYOUT
+from vias.training.export import torch_actions
+from vias.training.ppo_ned import Args, train
+
+
+def tiny(tmp_path, name, **kw):
+    return Args(
+        task="grab", total_timesteps=256, n_envs=2, n_steps=64, batch_size=64, n_epochs=2, max_ticks=20,
+        eval_every=0, final_eval_episodes=2, out=str(tmp_path / f"{name}.onnx"), run_dir=str(tmp_path / name), progress=False, **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ppo")
+    return tmp, train(tiny(tmp, "a")), train(tiny(tmp, "b"))
+
+
+def test_same_seed_gives_identical_weights(two_runs):
+    tmp, a, b = two_runs
+    pa = PPO.load(f"{a['run_dir']}/model.zip", device="cpu").policy.state_dict()
+    pb = PPO.load(f"{b['run_dir']}/model.zip", device="cpu").policy.state_dict()
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    # and training did change them (the check is not vacuous)
+    fresh = PPO("MlpPolicy", _env(), seed=0, device="cpu")  # same seed, untrained
+    assert any(not torch.equal(pa[k], fresh.policy.state_dict()[k]) for k in pa)
+
+
+def _env():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from vias.runtime.tasks.env import NedSkillEnv
+
+    return make_vec_env(NedSkillEnv, n_envs=1, seed=0, env_kwargs={"task": "grab", "max_ticks": 10})
+
+
+def test_onnx_matches_torch_eager(two_runs):
+    tmp, a, _ = two_runs
+    model = PPO.load(f"{a['run_dir']}/model.zip", device="cpu")
+    vn = VecNormalize.load(f"{a['run_dir']}/vecnormalize.pkl", _env())
+    pol = OnnxPolicy(a["onnx"])
+    rng = np.random.default_rng(0)
+    obs = (vn.obs_rms.mean + rng.normal(size=(64, 23)) * np.sqrt(vn.obs_rms.var) * 2).astype(np.float32)
+    ref = torch_actions(model, vn, obs)
+    got = np.stack([pol(o) for o in obs])
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    assert np.all(np.abs(got) <= 1.0)  # clipping is inside the graph
+
+
+def test_metadata_records_command_seed_steps_and_success(two_runs):
+    _, a, _ = two_runs
+    meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}
+    for key in ("vias.task", "vias.obs_layout", "vias.action_semantics", "vias.command", "vias.seed", "vias.total_timesteps", "vias.eval_success_rate", "vias.eval_protocol"):
+        assert key in meta, key
+    assert meta["vias.task"] == "grab" and meta["vias.seed"] == "0" and meta["vias.total_timesteps"] == "256"
+    assert json.loads(meta["vias.obs_layout"]) == [list(x) for x in OBS_LAYOUT]
+    assert 0.0 <= float(meta["vias.eval_success_rate"]) <= 1.0
+
+
+def test_policy_validation_refuses_mismatches(two_runs, tmp_path):
+    _, a, _ = two_runs
+    spec = PolicySpec("grab", OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS)
+    OnnxPolicy(a["onnx"], expect=spec)  # the right file loads
+    with pytest.raises(PolicyError, match="for task 'grab', expected 'put'"):
+        OnnxPolicy(a["onnx"], expect=dataclasses.replace(spec, task="put"))
+    with pytest.raises(PolicyError, match="observation layout"):
+        OnnxPolicy(a["onnx"], expect=dataclasses.replace(spec, obs_layout=OBS_LAYOUT[:-1] + (("gripper", 2),)))
+    with pytest.raises(PolicyError, match="action semantics"):
+        OnnxPolicy(a["onnx"], expect=dataclasses.replace(spec, action_semantics="joint_velocity"))
+    with pytest.raises(PolicyError, match="not found"):
+        OnnxPolicy(tmp_path / "missing.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not an onnx file")
+    with pytest.raises(PolicyError, match="not a loadable ONNX model"):
+        OnnxPolicy(junk)
+    stripped = onnx.load(a["onnx"])
+    del stripped.metadata_props[:]
+    onnx.save(stripped, tmp_path / "nometa.onnx")
+    with pytest.raises(PolicyError, match="missing metadata"):
+        OnnxPolicy(tmp_path / "nometa.onnx")
