@@ -160,3 +160,29 @@ def test_cli_reports_a_corrupt_cache(tmp_path, capsys):
     bad.write_bytes(b"garbage" * 1000)
     assert cli_main(["cache", "info", "--cache", str(bad)]) == 2
     assert str(bad) in capsys.readouterr().err
+
+
+def test_two_processes_share_one_cache_file(tmp_path):
+    """WAL: concurrent writers (two seeds of a sweep) both succeed and all rows land."""
+    path = tmp_path / "shared.sqlite"
+    child = textwrap.dedent(f"""
+        import sys
+        from vias.training.critic import make_critic, CriticMode
+        from vias.training.critic.toy_domain import CorridorDomain
+        d = CorridorDomain(n_cells=100)
+        c = make_critic("sim-noisy", d, CriticMode.V, seed=int(sys.argv[1]), cache_path={str(path)!r}, batch_size=2)
+        c.evaluate(d.items(CriticMode.V))
+        print(int(c.stats()["backend_calls"]))
+    """)
+    procs = [subprocess.Popen([sys.executable, "-c", child, str(seed)], stdout=subprocess.PIPE, text=True)
+             for seed in (0, 1)]
+    outs = [p.communicate(timeout=60)[0].strip() for p in procs]
+    assert [p.returncode for p in procs] == [0, 0] and outs == ["50", "50"]
+    with CriticCache(path) as cache:
+        assert cache.count() == 200
+
+
+def test_empty_evaluate(domain):
+    critic = make_critic("sim-noisy", domain, CriticMode.V)
+    res = critic.evaluate([])
+    assert res.values.shape == (0,) and res.provenance == [] and critic.stats()["backend_calls"] == 0
