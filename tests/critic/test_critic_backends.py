@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import MODELS, PROVIDERS, Reply, corridor_truth
+from critic_fakes import MODELS, PROVIDERS, Reply, corridor_truth
 
 from vias.training.critic import BackendConfigError, CriticMode, make_critic
 from vias.training.critic.prompts import join_prompt

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import MODELS, PROVIDERS, Reply
+from critic_fakes import MODELS, PROVIDERS, Reply
 
 from vias.training.critic import ActionChooser, CriticItem, CriticMode, make_action_chooser, make_critic
 from vias.training.critic.toy_domain import EAST, WEST, CorridorDomain, CorridorState

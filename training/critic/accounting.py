@@ -8,7 +8,7 @@ not cover local servers. Use the figure to compare runs, not to reconcile an inv
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 # model-name prefix -> (USD per 1M input tokens, USD per 1M output tokens). Longest prefix wins.
 PRICE_PER_MTOK_USD: dict[str, tuple[float, float]] = {
@@ -119,6 +119,3 @@ class CriticStats:
         lines += [f"{k.ljust(width)}  {v}" for k, v in rows]
         return "\n".join(lines)
 
-
-def stat_names() -> list[str]:
-    return [f.name for f in fields(CriticStats) if not f.name.startswith("_")]

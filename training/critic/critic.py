@@ -19,7 +19,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vias.training.critic.accounting import CriticStats
-from vias.training.critic.backends import BackendConfigError, ChatBackend, RequestFailed
+from vias.training.critic.backends import ChatBackend, RequestFailed
 from vias.training.critic.base import (
     FALLBACK_VALUE,
     ConfusableDomain,
@@ -344,6 +344,6 @@ class SimulatedActionChooser(_ChooserBase):
 
 
 __all__ = [
-    "BackendConfigError", "LLMActionChooser", "LLMAnswerer", "PromptCritic", "SimulatedActionChooser",
+    "LLMActionChooser", "LLMAnswerer", "PromptCritic", "SimulatedActionChooser",
     "SimulatedAnswerer",
 ]

@@ -43,7 +43,7 @@ def _simulated_setup(spec: str, overrides: dict[str, Any]) -> tuple[NoiseModel, 
     return noise, f"simulated:{spec}({changed})"
 
 
-def _llm_setup(spec: str, overrides: dict[str, Any], seed: int, stats_backend: str):
+def _llm_setup(spec: str, overrides: dict[str, Any]):
     provider, _, model = spec.partition(":")
     if provider not in PROVIDERS or not model:
         raise ValueError(f"unknown critic spec {spec!r}; {SPEC_HELP}")
@@ -66,7 +66,7 @@ def _llm_setup(spec: str, overrides: dict[str, Any], seed: int, stats_backend: s
         # A custom endpoint (local vLLM, Ollama...) costs nothing per token as far as we can tell.
         custom = options.base_url or (provider == "openai" and os.environ.get("OPENAI_BASE_URL"))
         price = None if custom else price_for(model)
-    stats = CriticStats(backend=stats_backend, price_per_mtok_usd=None if price is None else tuple(price))
+    stats = CriticStats(backend=spec, price_per_mtok_usd=None if price is None else tuple(price))
     return backend, policy, stats
 
 
@@ -96,7 +96,7 @@ def make_critic(
         answerer = SimulatedAnswerer(domain, mode, noise, seed, name, stats)
         model = f"simulated({noise.describe()})"
     else:
-        backend, policy, stats = _llm_setup(spec, overrides, seed, spec)
+        backend, policy, stats = _llm_setup(spec, overrides)
         name, model = spec, backend.model
         answerer = LLMAnswerer(backend, policy, stats, seed)
     return PromptCritic(domain, mode, answerer, backend_name=name, model=model, cache=CriticCache(cache_path),
@@ -118,7 +118,7 @@ def make_action_chooser(
         return SimulatedActionChooser(domain, noise, seed, name, backend_name=name,
                                       model=f"simulated({noise.describe()})", cache=CriticCache(cache_path),
                                       stats=stats)
-    backend, policy, stats = _llm_setup(spec, overrides, seed, spec)
+    backend, policy, stats = _llm_setup(spec, overrides)
     answerer = LLMAnswerer(backend, policy, stats, seed)
     return LLMActionChooser(domain, answerer, backend_name=spec, model=backend.model,
                             cache=CriticCache(cache_path), stats=stats)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 
 from vias.training.critic.backends import (
-    BackendConfigError,
     BackendOptions,
     Completion,
     RequestFailed,
@@ -59,5 +58,3 @@ def _usage(r) -> tuple[int, int]:
         return 0, 0
     return int(u.prompt_tokens or 0), int(u.completion_tokens or 0)
 
-
-__all__ = ["OpenAIBackend", "BackendConfigError"]
