@@ -29,6 +29,7 @@ class StepResult:
     obs: np.ndarray
     reward: float
     success: bool
+    failed: bool
     state: RobotState
     tick: TickOutput
 
@@ -123,6 +124,7 @@ class NedCell:
         obs = self.observe(self.state)
         task = ned.TASKS[self.task]
         success = bool(task.success(obs))
-        reward = float(task.reward(obs, success))
+        failed = not success and bool(task.failure(obs))
+        reward = float(task.reward(obs, success, failed))
         self.sw.lap("task")
-        return StepResult(obs, reward, success, self.state, out)
+        return StepResult(obs, reward, success, failed, self.state, out)

@@ -172,6 +172,8 @@ def run(
                     if res.success:
                         success = True
                         break
+                    if res.failed:
+                        break
                 summary.outcomes.append(TaskOutcome(ep, task, success, k))
                 summary.ticks = tick
                 if recorder:

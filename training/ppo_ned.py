@@ -53,8 +53,8 @@ class Args:
     gae_lambda: float = 0.95
     ent_coef: float = 0.0
     net_arch: tuple[int, ...] = (64, 64)
-    log_std_init: float = -1.0
-    """initial log std of the Gaussian policy (std 0.37 on actions in [-1, 1])"""
+    log_std_init: float = 0.0
+    """initial log std of the Gaussian policy"""
     max_ticks: int = 100
     """episode length in training [ticks]"""
     eval_every: int = 10_000

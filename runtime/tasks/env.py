@@ -45,9 +45,10 @@ class NedSkillEnv(gym.Env):
     def step(self, action):
         r = self.cell.step(np.asarray(action, dtype=np.float64))
         self._ticks += 1
-        truncated = self._ticks >= self.max_ticks and not r.success
-        info = {"success": r.success, "faults": len(r.tick.faults)}
-        return r.obs, r.reward, r.success, truncated, info
+        terminated = r.success or r.failed
+        truncated = self._ticks >= self.max_ticks and not terminated
+        info = {"success": r.success, "failed": r.failed, "faults": len(r.tick.faults)}
+        return r.obs, r.reward, terminated, truncated, info
 
     def render(self):
         if self.render_mode == "rgb_array":

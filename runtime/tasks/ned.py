@@ -21,11 +21,12 @@ Put: start holding the block off the table (the state Grab ends in), placement p
 Success: the block rests on the table within ``PLACE_RADIUS`` (horizontal) of the placement point
 and the gripper is open.
 
-Reward (dense, per tick, never positive before success): ``-distance`` between the quantity being
-driven and its goal (TCP to block for Grab; block to its resting pose on the placement point for
-Put); Grab adds a penalty while the block is not held and one proportional to the missing lift.
-``SUCCESS_BONUS`` comes on the success tick, which ends the episode. Because no tick before success
-earns a positive reward, lingering never beats finishing.
+Put fails (episode ends, ``FAIL_PENALTY``) when the block is let go away from the placement point.
+
+Reward (dense, per tick): ``-distance`` between the quantity being driven and its goal (TCP to
+block for Grab; block to its resting pose on the placement point for Put). Grab adds a small bonus
+while the block is held that grows with the lift, bounded so that holding forever is worth less
+than succeeding. ``SUCCESS_BONUS`` comes on the success tick, which ends the episode.
 
 Success predicates use only what ``RobotState`` carries (joint state, gripper, perceived object
 positions), so they are computed identically in sim and on hardware.
@@ -57,6 +58,11 @@ GRIP_MIN, GRIP_MAX = 0.004, 0.0135  # [m] per-finger opening when closed on the 
 HOLD_RADIUS = 0.02  # [m]
 PLACE_RADIUS = 0.02  # [m]
 SUCCESS_BONUS = 10.0
+FAIL_PENALTY = -10.0
+# Grab's holding shaping is kept small enough that holding forever never beats succeeding:
+# (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * LIFT_HEIGHT) / (1 - gamma=0.98) = 8.75 < SUCCESS_BONUS
+GRAB_HOLD_BONUS = 0.1
+GRAB_LIFT_GAIN = 2.5
 GRIPPER_OPEN = 0.02
 
 # workspace regions (base frame, metres)
@@ -103,33 +109,45 @@ def put_success(obs: np.ndarray) -> bool:
     return d_xy < PLACE_RADIUS and on_table and float(o["gripper"][0]) > 0.015
 
 
-def grab_reward(obs: np.ndarray, success: bool) -> float:
+def grab_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
     o = split_observation(obs)
     d = float(np.linalg.norm(o["tcp_pos"] - o["block_pos"]))
     lift = max(0.0, float(o["block_pos"][2]) - BLOCK_HALF)
-    # every term is a penalty, so ending the episode by succeeding is always worth it
-    r = -d - (0.0 if is_held(obs) else 0.25) - 5.0 * max(0.0, LIFT_HEIGHT - lift)
+    r = -d + (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * min(lift, LIFT_HEIGHT) if is_held(obs) else 0.0)
     return r + (SUCCESS_BONUS if success else 0.0)
 
 
-def put_reward(obs: np.ndarray, success: bool) -> float:
+def put_dropped(obs: np.ndarray) -> bool:
+    """The block was let go (or fell) away from the placement point: Put has failed."""
+    o = split_observation(obs)
+    d_xy = float(np.linalg.norm(o["block_pos"][:2] - o["place_pos"][:2]))
+    on_table = float(o["block_pos"][2]) < BLOCK_HALF + 0.004
+    return on_table and not is_held(obs) and d_xy > 2 * PLACE_RADIUS
+
+
+def put_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
     o = split_observation(obs)
     goal = o["place_pos"].copy()
     goal[2] = BLOCK_HALF
     d = float(np.linalg.norm(o["block_pos"] - goal))
-    return -d + (SUCCESS_BONUS if success else 0.0)
+    return -d + (SUCCESS_BONUS if success else 0.0) + (FAIL_PENALTY if failed else 0.0)
+
+
+def never(obs: np.ndarray) -> bool:
+    return False
 
 
 @dataclass(frozen=True)
 class TaskDef:
     name: str
     success: callable
+    failure: callable
     reward: callable
 
 
 TASKS = {
-    "grab": TaskDef("grab", grab_success, grab_reward),
-    "put": TaskDef("put", put_success, put_reward),
+    "grab": TaskDef("grab", grab_success, never, grab_reward),
+    "put": TaskDef("put", put_success, put_dropped, put_reward),
 }
 
 

@@ -1,0 +1,174 @@
+#!/usr/bin/env python
+"""Runtime benchmark: per-tick cost split, real-time factor, and ratios, in one run.
+
+    .venv/bin/python tools/bench_runtime.py [--episodes 6] [--profile ned_sim]
+
+Prints
+- the median and mean cost per control tick of each stage (physics, IK, Ruckig, policy, safety,
+  task/observation, logging) with Rerun logging on and camera rendering off, and the camera
+  render cost separately;
+- the real-time factor at the profile's ctrl_dt;
+- the tick cost against a bare ``mj_step`` loop doing the same physics (n_substeps per tick);
+- ONNX Runtime policy inference against torch eager on the same network;
+- warm-started IK: median time and convergence rate on reachable targets.
+
+Targets (issue 2): median tick <= 0.4 ms with logging (>= 100x real time at 25 Hz); IK <= 150 us
+median and >= 99 % convergence; policy inference <= 0.4x torch eager.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def median_us(xs) -> float:
+    return float(np.median(xs) * 1e6) if len(xs) else float("nan")
+
+
+def bench_loop(profile, episodes: int, seed: int) -> dict:
+    from vias.runtime.controller import Stopwatch
+    from vias.runtime.loop import run
+
+    prof = dataclasses.replace(profile, logging=dataclasses.replace(profile.logging, camera_hz=0.0))
+    sw = Stopwatch(True)
+    with tempfile.TemporaryDirectory() as tmp:
+        s = run(prof, seed=seed, episodes=episodes, rrd_path=str(Path(tmp) / "bench.rrd"), stopwatch=sw)
+    stages = {}
+    for name in ("physics", "ik", "ruckig", "policy", "safety", "task", "logging"):
+        xs = np.asarray(sw.samples.get(name, []))
+        # several laps of one name may fall in one tick (safety); sum per tick
+        per_tick = xs.sum() / max(1, s.ticks)
+        stages[name] = (median_us(xs), per_tick * 1e6, len(xs))
+    return {"summary": s, "stages": stages, "tick_us": s.wall_time / max(1, s.ticks) * 1e6}
+
+
+def bench_bare_physics(profile, ticks: int = 2000) -> float:
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(profile.resolve(profile.robot.scene)))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    n = profile.n_substeps
+    t0 = time.perf_counter()
+    for _ in range(ticks):
+        mujoco.mj_step(m, d, n)
+    return (time.perf_counter() - t0) / ticks * 1e6
+
+
+def bench_camera(profile, frames: int = 30) -> float:
+    from vias.runtime.backends import make_backend
+
+    b = make_backend(profile)
+    b.connect()
+    b.activate(0)
+    lg = profile.logging
+    b.render("workspace_cam", lg.camera_width, lg.camera_height)
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        b.render("workspace_cam", lg.camera_width, lg.camera_height)
+    dt = (time.perf_counter() - t0) / frames * 1e6
+    b.disconnect()
+    return dt
+
+
+def bench_policy(n: int = 3000) -> tuple[float, float]:
+    """ORT vs torch eager on the same exported network (an untrained PPO MLP of the shipped shape)."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from vias.runtime.policy import OnnxPolicy
+    from vias.runtime.tasks import OBS_LAYOUT
+    from vias.runtime.tasks.env import NedSkillEnv
+    from vias.training.export import ExportablePolicy, export_ppo
+
+    torch.set_num_threads(1)
+    venv = VecNormalize(make_vec_env(NedSkillEnv, n_envs=1, seed=0, env_kwargs={"task": "grab"}))
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", policy_kwargs={"net_arch": [64, 64]})
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "p.onnx"
+        meta = {"vias.task": "grab", "vias.obs_layout": [list(x) for x in OBS_LAYOUT], "vias.obs_dim": "23", "vias.action_dim": "4", "vias.action_semantics": "x"}
+        export_ppo(model, venv, path, meta)
+        pol = OnnxPolicy(path)
+        module = ExportablePolicy(model.policy, venv.obs_rms.mean, venv.obs_rms.var, venv.clip_obs).eval()
+        obs = np.random.default_rng(0).normal(size=(n, 23)).astype(np.float32)
+        for o in obs[:200]:
+            pol(o)
+        t0 = time.perf_counter()
+        for o in obs:
+            pol(o)
+        ort_us = (time.perf_counter() - t0) / n * 1e6
+        with torch.inference_mode():
+            tobs = torch.from_numpy(obs)
+            for i in range(200):
+                module(tobs[i : i + 1])
+            t0 = time.perf_counter()
+            for i in range(n):
+                module(tobs[i : i + 1]).numpy()
+            torch_us = (time.perf_counter() - t0) / n * 1e6
+    return ort_us, torch_us
+
+
+def bench_ik(profile, n: int = 2000) -> tuple[float, float, float]:
+    """Warm-started IK on reachable targets: each target is the FK of a configuration one tick of
+    motion away (<= 0.05 rad per joint) from the warm start, as in the control loop."""
+    from vias.runtime.kinematics import ArmKinematics
+
+    k = ArmKinematics(profile.resolve(profile.robot.kinematics), profile.robot.tcp_frame)
+    ik = profile.ik
+    rng = np.random.default_rng(0)
+    times, ok, iters = [], 0, []
+    for _ in range(n):
+        q0 = rng.uniform(k.q_min * 0.8, k.q_max * 0.8)
+        q1 = np.clip(q0 + rng.uniform(-0.05, 0.05, 6), k.q_min, k.q_max)
+        target = k.fk(q1)
+        t0 = time.perf_counter()
+        r = k.solve(target, q0, max_iters=ik.max_iters, eps_pos=ik.eps_pos, eps_rot=ik.eps_rot, damping=ik.damping, step=ik.step, rot_weight=ik.rot_weight)
+        times.append(time.perf_counter() - t0)
+        ok += r.success
+        iters.append(r.iters)
+    return median_us(times), ok / n, float(np.median(iters))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--profile", default="ned_sim")
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    from vias.runtime.config import load_profile
+
+    profile = load_profile(args.profile)
+    ctrl_dt = profile.rates.ctrl_dt
+    print(f"# bench_runtime: profile {profile.name}, {1 / ctrl_dt:.0f} Hz control over {1 / profile.rates.sim_dt:.0f} Hz physics")
+    res = bench_loop(profile, args.episodes, args.seed)
+    s = res["summary"]
+    print(f"\n## control loop ({s.ticks} ticks, Rerun logging on, camera off)")
+    print(f"{'stage':<10} {'median/call [us]':>17} {'mean/tick [us]':>15}")
+    total = 0.0
+    for name, (med, per_tick, calls) in res["stages"].items():
+        total += per_tick
+        print(f"{name:<10} {med:>17.1f} {per_tick:>15.1f}")
+    print(f"{'sum':<10} {'':>17} {total:>15.1f}")
+    tick_us = res["tick_us"]
+    print(f"tick (wall time / ticks, whole loop): {tick_us:.1f} us  -> real-time factor {ctrl_dt * 1e6 / tick_us:.1f}x at {1 / ctrl_dt:.0f} Hz")
+    bare = bench_bare_physics(profile)
+    print(f"bare mj_step loop ({profile.n_substeps} steps/tick): {bare:.1f} us/tick -> tick / bare = {tick_us / bare:.2f}x")
+    cam = bench_camera(profile)
+    print(f"camera render {profile.logging.camera_width}x{profile.logging.camera_height}: {cam:.0f} us/frame (at {profile.logging.camera_hz:g} Hz: {cam * profile.logging.camera_hz * ctrl_dt:.0f} us/tick amortised)")
+    ort_us, torch_us = bench_policy()
+    print(f"\n## policy inference (64x64 MLP, batch 1)\nONNX Runtime {ort_us:.1f} us, torch eager {torch_us:.1f} us -> ORT / torch = {ort_us / torch_us:.2f}x")
+    ik_us, ik_ok, ik_it = bench_ik(profile)
+    print(f"\n## IK (warm-started, reachable targets)\nmedian {ik_us:.1f} us, median iterations {ik_it:.0f}, converged {ik_ok * 100:.2f} %")
+
+
+if __name__ == "__main__":
+    main()
