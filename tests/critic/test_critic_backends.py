@@ -57,6 +57,7 @@ def test_request_is_the_logged_prompt_at_temperature_zero(provider, server, doma
     assert "Three annotated examples" in req.system and req.system.count("Value: ") == 3
     if provider == "openai":
         assert req.body["temperature"] == 0 and "top_k" not in req.body
+        assert req.body["max_tokens"] == 24 + 12  # a custom base_url: the widely supported name
     elif provider == "gemini":
         assert req.body["generationConfig"]["temperature"] == 0 and "topK" not in req.body["generationConfig"]
     else:  # anthropic 2.x has no sampling parameters; nothing is sent
@@ -79,7 +80,7 @@ def test_429_with_retry_after_is_retried_then_succeeds(provider, server, domain)
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)
-def test_500_retries_to_the_bound_then_falls_back(provider, server, domain, tmp_path):
+def test_500_retries_to_the_bound_then_falls_back(provider, server, domain, tmp_path, caplog):
     server.default = Reply(status=500)
     critic = critic_for(provider, server, domain, cache_path=tmp_path / "c.sqlite")
     res = critic.evaluate(domain.items(CriticMode.V)[:4])
@@ -89,6 +90,7 @@ def test_500_retries_to_the_bound_then_falls_back(provider, server, domain, tmp_
     s = critic.stats()
     assert (s["retries"], s["failed_requests"], s["invalid"]) == (2, 1, 4)
     assert critic.cache.count() == 0  # a failure is not an answer: never cached
+    assert any("request failed" in r.getMessage() for r in caplog.records)
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)

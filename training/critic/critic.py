@@ -9,6 +9,7 @@ and the same fallback, so a simulated run exercises exactly the code path a paid
 from __future__ import annotations
 
 import hashlib
+import logging
 import random
 import time
 from collections.abc import Sequence
@@ -35,6 +36,8 @@ from vias.training.critic.parsing import ParsedValue, parse_batch, parse_choice
 from vias.training.critic.prompts import ChoicePromptBuilder, PromptBuilder
 from vias.training.critic.retry import RetriesExhausted, RetryPolicy, call_with_retries
 from vias.training.critic.templates import TEMPLATE_VERSION
+
+log = logging.getLogger(__name__)
 
 CHOICE_TEMPLATE_VERSION = f"{TEMPLATE_VERSION}+choose"
 FALLBACK_INDEX = 0
@@ -114,6 +117,9 @@ class LLMAnswerer:
         except (RetriesExhausted, RequestFailed) as exc:
             dt = time.perf_counter() - t0
             self.stats.add(failed_requests=1, latency_s=dt)
+            # Visible, not fatal: the items fall back and training goes on; the count is in stats().
+            log.warning("critic %s:%s request failed, its items get the fallback: %s",
+                        self.backend.provider, self.backend.model, exc)
             return BatchAnswer(None, latency_s=dt, failure=f"request failed: {exc}")
         dt = time.perf_counter() - t0
         self.stats.add(tokens_in=c.tokens_in, tokens_out=c.tokens_out, latency_s=dt)

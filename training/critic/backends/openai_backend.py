@@ -32,6 +32,11 @@ class OpenAIBackend:
         # max_retries=0: the critic's own bounded, counted retry policy is the only one.
         self._client = openai.OpenAI(api_key=api_key, base_url=self.base_url, timeout=options.timeout_s, max_retries=0)
 
+    def _limit(self, max_tokens: int) -> dict[str, int]:
+        # api.openai.com deprecated max_tokens in favour of max_completion_tokens (and some models
+        # reject the old name); local OpenAI-compatible servers reliably know only max_tokens.
+        return {"max_tokens": max_tokens} if self.base_url else {"max_completion_tokens": max_tokens}
+
     def complete(self, system: str, user: str, *, max_tokens: int) -> Completion:
         openai = self._openai
         try:
@@ -39,7 +44,7 @@ class OpenAIBackend:
                 model=self.model,
                 messages=[{"role": "system", "content": system}, {"role": "user", "content": user}],
                 temperature=0,  # the paper: temperature 0; Chat Completions has no top-k to disable
-                max_tokens=max_tokens,
+                **self._limit(max_tokens),
             )
         except openai.APIStatusError as exc:
             raise classify_status(exc.status_code, str(exc), exc.response.headers) from exc
