@@ -43,6 +43,7 @@ class Reply:
     headers: dict[str, str] = field(default_factory=dict)
     tokens_in: int = 100
     tokens_out: int = 10
+    raw_body: bytes | None = None  # sent verbatim instead of a protocol response (malformed replies)
 
 
 @dataclass
@@ -71,7 +72,7 @@ class FakeLLMServer:
                     n = int(self.headers.get("content-length", 0))
                     body = json.loads(self.rfile.read(n) or b"{}")
                     status, headers, payload = server._handle(self.path, body)
-                    data = json.dumps(payload).encode()
+                    data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
                     self.send_response(status)
                     self.send_header("content-type", "application/json")
                     self.send_header("content-length", str(len(data)))
@@ -125,6 +126,8 @@ class FakeLLMServer:
             reply = reply(req)
         if reply.sleep_s:
             time.sleep(reply.sleep_s)
+        if reply.raw_body is not None:
+            return reply.status, reply.headers, reply.raw_body
         if reply.status != 200:
             return reply.status, reply.headers, _error(proto, reply.status)
         text = self.perfect_answer(user) if reply.text is None else reply.text

@@ -211,3 +211,13 @@ def test_unknown_spec_and_override_are_rejected(domain):
         make_critic("gpt-4o", domain, CriticMode.V)
     with pytest.raises(TypeError, match="unknown override 'temperature'"):
         make_critic("openai:gpt-4o", domain, CriticMode.V, api_key="k", temperature=0.7)
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+@pytest.mark.parametrize("body", [b"<html>gateway says hi</html>", b"{}", b'{"choices": [], "content": []}'])
+def test_malformed_response_body_falls_back_without_raising(provider, body, server, domain):
+    server.default = Reply(raw_body=body)
+    critic = critic_for(provider, server, domain, max_retries=0)
+    res = critic.evaluate(domain.items(CriticMode.V)[:2])
+    assert np.all(res.values == 0.0) and not any(p.parsed for p in res.provenance)
+    assert critic.stats()["invalid"] == 2

@@ -41,8 +41,11 @@ class AnthropicBackend:
             raise classify_status(exc.status_code, str(exc), exc.response.headers) from exc
         except anthropic.APIConnectionError as exc:  # includes APITimeoutError
             raise TransientError(f"{type(exc).__name__}: {exc}") from exc
-        except anthropic.APIError as exc:
+        except (anthropic.APIError, ValueError) as exc:  # e.g. a body that is not the expected JSON
             raise RequestFailed(f"{type(exc).__name__}: {exc}") from exc
-        text = "".join(getattr(block, "text", "") or "" for block in (r.content or []))
-        u = r.usage
-        return Completion(text, int(u.input_tokens or 0), int(u.output_tokens or 0))
+        try:
+            text = "".join(getattr(block, "text", "") or "" for block in (r.content or []))
+            u = r.usage
+            return Completion(text, int(u.input_tokens or 0), int(u.output_tokens or 0))
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            raise RequestFailed(f"malformed message: {type(exc).__name__}: {exc}") from exc

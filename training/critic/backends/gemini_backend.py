@@ -49,9 +49,12 @@ class GeminiBackend:
             text = r.text or ""
         except ValueError:  # no candidates / blocked answer
             text = ""
-        u = r.usage_metadata
-        tokens_in = int(getattr(u, "prompt_token_count", 0) or 0) if u else 0
-        tokens_out = int(getattr(u, "candidates_token_count", 0) or 0) if u else 0
+        try:
+            u = r.usage_metadata
+            tokens_in = int(getattr(u, "prompt_token_count", 0) or 0) if u else 0
+            tokens_out = int(getattr(u, "candidates_token_count", 0) or 0) if u else 0
+        except (AttributeError, TypeError, ValueError) as exc:
+            raise RequestFailed(f"malformed generateContent response: {type(exc).__name__}: {exc}") from exc
         return Completion(text, tokens_in, tokens_out)
 
 

@@ -50,11 +50,13 @@ class OpenAIBackend:
             raise classify_status(exc.status_code, str(exc), exc.response.headers) from exc
         except openai.APIConnectionError as exc:  # includes APITimeoutError
             raise TransientError(f"{type(exc).__name__}: {exc}") from exc
-        except openai.APIError as exc:  # e.g. a malformed response body
+        except (openai.APIError, ValueError) as exc:  # e.g. a body that is not the expected JSON
             raise RequestFailed(f"{type(exc).__name__}: {exc}") from exc
-        if not r.choices:
-            return Completion("", *_usage(r))
-        return Completion(r.choices[0].message.content or "", *_usage(r))
+        try:
+            text = (r.choices[0].message.content or "") if r.choices else ""
+            return Completion(text, *_usage(r))
+        except (AttributeError, IndexError, KeyError, TypeError, ValueError) as exc:
+            raise RequestFailed(f"malformed chat completion: {type(exc).__name__}: {exc}") from exc
 
 
 def _usage(r) -> tuple[int, int]:
