@@ -221,3 +221,13 @@ def test_malformed_response_body_falls_back_without_raising(provider, body, serv
     res = critic.evaluate(domain.items(CriticMode.V)[:2])
     assert np.all(res.values == 0.0) and not any(p.parsed for p in res.provenance)
     assert critic.stats()["invalid"] == 2
+
+
+def test_llm_items_with_the_same_prompt_are_one_question(server, domain):
+    from vias.training.critic import CriticItem
+    from vias.training.critic.toy_domain import CorridorState
+
+    critic = critic_for("openai", server, domain)
+    res = critic.evaluate([CriticItem(CorridorState(3)), CriticItem(CorridorState(3)), CriticItem(CorridorState(4))])
+    assert server.requests[0].user.count("Item ") == 2  # the duplicate was not sent
+    assert res.values[0] == res.values[1] and [p.cache_hit for p in res.provenance] == [False, True, False]

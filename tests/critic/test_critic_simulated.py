@@ -154,3 +154,21 @@ def test_stats_keys_table_and_rerun_scalars(domain):
     assert "simulated:sim-noisy" in table and "queries" in table and " 20" in table
     scalars = critic.counters.rerun_scalars()
     assert scalars["critic/queries"] == 20.0 and all(k.startswith("critic/") for k in scalars)
+
+
+class CoarseDomain(CorridorDomain):
+    """Describes only which half of the corridor the robot is in: many states read the same."""
+
+    def describe_observation(self, observation):
+        return "The robot is in the " + ("east" if observation.position >= self.n_cells // 2 else "west") + " half."
+
+
+def test_states_that_read_alike_keep_their_own_simulated_values(tmp_path):
+    d = CoarseDomain()
+    items = d.items(CriticMode.V)
+    ref = make_critic("sim-noisy", d, CriticMode.V, seed=0, cache_path=tmp_path / "a.sqlite").evaluate(items)
+    rev = make_critic("sim-noisy", d, CriticMode.V, seed=0, cache_path=tmp_path / "b.sqlite").evaluate(items[::-1])
+    np.testing.assert_array_equal(rev.values, ref.values[::-1])  # no first-come answer is shared
+    clean = make_critic("sim-clean", d, CriticMode.V).evaluate(items)
+    np.testing.assert_allclose(clean.values, truth(d, items, CriticMode.V), atol=0.005 + 1e-6)
+    assert len({p.prompt for p in clean.provenance}) == 2  # ...although there are only two prompts

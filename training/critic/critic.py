@@ -57,6 +57,10 @@ class Answerer(Protocol):
     cache_model: str  # the cache key's "model" column
     concurrent: bool  # worth running batches in parallel threads
 
+    def cache_key(self, item: CriticItem, prompt: str) -> str:
+        """The text the cache and the in-call de-duplication are keyed by (hashed in the cache)."""
+        ...
+
     def answer(self, items: Sequence[CriticItem], system: str, user: str, prompts: Sequence[str]) -> BatchAnswer: ...
 
 
@@ -72,6 +76,15 @@ class SimulatedAnswerer:
         self.stats = stats
         # The seed is part of the key: two seeds give two different noisy critics.
         self.cache_model = f"{label}|{noise.describe()}|seed={self.seed}"
+
+    def cache_key(self, item: CriticItem, prompt: str) -> str:
+        # An LLM sees only the prompt, so equal prompts are one question. The simulator sees the
+        # state: two states that read the same (a coarse description) have different privileged
+        # values, and must not share an answer, or a value would depend on which came first.
+        values = [self.domain.privileged_value(item, self.mode)]
+        if self.noise.confusion_rate > 0 and isinstance(self.domain, ConfusableDomain):
+            values += [self.domain.privileged_value(v, self.mode) for v in self.domain.confusable_variants(item)]
+        return prompt + "\n[simulator: privileged " + ",".join(f"{float(v)!r}" for v in values) + "]"
 
     def item_answer(self, item: CriticItem, prompt: str) -> str:
         """The text answer for one item; a pure function of (seed, label, prompt, item)."""
@@ -102,6 +115,9 @@ class LLMAnswerer:
         self.cache_backend = backend.provider
         self.cache_model = backend.model
         self.max_tokens_base, self.max_tokens_per_item = max_tokens_base, max_tokens_per_item
+
+    def cache_key(self, item: CriticItem, prompt: str) -> str:
+        return prompt
 
     def ask(self, system: str, user: str, *, max_tokens: int, jitter_key: str) -> BatchAnswer:
         # Jitter is seeded per request so that test timings and retry counts are reproducible.
@@ -178,43 +194,42 @@ class PromptCritic:
             reason="" if ok else (reason or (parsed.reason if parsed else "no answer")),
         )
 
-    def _from_row(self, row: CacheRow) -> Provenance:
+    def _from_row(self, row: CacheRow, prompt: str) -> Provenance:
         parsed = ParsedValue(row.value, row.reason, row.raw_answer)
-        return self._provenance(row.prompt, row.raw_answer, parsed, cache_hit=True, tokens_in=row.tokens_in,
+        return self._provenance(prompt, row.raw_answer, parsed, cache_hit=True, tokens_in=row.tokens_in,
                                 tokens_out=row.tokens_out, reason=row.reason)
 
-    def _run_batch(self, batch: list[tuple[str, CriticItem]]) -> tuple[list[Provenance], list[CacheRow]]:
-        prompts = [p for p, _ in batch]
-        items = [it for _, it in batch]
+    def _run_batch(self, batch: list[tuple[str, str, CriticItem]]) -> tuple[dict[str, Provenance], list[CacheRow]]:
+        keys = [k for k, _, _ in batch]
+        prompts = [p for _, p, _ in batch]
+        items = [it for _, _, it in batch]
         ans = self.answerer.answer(items, self.prompts.system, self.prompts.user(items), prompts)
         n = len(batch)
         if ans.text is None:  # transport failure: every item falls back, nothing is cached
-            return [self._provenance(p, None, None, cache_hit=False, latency_s=ans.latency_s / n,
-                                     reason=ans.failure) for p in prompts], []
+            return {k: self._provenance(p, None, None, cache_hit=False, latency_s=ans.latency_s / n,
+                                        reason=ans.failure) for k, p in zip(keys, prompts)}, []
         parsed = parse_batch(ans.text, n)
         t_in, t_out = _split(ans.tokens_in, n), _split(ans.tokens_out, n)
-        provs = [self._provenance(p, pv.raw, pv, cache_hit=False, latency_s=ans.latency_s / n,
-                                  tokens_in=ti, tokens_out=to) for p, pv, ti, to in zip(prompts, parsed, t_in, t_out)]
+        provs = {k: self._provenance(p, pv.raw, pv, cache_hit=False, latency_s=ans.latency_s / n, tokens_in=ti,
+                                     tokens_out=to) for k, p, pv, ti, to in zip(keys, prompts, parsed, t_in, t_out)}
         wrong_count = n > 0 and all(not pv.ok and pv.reason.startswith("wrong item count") for pv in parsed)
         rows = [] if wrong_count else [
-            CacheRow.make(self.answerer.cache_backend, self.answerer.cache_model, TEMPLATE_VERSION, p, pv.raw,
+            CacheRow.make(self.answerer.cache_backend, self.answerer.cache_model, TEMPLATE_VERSION, k, pv.raw,
                           pv.value, pv.reason, ti, to)
-            for p, pv, ti, to in zip(prompts, parsed, t_in, t_out)
+            for k, pv, ti, to in zip(keys, parsed, t_in, t_out)
         ]
         return provs, rows
 
     def evaluate(self, items: Sequence[CriticItem]) -> CriticResult:
         items = list(items)
         prompts = [self.prompts.item_prompt(it) for it in items]
-        first: dict[str, CriticItem] = {}
-        for p, it in zip(prompts, items):
-            first.setdefault(p, it)
-        known: dict[str, Provenance] = {
-            p: self._from_row(row)
-            for p, row in self.cache.get_many(self.answerer.cache_backend, self.answerer.cache_model,
-                                              TEMPLATE_VERSION, first).items()
-        }
-        pending = [(p, it) for p, it in first.items() if p not in known]
+        keys = [self.answerer.cache_key(it, p) for it, p in zip(items, prompts)]
+        first: dict[str, tuple[str, CriticItem]] = {}
+        for k, p, it in zip(keys, prompts, items):
+            first.setdefault(k, (p, it))
+        rows = self.cache.get_many(self.answerer.cache_backend, self.answerer.cache_model, TEMPLATE_VERSION, first)
+        known = {k: self._from_row(row, first[k][0]) for k, row in rows.items()}
+        pending = [(k, p, it) for k, (p, it) in first.items() if k not in known]
         batches = [pending[i : i + self.batch_size] for i in range(0, len(pending), self.batch_size)]
         fresh: dict[str, Provenance] = {}
         if len(batches) > 1 and self.answerer.concurrent and self.max_concurrency > 1:
@@ -227,23 +242,22 @@ class PromptCritic:
                 self._collect(self._run_batch(b), fresh)
         # Items answered without a new request (cache, or a duplicate within this call) are hits.
         provs, seen = [], set()
-        for p in prompts:
-            if p in fresh and p not in seen:
-                provs.append(fresh[p])
+        for k in keys:
+            if k in fresh and k not in seen:
+                provs.append(fresh[k])
             else:
-                src = fresh.get(p) or known[p]
+                src = fresh.get(k) or known[k]
                 provs.append(src if src.cache_hit else _as_hit(src))
-            seen.add(p)
+            seen.add(k)
         self._stats.add(queries=len(items), cache_hits=sum(pr.cache_hit for pr in provs),
                         invalid=sum(not pr.parsed for pr in provs))
         return CriticResult(np.array([pr.value for pr in provs], dtype=np.float32), provs)
 
-    def _collect(self, result: tuple[list[Provenance], list[CacheRow]], fresh: dict[str, Provenance]) -> None:
+    def _collect(self, result: tuple[dict[str, Provenance], list[CacheRow]], fresh: dict[str, Provenance]) -> None:
         provs, rows = result
         if rows:
             self.cache.put_many(rows)
-        for pr in provs:
-            fresh[pr.prompt] = pr
+        fresh.update(provs)
 
 
 def _as_hit(p: Provenance) -> Provenance:
@@ -283,13 +297,17 @@ class _ChooserBase:
     def _ask(self, observation: Any, candidates: Sequence[Any], prompt: str) -> BatchAnswer:
         raise NotImplementedError
 
+    def _key(self, observation: Any, candidates: Sequence[Any], prompt: str) -> str:
+        return prompt
+
     def choose(self, observation: Any, candidate_actions: Sequence[Any]) -> tuple[int, Provenance]:
         candidates = list(candidate_actions)
         if not candidates:
             raise ValueError("choose() needs at least one candidate action")
         prompt = self.prompts.prompt(observation, candidates)
+        key = self._key(observation, candidates, prompt)
         backend, model, version = self._cache_key
-        row = self.cache.get_many(backend, model, version, [prompt]).get(prompt)
+        row = self.cache.get_many(backend, model, version, [key]).get(key)
         if row is not None:
             index = int(row.value) if row.parsed and row.value is not None else FALLBACK_INDEX
             prov = Provenance(prompt, row.raw_answer, float(index), row.parsed, True, self.backend_name, self.model,
@@ -301,7 +319,7 @@ class _ChooserBase:
             else:
                 pc = parse_choice(ans.text, len(candidates))
                 index, ok, reason = (pc.index, True, "") if pc.index is not None else (FALLBACK_INDEX, False, pc.reason)
-                self.cache.put_many([CacheRow.make(backend, model, version, prompt, ans.text,
+                self.cache.put_many([CacheRow.make(backend, model, version, key, ans.text,
                                                    float(index) if ok else None, reason, ans.tokens_in, ans.tokens_out)])
             prov = Provenance(prompt, ans.text, float(index), ok, False, self.backend_name, self.model, version,
                               ans.latency_s, ans.tokens_in, ans.tokens_out, reason)
@@ -336,6 +354,11 @@ class SimulatedActionChooser(_ChooserBase):
             parsed = parse_batch(self.q_answerer.item_answer(item, self.q_prompts.item_prompt(item)), 1)[0]
             out.append(parsed.value if parsed.ok else FALLBACK_VALUE)
         return out
+
+    def _key(self, observation, candidates, prompt) -> str:
+        # As for the simulated critic: states that read alike but differ must not share a choice.
+        keys = [self.q_answerer.cache_key(CriticItem(observation, a), "") for a in candidates]
+        return prompt + "".join(keys)
 
     def _ask(self, observation, candidates, prompt) -> BatchAnswer:
         values = self.candidate_values(observation, candidates)
