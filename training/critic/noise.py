@@ -51,7 +51,7 @@ class NoiseModel:
 
 
 PRESETS: dict[str, NoiseModel] = {
-    # A well-calibrated critic that answers in two decimals, like GPT-4o usually does.
+    # A calibrated critic that answers in two decimals: only the rounding departs from the truth.
     "sim-clean": NoiseModel(sigma=0.0, bias=0.0, quant_step=0.01, invalid_rate=0.0, confusion_rate=0.0),
     # The default for experiments: noisy, coarse, occasionally unparseable or confused.
     "sim-noisy": NoiseModel(sigma=0.10, bias=0.0, quant_step=0.05, invalid_rate=0.02, confusion_rate=0.05),
