@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import tyro
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -146,7 +146,8 @@ def seed_everything(seed: int) -> None:
     np.random.seed(seed)
 
 
-def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict | None = None, **algo_kwargs) -> dict:
+def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict | None = None, callbacks=(), **algo_kwargs) -> dict:
+    """Train, export and evaluate. ``callbacks`` (SB3 callbacks) are how VIAS plugs in its shaping."""
     seed_everything(args.seed)
     run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_{algo_name}_seed{args.seed}")
     out = Path(args.out or REPO_ROOT / "models" / "policies" / f"{args.task}_{algo_name}.onnx")
@@ -154,7 +155,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     model = build_ppo(args, venv, algo_cls, **algo_kwargs)
     curve = EvalCurve(args, run_dir / "curve.csv")
     t0 = time.perf_counter()
-    model.learn(total_timesteps=args.total_timesteps, callback=curve, progress_bar=False)
+    model.learn(total_timesteps=args.total_timesteps, callback=CallbackList([*callbacks, curve]), progress_bar=False)
     train_s = time.perf_counter() - t0
     run_dir.mkdir(parents=True, exist_ok=True)
     model.save(run_dir / "model.zip")

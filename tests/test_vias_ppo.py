@@ -1,0 +1,121 @@
+"""VIAS for PPO: the Ned critic domain, the shaped value target, determinism with a critic."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from vias.runtime.tasks import ned
+from vias.runtime.tasks.env import NedSkillEnv
+from vias.training.critic import CriticItem, CriticMode, make_critic
+from vias.training.ned_domain import NedDomain, privileged_v
+from vias.training.vias_ppo import Args, linear_beta, train_vias
+from test_env import scripted
+
+
+@pytest.mark.parametrize("task", ["grab", "put"])
+def test_privileged_value_rises_along_a_successful_scripted_episode(task):
+    env = NedSkillEnv(task)
+    pol = scripted(task)
+    obs, _ = env.reset(seed=3)
+    values = [privileged_v(obs, task)]
+    for _ in range(env.max_ticks):
+        obs, r, term, trunc, info = env.step(pol(obs))
+        values.append(privileged_v(obs, task))
+        if term or trunc:
+            break
+    assert info["success"] and values[-1] == 1.0
+    assert values[0] < 0.5
+    v = np.array(values)
+    assert np.mean(np.diff(v) >= -1e-9) > 0.8  # mostly monotone: progress is rewarded by the critic
+    assert np.all((v >= 0) & (v <= 1))
+
+
+def test_dropped_block_is_worth_zero():
+    o = np.zeros(23)
+    o[0:3] = (0.30, -0.05, ned.BLOCK_HALF)
+    o[3:6] = (0.30, -0.05, 0.06)
+    o[6:9] = (0.22, 0.12, 0.0)
+    o[22] = 0.02
+    assert privileged_v(o, "put") == 0.0
+
+
+@pytest.mark.parametrize("task", ["grab", "put"])
+def test_domain_renders_prompts_and_three_examples(task):
+    dom = NedDomain(task)
+    ex = dom.few_shot_examples(CriticMode.V)
+    assert len(ex) == 3 and all(0.0 <= e.value <= 1.0 for e in ex)
+    assert len({e.value for e in ex}) == 3
+    critic = make_critic("sim-clean", dom, CriticMode.V, seed=0)
+    env = NedSkillEnv(task)
+    obs, _ = env.reset(seed=0)
+    res = critic.evaluate([CriticItem(obs.astype(np.float64))])
+    prov = res.provenance[0]
+    assert dom.describe_observation(obs) in prov.prompt and dom.task_text() in prov.prompt
+    assert prov.backend.startswith("simulated:")
+    assert abs(res.values[0] - privileged_v(obs, task)) <= 0.006  # sim-clean quantises to 0.01
+    with pytest.raises(ValueError):
+        dom.few_shot_examples(CriticMode.Q)
+
+
+def test_beta_schedule_decays_linearly_then_holds():
+    b = linear_beta(Args(beta0=1.0, beta_min=0.1, beta_decay_fraction=0.5))
+    assert b(1.0) == pytest.approx(1.0)
+    assert b(0.75) == pytest.approx(0.55)
+    assert b(0.5) == pytest.approx(0.1) and b(0.0) == pytest.approx(0.1)
+
+
+def test_shaped_target_minimises_the_shaped_value_loss():
+    rng = np.random.default_rng(0)
+    R, f, beta = rng.normal(size=50), rng.uniform(size=50), 0.7
+    target = (R + beta * f) / (1 + beta)
+    V = torch.zeros(50, requires_grad=True)
+    opt = torch.optim.SGD([V], lr=0.1)
+    for _ in range(500):
+        loss = ((torch.tensor(R) - V) ** 2 + beta * (torch.tensor(f) - V) ** 2).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    np.testing.assert_allclose(V.detach().numpy(), target, atol=1e-6)
+
+
+def tiny(tmp_path, name, **kw):
+    return Args(task="grab", total_timesteps=512, n_envs=2, n_steps=128, batch_size=128, n_epochs=2, max_ticks=20, eval_every=0,
+                final_eval_episodes=1, out=str(tmp_path / f"{name}.onnx"), run_dir=str(tmp_path / name), progress=False,
+                critic="sim-noisy", every_m=2, rerun=True, **kw)
+
+
+def test_vias_training_is_deterministic_and_logs_the_critic(tmp_path):
+    a = train_vias(tiny(tmp_path, "a"))
+    b = train_vias(tiny(tmp_path, "b"))
+    pa = PPO.load(f"{a['run_dir']}/model.zip", device="cpu").policy.state_dict()
+    pb = PPO.load(f"{b['run_dir']}/model.zip", device="cpu").policy.state_dict()
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    assert a["critic"] == "simulated:sim-noisy"
+    assert a["critic_stats"]["queries"] == 512 // 2  # every 2nd step of each of 2 envs
+    hist = json.loads((tmp_path / "a" / "critic_history.json").read_text())
+    assert len(hist) == 2 and hist[0]["beta"] > hist[1]["beta"]
+    lines = (tmp_path / "a" / "critic_log.jsonl").read_text().splitlines()
+    assert len(lines) == 256
+    assert (tmp_path / "a" / "critic.rrd").stat().st_size > 0
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}
+    assert meta["vias.critic"] == "simulated:sim-noisy" and meta["vias.critic_simulated"] == "true"
+
+
+def test_shaping_changes_weights_and_beta_zero_equals_plain_ppo(tmp_path):
+    from vias.training.ppo_ned import Args as PA
+    from vias.training.ppo_ned import train
+
+    common = dict(task="grab", total_timesteps=512, n_envs=2, n_steps=128, batch_size=128, n_epochs=2, max_ticks=20, eval_every=0, progress=False, export=False)
+    plain = train(PA(**common, run_dir=str(tmp_path / "plain")))
+    zero = train_vias(Args(**common, run_dir=str(tmp_path / "zero"), beta0=0.0, beta_min=0.0, rerun=False))
+    shaped = train_vias(Args(**common, run_dir=str(tmp_path / "shaped"), beta0=1.0, rerun=False))
+    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
+    p, z, s = sd(plain), sd(zero), sd(shaped)
+    assert all(torch.equal(p[k], z[k]) for k in p)  # querying the critic alone changes nothing
+    assert any(not torch.equal(p[k], s[k]) for k in p if k.startswith("value_net") or "vf" in k)

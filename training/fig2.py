@@ -1,0 +1,174 @@
+"""Fig 2 of the paper: learning curves of PPO vs VIAS-PPO (AS) on Grab and Put.
+
+    vias-fig2 --seeds 5 --total-timesteps 150000 --workers 2
+
+Each (task, agent, seed) run trains in its own process and writes ``<out>/<task>_<agent>_seed<k>/``
+(``curve.csv`` with the evaluation grid, ``result.json`` when complete). A rerun skips completed
+runs, so the command is resumable. At the end the curves are aggregated into
+
+- ``fig2.csv``: mean and std over seeds of the mean accumulated episode reward at each grid point;
+- ``fig2.png``: the two panels with mean +- std bands;
+- ``fig2.md``: final returns, the steps VIAS needs to reach PPO's final mean return and their ratio.
+
+Evaluation grid: the paper evaluated every 100 timesteps; we evaluate the deterministic policy on
+``eval_episodes`` seeded episodes every ``eval_every`` steps (default 5,000) to keep 20 runs within
+the 2-core budget. The critic is whatever ``--critic`` names; by default the SIMULATED
+``sim-noisy`` critic (privileged simulator state plus noise), not an LLM.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+
+@dataclass
+class Args:
+    tasks: tuple[str, ...] = ("grab", "put")
+    agents: tuple[str, ...] = ("ppo", "vias")
+    seeds: int = 5
+    total_timesteps: int = 150_000
+    eval_every: int = 5_000
+    eval_episodes: int = 5
+    critic: str = "sim-noisy"
+    workers: int = 2
+    out: str = "results/fig2"
+    n_envs: int = 4
+
+
+def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    run_dir = Path(a.out) / f"{task}_{agent}_seed{seed}"
+    done = run_dir / "result.json"
+    if done.exists():
+        return json.loads(done.read_text()) | {"skipped": True}
+    common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
+                  n_envs=a.n_envs, export=False, progress=False, run_dir=str(run_dir))
+    t0 = time.perf_counter()
+    if agent == "ppo":
+        from .ppo_ned import Args as PA
+        from .ppo_ned import train
+
+        res = train(PA(**common))
+    elif agent == "vias":
+        from .vias_ppo import Args as VA
+        from .vias_ppo import train_vias
+
+        res = train_vias(VA(**common, critic=a.critic, critic_seed=seed, rerun=False))
+    else:
+        raise ValueError(f"unknown agent {agent!r}")
+    res["wall_seconds"] = time.perf_counter() - t0
+    done.write_text(json.dumps(res, indent=2, default=float))
+    return res
+
+
+def load_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    return np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["mean_return"]) for r in rows])
+
+
+def steps_to_reach(steps: np.ndarray, curve: np.ndarray, level: float) -> float:
+    hit = np.flatnonzero(curve >= level)
+    return float(steps[hit[0]]) if hit.size else float("nan")
+
+
+def aggregate(a: Args) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(a.out)
+    rows, lines = [], []
+    fig, axes = plt.subplots(1, len(a.tasks), figsize=(5.5 * len(a.tasks), 4), squeeze=False)
+    lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
+    lines.append(f"{a.seeds} seeds, {a.total_timesteps} steps per run, deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes.\n")
+    lines.append("| task | agent | final mean return | final success (last eval) | steps to PPO's final return | ratio VIAS/PPO |")
+    lines.append("|---|---|---|---|---|---|")
+    for ti, task in enumerate(a.tasks):
+        ax = axes[0, ti]
+        curves = {}
+        for agent in a.agents:
+            per_seed = []
+            for s in range(a.seeds):
+                p = out / f"{task}_{agent}_seed{s}" / "curve.csv"
+                if p.exists():
+                    per_seed.append(load_curve(p))
+            if not per_seed:
+                continue
+            n = min(len(c[0]) for c in per_seed)
+            steps = per_seed[0][0][:n]
+            ys = np.stack([c[1][:n] for c in per_seed])
+            curves[agent] = (steps, ys)
+            mean, std = ys.mean(0), ys.std(0)
+            for k in range(n):
+                rows.append({"task": task, "agent": agent, "timesteps": int(steps[k]), "mean_return": mean[k], "std_return": std[k], "seeds": len(per_seed)})
+            label = {"ppo": "PPO", "vias": "VIAS (AS)"}.get(agent, agent)
+            ax.plot(steps, mean, label=f"{label} (n={len(per_seed)})")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ax.set_title(task.capitalize())
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("mean accumulated episode reward")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        if "ppo" in curves:
+            steps_p, ys_p = curves["ppo"]
+            level = float(ys_p.mean(0)[-1])
+            t_ppo = steps_to_reach(steps_p, ys_p.mean(0), level)
+            for agent, (steps, ys) in curves.items():
+                t = steps_to_reach(steps, ys.mean(0), level)
+                succ = []
+                for s in range(a.seeds):
+                    with (out / f"{task}_{agent}_seed{s}" / "curve.csv").open() as f:
+                        r = list(csv.DictReader(f))
+                    if r:
+                        succ.append(float(r[-1]["success_rate"]))
+                ratio = t / t_ppo if agent != "ppo" and t_ppo > 0 else 1.0
+                lines.append(f"| {task} | {agent} | {ys.mean(0)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
+    fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)")
+    fig.tight_layout()
+    fig.savefig(out / "fig2.png", dpi=120)
+    with (out / "fig2.csv").open("w", newline="") as f:
+        if rows:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    walls = [json.loads(p.read_text()).get("wall_seconds", 0.0) for p in out.glob("*/result.json")]
+    lines.append(f"\nSum of per-run wall time: {sum(walls) / 60:.1f} min over {len(walls)} runs.")
+    md = "\n".join(lines) + "\n"
+    (out / "fig2.md").write_text(md)
+    return md
+
+
+def main() -> None:
+    a = tyro.cli(Args)
+    Path(a.out).mkdir(parents=True, exist_ok=True)
+    jobs = [(t, ag, s) for t in a.tasks for ag in a.agents for s in range(a.seeds)]
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+
+    with ProcessPoolExecutor(max_workers=a.workers) as ex:
+        futs = {ex.submit(run_one, t, ag, s, a): (t, ag, s) for t, ag, s in jobs}
+        with tqdm(total=len(jobs), desc="fig2 runs") as bar:
+            for fut in as_completed(futs):
+                t, ag, s = futs[fut]
+                res = fut.result()
+                status = "skipped (done)" if res.get("skipped") else f"{res.get('wall_seconds', 0.0):.0f} s"
+                bar.write(f"{t}/{ag}/seed{s}: {status}")
+                bar.update()
+    print(aggregate(a))
+    print(f"fig2 wall time {time.perf_counter() - t0:.0f} s; outputs in {a.out}/fig2.{{csv,png,md}}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""The Ned arm as a critic domain: state-to-text templates, few-shot examples, privileged V.
+
+The critic is asked for V-values (PPO with GAE needs V, not Q; paper section IV.A). Descriptions
+come from :func:`vias.runtime.tasks.ned.describe_observation`, the same text the runtime can log.
+
+The simulated critic's privileged value is ``GAMMA_C ** remaining`` where ``remaining`` is the
+number of control ticks a scripted controller would still need from this state (move over the
+block, descend, close, lift for Grab; carry over the point, lower, open for Put), computed from
+the simulator state: block, TCP and placement positions and the grasp. In this domain the
+observation carries that state, so the value is a function of the observation. A dropped block
+(Put failed) is worth 0, a finished task 1.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from vias.runtime.tasks import ned
+from vias.training.critic import CriticItem, CriticMode, FewShotExample
+
+GAMMA_C = 0.9  # per-tick discount of the privileged value
+EE_STEP = 0.015  # [m] per tick at full action (hw_profiles/ned_sim.toml limits.ee_step)
+CLOSE_TICKS = 3
+OPEN_TICKS = 2
+
+TASK_TEXT = {
+    "grab": "Grab: move the gripper to the red block, close the gripper around it and lift it at least 3 cm off the table.",
+    "put": "Put: carry the held red block to the green placement point, lower it onto the table there and open the gripper.",
+}
+
+
+def remaining_ticks(obs: np.ndarray, task: str) -> float:
+    """Ticks a scripted controller still needs; ``inf`` when the task can no longer succeed."""
+    o = ned.split_observation(obs)
+    block, tcp, place = o["block_pos"], o["tcp_pos"], o["place_pos"]
+    steps = lambda dist: math.ceil(max(0.0, dist) / EE_STEP - 1e-9)  # noqa: E731
+    if task == "grab":
+        if ned.grab_success(obs):
+            return 0
+        lift = float(block[2]) - ned.BLOCK_HALF
+        lift_ticks = steps(ned.LIFT_HEIGHT - lift) + 1
+        if ned.is_held(obs):
+            return lift_ticks
+        d_xy = float(np.linalg.norm(tcp[:2] - block[:2]))
+        dz = abs(float(tcp[2] - block[2]))
+        return steps(d_xy) + steps(dz) + CLOSE_TICKS + lift_ticks
+    if task == "put":
+        if ned.put_success(obs):
+            return 0
+        if ned.put_dropped(obs):
+            return math.inf
+        d_xy = float(np.linalg.norm(block[:2] - place[:2]))
+        dz = max(0.0, float(block[2]) - ned.BLOCK_HALF)
+        return steps(d_xy) + steps(dz) + OPEN_TICKS
+    raise ValueError(f"unknown task {task!r}")
+
+
+def privileged_v(obs: np.ndarray, task: str) -> float:
+    r = remaining_ticks(obs, task)
+    return 0.0 if math.isinf(r) else float(GAMMA_C**r)
+
+
+class NedDomain:
+    """CriticDomain for one Ned skill (V mode)."""
+
+    def __init__(self, task: str) -> None:
+        if task not in TASK_TEXT:
+            raise ValueError(f"unknown task {task!r}")
+        self.task = task
+        self.name = f"ned-{task}"
+        self._examples = self._make_examples()
+
+    def task_text(self) -> str:
+        return TASK_TEXT[self.task]
+
+    def describe_observation(self, observation) -> str:
+        return ned.describe_observation(np.asarray(observation, dtype=np.float64))
+
+    def describe_action(self, action) -> str:
+        a = np.clip(np.asarray(action, dtype=np.float64), -1, 1)
+        d = a[:3] * EE_STEP * 100
+        return f"move the gripper by ({d[0]:.1f}, {d[1]:.1f}, {d[2]:.1f}) cm and {'close' if a[3] > 0 else 'open'} it"
+
+    def few_shot_examples(self, mode: CriticMode) -> Sequence[FewShotExample]:
+        if mode != CriticMode.V:
+            raise ValueError("the Ned domain provides V-value feedback only (PPO with GAE)")
+        return self._examples
+
+    def privileged_value(self, item: CriticItem, mode: CriticMode) -> float:
+        return privileged_v(np.asarray(item.observation, dtype=np.float64), self.task)
+
+    # three annotated examples, built from synthetic states so their values are exact
+    def _make_examples(self) -> list[FewShotExample]:
+        def obs(block, tcp, gripper, place=(0.22, 0.12, 0.0005)):
+            o = np.zeros(ned.OBS_DIM)
+            o[0:3], o[3:6], o[6:9], o[22] = block, tcp, place, gripper
+            return o
+
+        h = ned.BLOCK_HALF
+        if self.task == "grab":
+            cases = [
+                (obs((0.25, 0.0, h), (0.25, 0.0, 0.08), 0.02), "far above the block with the gripper open: several moves remain"),
+                (obs((0.25, 0.0, h), (0.25, 0.0, h + 0.002), 0.02), "the open gripper surrounds the block: close and lift remain"),
+                (obs((0.25, 0.0, h + 0.02), (0.25, 0.0, h + 0.02), 0.0118), "the block is held 2 cm up: one more short lift"),
+            ]
+        else:
+            cases = [
+                (obs((0.25, -0.02, 0.06), (0.25, -0.02, 0.06), 0.0118), "holding the block far from the point: carry, lower, open remain"),
+                (obs((0.22, 0.12, h + 0.03), (0.22, 0.12, h + 0.03), 0.0118), "holding the block right above the point: lower and open remain"),
+                (obs((0.30, -0.05, h), (0.30, -0.05, 0.05), 0.02), "the block was dropped away from the point: the task has failed"),
+            ]
+        return [FewShotExample(self.describe_observation(o), round(privileged_v(o, self.task), 2), None, why) for o, why in cases]

@@ -1,0 +1,240 @@
+"""VIAS for PPO with GAE on the Ned skills: Adaptive Shaping of V(s) by critic feedback.
+
+    vias-train-vias-ppo --task grab --total-timesteps 200000 --seed 0 --critic sim-noisy
+
+How the shaping enters Stable-Baselines3's PPO (no copy of its training loop)
+-----------------------------------------------------------------------------
+Every ``every_m`` environment steps the callback asks the critic for V feedback ``f`` in [0, 1]
+on the states just visited (all parallel envs, one batched query). When the rollout is complete,
+SB3 has computed GAE advantages and the value targets ``R`` (= advantage + V). For each state
+with feedback we replace the target by
+
+    R' = (R + beta * f_hat) / (1 + beta)
+
+which is the minimiser over V of ``(R - V)^2 + beta * (f_hat - V)^2``: PPO's value loss on R'
+has the same gradient direction as the shaped loss "TD + beta * (f - V)" of the paper, up to the
+constant factor (1 + beta). We chose the shaped *target* over a second loss term because it needs
+only the ``on_rollout_end`` callback hook, leaves SB3's loss, clipping and logging untouched, and
+keeps the advantages (and so the policy gradient of this rollout) exactly PPO's: the critic acts
+on V, as the paper prescribes for GAE, and reaches the policy through better V in later rollouts.
+
+``f`` lives in [0, 1] while PPO's V is in (VecNormalize-scaled) return units, so ``f`` is mapped
+affinely onto the range of value targets seen so far: ``f_hat = lo + f * (hi - lo)`` with ``lo``,
+``hi`` running (EMA) 5th and 95th percentiles of R. This is our choice; the paper does not say how
+it scaled f for PPO.
+
+``beta`` decays linearly from ``beta0`` to ``beta_min`` over the first ``beta_decay_fraction`` of
+training (a ``Schedule`` in SB3's sense, fed ``progress_remaining``).
+
+Value Initialization is not used for on-policy PPO (as in the paper), but stays available with
+``--vi-samples N``: N states from random-action rollouts are labelled by the critic and V is
+regressed onto ``f * vi_scale`` before learning.
+
+The critic's statistics (queries, cache hits, invalid answers) and f against the learned V are
+printed every rollout, written to a critic log (``vias-critic audit`` reads it) and to a Rerun
+recording of the training run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+from stable_baselines3.common.callbacks import BaseCallback
+
+from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_critic
+
+from .ned_domain import NedDomain
+from .ppo_ned import Args as PPOArgs
+from .ppo_ned import train
+
+
+@dataclass
+class Args(PPOArgs):
+    critic: str = "sim-noisy"
+    """critic spec: sim-clean | sim-noisy | sim-poor (SIMULATED from privileged state) or openai:gpt-4o, ..."""
+    critic_seed: int = 0
+    every_m: int = 4
+    """query the critic every M steps of each env (the paper's M)"""
+    beta0: float = 1.0
+    """initial shaping weight"""
+    beta_min: float = 0.0
+    beta_decay_fraction: float = 0.8
+    """beta falls linearly from beta0 to beta_min over this fraction of training"""
+    vi_samples: int = 0
+    """Value Initialization states (0: off, as in the paper for on-policy PPO)"""
+    vi_scale: float = 1.0
+    vi_epochs: int = 50
+    cache: str = ""
+    """critic cache (SQLite); default <run_dir>/critic.sqlite"""
+    rerun: bool = True
+    """write <run_dir>/critic.rrd with critic statistics over training"""
+
+
+def linear_beta(args: Args):
+    def schedule(progress_remaining: float) -> float:
+        done = 1.0 - progress_remaining
+        if done >= args.beta_decay_fraction:
+            return args.beta_min
+        return args.beta0 + (args.beta_min - args.beta0) * done / args.beta_decay_fraction
+
+    return schedule
+
+
+class AdaptiveShaping(BaseCallback):
+    """AS on V: query f every M steps, shape the value targets at rollout end."""
+
+    def __init__(self, args: Args, critic, run_dir: Path) -> None:
+        super().__init__()
+        self.args, self.critic = args, critic
+        self.beta = linear_beta(args)
+        self.lo = self.hi = None
+        self.pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (buffer pos, f[n_envs], V[n_envs])
+        self._calls = 0
+        self.history: list[dict] = []
+        self.log = CriticLogWriter(run_dir / "critic_log.jsonl", append=False)
+        self.rr = None
+        if args.rerun:
+            import rerun as rr
+
+            self.rr = rr.RecordingStream("vias-train", recording_id=f"{args.task}-vias-seed{args.seed}", send_properties=False)
+            self.rr.set_sinks(rr.FileSink(str(run_dir / "critic.rrd")))
+            rr.set_log_time_enabled(False, recording=self.rr)
+
+    def _on_training_start(self) -> None:
+        self._raw_last = self.model.get_env().get_original_obs().copy()
+
+    def _on_rollout_start(self) -> None:
+        self.pending.clear()
+
+    def _on_step(self) -> bool:
+        raw_now = self._raw_last  # s_t: the state rollout_buffer.add stores right after this call
+        self._raw_last = self.model.get_env().get_original_obs().copy()
+        self._calls += 1
+        if self._calls % self.args.every_m:
+            return True
+        res = self.critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw_now])
+        v = self.locals["values"].detach().cpu().numpy().reshape(-1)
+        self.pending.append((self.model.rollout_buffer.pos, res.values.astype(np.float64), v.copy()))
+        for i, f in enumerate(res.values):
+            p = res.provenance[i]
+            self.log.write(self.num_timesteps, float(f), learned_value=float(v[i]), cache_hit=p.cache_hit, parsed=p.parsed,
+                           backend=p.backend, tokens_in=p.tokens_in, tokens_out=p.tokens_out)
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buf = self.model.rollout_buffer
+        R = buf.returns
+        lo, hi = np.percentile(R, 5), np.percentile(R, 95)
+        self.lo = lo if self.lo is None else 0.9 * self.lo + 0.1 * lo
+        self.hi = hi if self.hi is None else 0.9 * self.hi + 0.1 * hi
+        beta = self.beta(self.model._current_progress_remaining)
+        fs, vs = [], []
+        for pos, f, v in self.pending:
+            f_hat = self.lo + f * (self.hi - self.lo)
+            if beta > 0:
+                R[pos] = (R[pos] + beta * f_hat) / (1.0 + beta)
+            fs.append(f)
+            vs.append(v)
+        stats = self.critic.stats()
+        row = {"timesteps": self.num_timesteps, "beta": beta, "queries": stats.get("queries", 0), "cache_hits": stats.get("cache_hits", 0),
+               "invalid": stats.get("invalid", 0)}
+        if fs:
+            f_all, v_all = np.concatenate(fs), np.concatenate(vs)
+            row["corr_f_V"] = float(np.corrcoef(f_all, v_all)[0, 1]) if f_all.std() > 0 and v_all.std() > 0 else float("nan")
+            row["mean_f"] = float(f_all.mean())
+        self.history.append(row)
+        if self.args.progress:
+            print(f"[{self.args.task}/vias] step {self.num_timesteps:>8d}  beta {beta:.3f}  critic queries {row['queries']:.0f} "
+                  f"hits {row['cache_hits']:.0f} invalid {row['invalid']:.0f}  corr(f, V) {row.get('corr_f_V', float('nan')):+.2f}", flush=True)
+        if self.rr is not None:
+            self.rr.set_time("timesteps", sequence=self.num_timesteps)
+            import rerun as rr
+
+            for k, val in row.items():
+                if k != "timesteps" and np.isfinite(val):
+                    self.rr.log(f"critic/{k}", rr.Scalars(float(val)))
+
+    def _on_training_end(self) -> None:
+        self.log.close()
+        if self.rr is not None:
+            self.rr.flush()
+            self.rr.disconnect()
+
+
+def value_initialization(model, critic, args: Args) -> dict:
+    """Optional VI for PPO: regress V onto critic feedback on random-action states (off by default)."""
+    env = model.get_env()
+    raws, normed = [], []
+    obs = env.reset()
+    rng = np.random.default_rng(args.seed)
+    while len(raws) * env.num_envs < args.vi_samples:
+        raws.append(env.get_original_obs().copy())
+        normed.append(obs.copy())
+        obs, *_ = env.step(rng.uniform(-1, 1, size=(env.num_envs, 4)).astype(np.float32))
+    raw = np.concatenate(raws)[: args.vi_samples]
+    x = torch.as_tensor(np.concatenate(normed)[: args.vi_samples], dtype=torch.float32)
+    f = critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw]).values
+    y = torch.as_tensor(f * args.vi_scale, dtype=torch.float32)
+    opt = torch.optim.Adam(model.policy.parameters(), lr=1e-3)
+    for _ in range(args.vi_epochs):
+        loss = ((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    env.reset()
+    return {"vi_samples": len(raw), "vi_final_mse": float(loss)}
+
+
+class _VIAtStart(BaseCallback):
+    def __init__(self, critic, args: Args) -> None:
+        super().__init__()
+        self.critic, self.args, self.result = critic, args, {}
+
+    def _on_training_start(self) -> None:
+        self.result = value_initialization(self.model, self.critic, self.args)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def train_vias(args: Args) -> dict:
+    from vias.runtime.config import REPO_ROOT
+
+    run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_vias_ppo_seed{args.seed}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    args.run_dir = str(run_dir)
+    critic = make_critic(args.critic, NedDomain(args.task), CriticMode.V, seed=args.critic_seed, cache_path=args.cache or run_dir / "critic.sqlite")
+    shaping = AdaptiveShaping(args, critic, run_dir)
+    callbacks = [shaping]
+    vi = None
+    if args.vi_samples > 0:
+        vi = _VIAtStart(critic, args)
+        callbacks.insert(0, vi)
+    meta = {"vias.critic": critic.backend_name, "vias.critic_simulated": str(critic.backend_name.startswith("simulated:")).lower(),
+            "vias.shaping": f"AS on V: every_m={args.every_m}, beta0={args.beta0}, beta_min={args.beta_min}, decay_fraction={args.beta_decay_fraction}; VI samples={args.vi_samples}"}
+    result = train(args, algo_name="vias_ppo", callbacks=callbacks, extra_metadata=meta)
+    result["critic"] = critic.backend_name
+    result["critic_stats"] = critic.stats()
+    if vi is not None:
+        result.update(vi.result)
+    (run_dir / "critic_history.json").write_text(json.dumps(shaping.history, indent=1))
+    (run_dir / "result.json").write_text(json.dumps(result, indent=2, default=float))
+    print(critic.summary_table())
+    if hasattr(critic, "close"):
+        critic.close()
+    return result
+
+
+def main() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    train_vias(tyro.cli(Args))
+
+
+if __name__ == "__main__":
+    main()
