@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -186,3 +187,92 @@ def test_empty_evaluate(domain):
     critic = make_critic("sim-noisy", domain, CriticMode.V)
     res = critic.evaluate([])
     assert res.values.shape == (0,) and res.provenance == [] and critic.stats()["backend_calls"] == 0
+
+
+def _flip_stored_value(path, old: float, new: float) -> None:
+    """Overwrite one stored REAL in the file: page structure intact, content wrong."""
+    import struct
+
+    with sqlite3.connect(path) as conn:
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    data = bytearray(path.read_bytes())
+    at = data.find(struct.pack(">d", old))
+    assert at > 0
+    data[at : at + 8] = struct.pack(">d", new)
+    path.write_bytes(bytes(data))
+
+
+def test_a_damaged_value_is_detected_not_used(domain, tmp_path, capsys):
+    """quick_check passes a flipped byte inside a row; the row checksum must not."""
+    path = tmp_path / "c.sqlite"
+    items = domain.items(CriticMode.V)
+    critic = make_critic("sim-clean", domain, CriticMode.V, cache_path=path)
+    ref = critic.evaluate(items)
+    critic.close()
+    _flip_stored_value(path, float(ref.provenance[3].value), 0.123456)
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA quick_check").fetchone()[0] == "ok"  # SQLite itself sees nothing wrong
+    warm = make_critic("sim-clean", domain, CriticMode.V, cache_path=path)
+    with pytest.raises(CacheError, match="c.sqlite.*checksum"):
+        warm.evaluate(items)
+    assert cli_main(["cache", "verify", "--cache", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "checksum" in err
+    dump = tmp_path / "d.jsonl"  # a damaged row is not passed on to a team-mate either
+    assert cli_main(["cache", "export", "--cache", str(path), str(dump)]) == 2
+    assert "checksum" in capsys.readouterr().err
+    assert not dump.exists() and not (tmp_path / "d.jsonl.partial").exists()
+
+
+def test_verify_passes_a_healthy_cache(domain, tmp_path, capsys):
+    path = tmp_path / "c.sqlite"
+    make_critic("sim-noisy", domain, CriticMode.Q, cache_path=path).evaluate(domain.items(CriticMode.Q))
+    assert cli_main(["cache", "verify", "--cache", str(path)]) == 0
+    assert "ok, 20 rows" in capsys.readouterr().out
+
+
+def test_cli_on_a_missing_cache_is_an_error_and_creates_nothing(tmp_path, capsys):
+    path = tmp_path / "typo.sqlite"
+    assert cli_main(["cache", "info", "--cache", str(path)]) == 2
+    assert "no critic cache" in capsys.readouterr().err and not path.exists()
+
+
+def test_schema_v1_file_is_migrated_and_checked(tmp_path):
+    path = tmp_path / "old.sqlite"
+    with sqlite3.connect(path) as conn:
+        conn.executescript("""
+            CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+            INSERT INTO meta VALUES ('schema_version', '1');
+            CREATE TABLE answers (backend TEXT NOT NULL, model TEXT NOT NULL, template_version TEXT NOT NULL,
+                prompt_sha256 TEXT NOT NULL, prompt TEXT NOT NULL, raw_answer TEXT NOT NULL, value REAL,
+                parsed INTEGER NOT NULL, reason TEXT NOT NULL, tokens_in INTEGER NOT NULL,
+                tokens_out INTEGER NOT NULL, created_unix REAL NOT NULL,
+                PRIMARY KEY (backend, model, template_version, prompt_sha256));
+        """)
+        for r in rows(3):
+            conn.execute("INSERT INTO answers VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+                         (r.backend, r.model, r.template_version, r.prompt_sha256, r.prompt, r.raw_answer, r.value,
+                          1, r.reason, r.tokens_in, r.tokens_out, r.created_unix))
+    with CriticCache(path) as cache:
+        assert cache.verify() == 3
+        assert cache.get_many("openai", "gpt-4o", "v1", ["prompt 1"])["prompt 1"].value == 0.5
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "2"
+
+
+@pytest.mark.parametrize("field, value, match", [("value", 1.5, r"\[0, 1\]"), ("value", None, "parsed"),
+                                                 ("tokens_in", -1, "negative")])
+def test_import_rejects_rows_that_are_not_valid_answers(tmp_path, capsys, field, value, match):
+    dump = tmp_path / "dump.jsonl"
+    with CriticCache(tmp_path / "a.sqlite") as cache:
+        cache.put_many(rows(2))
+        cache.export_jsonl(dump)
+    lines = dump.read_text().splitlines()
+    bad = json.loads(lines[1])
+    bad[field] = value
+    dump.write_text(lines[0] + "\n" + json.dumps(bad) + "\n")
+    assert cli_main(["cache", "import", "--cache", str(tmp_path / "b.sqlite"), str(dump)]) == 2
+    err = capsys.readouterr().err
+    assert re.search(match, err) and f"{dump}:2:" in err
+    with CriticCache(tmp_path / "b.sqlite") as cache:
+        assert cache.count() == 0  # all or nothing

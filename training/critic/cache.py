@@ -11,6 +11,12 @@ single transaction, so an interrupted run never leaves a partial row that a late
 Transport failures (timeouts, 5xx after the retry bound) are never cached; a complete but
 unparseable answer is, because asking again at temperature 0 returns the same text and costs
 money again.
+
+Every row also carries ``row_sha256``, a checksum over all its other columns. SQLite's own
+``PRAGMA quick_check`` (run on every open) catches a damaged page structure, but not a flipped
+byte inside a stored value: such a row would read back as a different, plausible value. The
+checksum catches that: a row that fails it raises :class:`CacheError` naming the file instead of
+being used. ``vias-critic cache verify`` checks every row (and runs ``PRAGMA integrity_check``).
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: row_sha256 checksum column (v1 files are migrated on open)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -42,6 +48,7 @@ CREATE TABLE IF NOT EXISTS answers (
     tokens_in INTEGER NOT NULL,
     tokens_out INTEGER NOT NULL,
     created_unix REAL NOT NULL,
+    row_sha256 TEXT NOT NULL DEFAULT '',  -- checksum over every other column (see row_checksum)
     PRIMARY KEY (backend, model, template_version, prompt_sha256)
 );
 """
@@ -78,6 +85,22 @@ class CacheRow:
 
 
 _COLUMNS = tuple(CacheRow.__dataclass_fields__)
+_STORED = (*_COLUMNS, "row_sha256")
+
+
+def row_checksum(values: tuple) -> str:
+    """sha256 over a row's column values (in ``_COLUMNS`` order); floats are written exactly (repr)."""
+    return hashlib.sha256(json.dumps(list(values), ensure_ascii=False).encode("utf-8")).hexdigest()
+
+
+def check_row(row: CacheRow, where: str) -> None:
+    """A row that can be trusted as an answer: value in [0, 1] exactly when parsed, sane counts."""
+    if row.parsed != (row.value is not None):
+        raise CacheError(f"{where}: row is marked parsed={row.parsed} but has value {row.value!r}")
+    if row.value is not None and not (isinstance(row.value, (int, float)) and 0.0 <= float(row.value) <= 1.0):
+        raise CacheError(f"{where}: value {row.value!r} is not a number in [0, 1]")
+    if row.tokens_in < 0 or row.tokens_out < 0:
+        raise CacheError(f"{where}: negative token count")
 
 
 class CriticCache:
@@ -87,6 +110,7 @@ class CriticCache:
         self.path = None if path is None else Path(path)
         self._lock = threading.Lock()
         where = ":memory:" if self.path is None else str(self.path)
+        self.where = where
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -109,8 +133,42 @@ class CriticCache:
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         if row is None:
             self._conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        elif row[0] == "1":
+            self._migrate_from_v1()
         elif row[0] != str(SCHEMA_VERSION):
             raise CacheError(f"critic cache {where} has schema version {row[0]}, this code reads {SCHEMA_VERSION}")
+
+    def _migrate_from_v1(self) -> None:
+        """Add the checksum column and fill it in, in one transaction (v1 rows are trusted as they are)."""
+        self._conn.execute("BEGIN IMMEDIATE")
+        try:
+            cols = {r[1] for r in self._conn.execute("PRAGMA table_info(answers)")}
+            if "row_sha256" not in cols:
+                self._conn.execute("ALTER TABLE answers ADD COLUMN row_sha256 TEXT NOT NULL DEFAULT ''")
+            for r in self._conn.execute(f"SELECT {','.join(_COLUMNS)} FROM answers").fetchall():
+                self._conn.execute(
+                    "UPDATE answers SET row_sha256=? WHERE backend=? AND model=? AND template_version=? "
+                    "AND prompt_sha256=?", (row_checksum(tuple(r)), *r[:4]))
+            self._conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
+            self._conn.execute("COMMIT")
+        except BaseException:
+            self._conn.execute("ROLLBACK")
+            raise
+
+    def _corrupt(self, exc: Exception) -> CacheError:
+        return CacheError(
+            f"critic cache {self.where} is corrupt ({exc}); move it aside or delete it to start a fresh cache"
+        )
+
+    def _read(self, r: tuple) -> CacheRow:
+        """A stored row, verified against its checksum: a damaged row is reported, never used."""
+        *values, stored = r
+        if row_checksum(tuple(values)) != stored:
+            raise CacheError(
+                f"critic cache {self.where} is corrupt: the row for backend={values[0]!r} model={values[1]!r} "
+                f"prompt_sha256={values[3]} fails its checksum; move the file aside or delete it"
+            )
+        return _row(tuple(values))
 
     def close(self) -> None:
         with self._lock:
@@ -133,13 +191,16 @@ class CriticCache:
             for start in range(0, len(hashes), 500):
                 chunk = hashes[start : start + 500]
                 marks = ",".join("?" * len(chunk))
-                rows = self._conn.execute(
-                    f"SELECT {','.join(_COLUMNS)} FROM answers WHERE backend=? AND model=? AND template_version=? "
-                    f"AND prompt_sha256 IN ({marks})",
-                    (backend, model, template_version, *chunk),
-                ).fetchall()
+                try:
+                    rows = self._conn.execute(
+                        f"SELECT {','.join(_STORED)} FROM answers WHERE backend=? AND model=? AND template_version=? "
+                        f"AND prompt_sha256 IN ({marks})",
+                        (backend, model, template_version, *chunk),
+                    ).fetchall()
+                except sqlite3.DatabaseError as exc:
+                    raise self._corrupt(exc) from exc
                 for r in rows:
-                    row = _row(r)
+                    row = self._read(r)
                     # The hash is the key; the stored prompt guards against a (theoretical) collision.
                     if row.prompt == by_hash[row.prompt_sha256]:
                         out[row.prompt] = row
@@ -149,39 +210,70 @@ class CriticCache:
         """Insert all rows in one transaction; on any error nothing is written."""
         n = 0
         with self._lock:
-            self._conn.execute("BEGIN IMMEDIATE")
             try:
-                for row in rows:
-                    self._conn.execute(
-                        f"INSERT OR REPLACE INTO answers ({','.join(_COLUMNS)}) VALUES ({','.join('?' * len(_COLUMNS))})",
-                        _values(row),
-                    )
-                    n += 1
-                self._conn.execute("COMMIT")
-            except BaseException:
-                self._conn.execute("ROLLBACK")
-                raise
+                self._conn.execute("BEGIN IMMEDIATE")
+                try:
+                    for row in rows:
+                        self._conn.execute(
+                            f"INSERT OR REPLACE INTO answers ({','.join(_STORED)}) VALUES ({','.join('?' * len(_STORED))})",
+                            _stored(row),
+                        )
+                        n += 1
+                    self._conn.execute("COMMIT")
+                except BaseException:
+                    self._conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.DatabaseError as exc:
+                if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
+                    raise CacheError(f"critic cache {self.where} stayed locked by another process: {exc}") from exc
+                raise self._corrupt(exc) from exc
         return n
 
     def count(self) -> int:
         with self._lock:
-            return int(self._conn.execute("SELECT COUNT(*) FROM answers").fetchone()[0])
+            try:
+                return int(self._conn.execute("SELECT COUNT(*) FROM answers").fetchone()[0])
+            except sqlite3.DatabaseError as exc:
+                raise self._corrupt(exc) from exc
 
     def iter_rows(self) -> Iterator[CacheRow]:
+        """Every row, each verified against its checksum."""
         with self._lock:
-            rows = self._conn.execute(
-                f"SELECT {','.join(_COLUMNS)} FROM answers ORDER BY backend, model, template_version, prompt_sha256"
-            ).fetchall()
+            try:
+                rows = self._conn.execute(
+                    f"SELECT {','.join(_STORED)} FROM answers ORDER BY backend, model, template_version, prompt_sha256"
+                ).fetchall()
+            except sqlite3.DatabaseError as exc:
+                raise self._corrupt(exc) from exc
         for r in rows:
-            yield _row(r)
+            yield self._read(r)
+
+    def verify(self) -> int:
+        """Full check: ``PRAGMA integrity_check`` plus every row's checksum. Returns the row count."""
+        with self._lock:
+            try:
+                problems = [r[0] for r in self._conn.execute("PRAGMA integrity_check").fetchall()]
+            except sqlite3.DatabaseError as exc:
+                raise self._corrupt(exc) from exc
+        if problems != ["ok"]:
+            raise self._corrupt(f"PRAGMA integrity_check: {'; '.join(problems[:5])}")
+        n = 0
+        for row in self.iter_rows():
+            check_row(row, f"critic cache {self.where}")
+            n += 1
+        return n
 
     def export_jsonl(self, out_path: str | os.PathLike) -> int:
         n = 0
         tmp = Path(f"{out_path}.partial")
-        with tmp.open("w", encoding="utf-8") as fh:
-            for row in self.iter_rows():
-                fh.write(json.dumps(asdict(row), ensure_ascii=False, sort_keys=True) + "\n")
-                n += 1
+        try:
+            with tmp.open("w", encoding="utf-8") as fh:
+                for row in self.iter_rows():
+                    fh.write(json.dumps(asdict(row), ensure_ascii=False, sort_keys=True) + "\n")
+                    n += 1
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         tmp.replace(out_path)  # a crashed export never looks like a complete one
         return n
 
@@ -199,6 +291,7 @@ class CriticCache:
                     raise CacheError(f"{in_path}:{lineno}: not a critic cache row ({exc})") from exc
                 if row.prompt_sha256 != prompt_sha256(row.prompt):
                     raise CacheError(f"{in_path}:{lineno}: prompt_sha256 does not match the prompt")
+                check_row(row, f"{in_path}:{lineno}")
                 rows.append(row)
         before = self.count()
         with self._lock:
@@ -206,8 +299,8 @@ class CriticCache:
             try:
                 for row in rows:
                     self._conn.execute(
-                        f"INSERT OR IGNORE INTO answers ({','.join(_COLUMNS)}) VALUES ({','.join('?' * len(_COLUMNS))})",
-                        _values(row),
+                        f"INSERT OR IGNORE INTO answers ({','.join(_STORED)}) VALUES ({','.join('?' * len(_STORED))})",
+                        _stored(row),
                     )
                 self._conn.execute("COMMIT")
             except BaseException:
@@ -218,9 +311,16 @@ class CriticCache:
 
 
 def _values(row: CacheRow) -> tuple:
-    return (row.backend, row.model, row.template_version, row.prompt_sha256, row.prompt, row.raw_answer,
-            row.value, int(bool(row.parsed)), row.reason, int(row.tokens_in), int(row.tokens_out),
-            float(row.created_unix))
+    # Normalised to the types SQLite hands back (REAL, INTEGER), so the checksum of a row read back
+    # equals the checksum written.
+    return (str(row.backend), str(row.model), str(row.template_version), str(row.prompt_sha256), str(row.prompt),
+            str(row.raw_answer), None if row.value is None else float(row.value), int(bool(row.parsed)),
+            str(row.reason), int(row.tokens_in), int(row.tokens_out), float(row.created_unix))
+
+
+def _stored(row: CacheRow) -> tuple:
+    values = _values(row)
+    return (*values, row_checksum(values))
 
 
 def _row(r: tuple) -> CacheRow:

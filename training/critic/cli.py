@@ -3,6 +3,7 @@
     vias-critic cache export --cache runs/critic.sqlite critic_cache.jsonl
     vias-critic cache import --cache runs/critic.sqlite critic_cache.jsonl
     vias-critic cache info   --cache runs/critic.sqlite
+    vias-critic cache verify --cache runs/critic.sqlite
     vias-critic audit runs/my_run [--plot calibration.png] [--json audit.json]
     vias-critic demo --spec sim-noisy --mode v [--cache runs/demo.sqlite] [--log-dir runs/demo]
 """
@@ -15,6 +16,7 @@ import math
 import sys
 from collections import Counter
 from collections.abc import Sequence
+from pathlib import Path
 
 from vias.training.critic.backends import BackendConfigError
 from vias.training.critic.cache import CacheError, CriticCache
@@ -22,6 +24,9 @@ from vias.training.critic.templates import TemplateError
 
 
 def _cmd_cache(args: argparse.Namespace) -> int:
+    if args.action != "import" and not Path(args.cache).is_file():
+        # Opening would create an empty cache, and "0 rows" would hide a mistyped path.
+        raise FileNotFoundError(f"no critic cache at {args.cache}")
     with CriticCache(args.cache) as cache:
         if args.action == "export":
             n = cache.export_jsonl(args.file)
@@ -29,6 +34,9 @@ def _cmd_cache(args: argparse.Namespace) -> int:
         elif args.action == "import":
             added, present = cache.import_jsonl(args.file)
             print(f"imported {added} new rows into {args.cache} ({present} already present)")
+        elif args.action == "verify":
+            n = cache.verify()
+            print(f"{args.cache}: ok, {n} rows pass PRAGMA integrity_check and their checksums")
         else:
             counts = Counter((r.backend, r.model, r.template_version) for r in cache.iter_rows())
             print(f"{args.cache}: {sum(counts.values())} rows")
@@ -104,10 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     csub = c.add_subparsers(dest="action", required=True)
     for action, help_text in (("export", "write every row to a JSONL file"),
                               ("import", "add the rows of a JSONL export (existing keys are kept)"),
-                              ("info", "count rows per backend, model and template version")):
+                              ("info", "count rows per backend, model and template version"),
+                              ("verify", "check the whole file: SQLite integrity and every row's checksum")):
         ca = csub.add_parser(action, help=help_text)
         ca.add_argument("--cache", required=True, help="path of the SQLite cache file")
-        if action != "info":
+        if action in ("export", "import"):
             ca.add_argument("file", help="JSONL file to write (export) or read (import)")
         ca.set_defaults(func=_cmd_cache)
 
