@@ -52,6 +52,7 @@ class Request:
     body: dict
     system: str
     user: str
+    headers: dict[str, str] = field(default_factory=dict)  # lower-case names
 
 
 class FakeLLMServer:
@@ -61,6 +62,8 @@ class FakeLLMServer:
         self.script: list[Reply | Callable[[Request], Reply]] = []  # consumed first, then `default`
         self.default: Reply | Callable[[Request], Reply] = Reply()
         self._lock = threading.Lock()
+        self.in_flight = 0
+        self.max_in_flight = 0  # the most requests the server was handling at the same time
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -71,7 +74,8 @@ class FakeLLMServer:
                 try:
                     n = int(self.headers.get("content-length", 0))
                     body = json.loads(self.rfile.read(n) or b"{}")
-                    status, headers, payload = server._handle(self.path, body)
+                    status, headers, payload = server._handle(
+                        self.path, body, {k.lower(): v for k, v in self.headers.items()})
                     data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
                     self.send_response(status)
                     self.send_header("content-type", "application/json")
@@ -104,7 +108,17 @@ class FakeLLMServer:
             lines.append(f"{blocks[i]}: {corridor_truth(self.domain, blocks[i + 1]):.3f}")
         return "\n".join(lines)
 
-    def _handle(self, path: str, body: dict):
+    def _handle(self, path: str, body: dict, headers: dict[str, str]):
+        with self._lock:
+            self.in_flight += 1
+            self.max_in_flight = max(self.max_in_flight, self.in_flight)
+        try:
+            return self._respond(path, body, headers)
+        finally:
+            with self._lock:
+                self.in_flight -= 1
+
+    def _respond(self, path: str, body: dict, headers: dict[str, str]):
         if path.endswith("/chat/completions"):
             proto = "openai"
             system = next((m["content"] for m in body["messages"] if m["role"] == "system"), "")
@@ -118,7 +132,7 @@ class FakeLLMServer:
             user = body["contents"][-1]["parts"][0]["text"]
         else:
             return 404, {}, {"error": {"message": f"no route {path}"}}
-        req = Request(path, body, system, user)
+        req = Request(path, body, system, user, headers)
         with self._lock:
             self.requests.append(req)
             reply = self.script.pop(0) if self.script else self.default

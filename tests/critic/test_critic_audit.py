@@ -131,3 +131,34 @@ def test_console_script_demo_end_to_end(tmp_path):
     audit = subprocess.run([*cmd, "audit", str(tmp_path)], capture_output=True, text=True, env=env, timeout=60)
     assert audit.returncode == 0, audit.stderr
     assert "20 records" in audit.stdout
+
+
+def test_audit_of_a_ppo_style_run_without_observed_returns(tmp_path, capsys):
+    """vias_ppo.py logs f and V per step with write(...), never an observed return."""
+    rng = np.random.default_rng(3)
+    run = tmp_path / "ppo_run"
+    run.mkdir()
+    f = rng.uniform(0, 1, 300).astype(np.float32)
+    v = 5.0 * f.astype(float) - 2.0 + rng.normal(0, 0.05, 300)  # V in return units, not in [0, 1]
+    log = CriticLogWriter(run / "critic_log.jsonl", append=False)
+    for i in range(300):
+        log.write(64 * i, float(f[i]), learned_value=float(v[i]), cache_hit=i % 4 == 0, parsed=i % 50 != 0,
+                  backend="simulated:sim-noisy", tokens_in=0, tokens_out=0)
+    log.close()
+    png, js = tmp_path / "cal.png", tmp_path / "audit.json"
+    assert cli_main(["audit", str(run), "--plot", str(png), "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "300 records (300 with a learned value, 0 with an observed return)" in out
+    assert "no observed returns" in out and "cache hits: 25.0 %" in out and "parsed: 98.0 %" in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rep = json.loads(js.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert rep["corr_f_return_pearson"] is None and rep["corr_f_learned_pearson"] > 0.99
+    assert sum(b["n_learned"] for b in rep["bins"]) == 300 and sum(b["count"] for b in rep["bins"]) == 0
+    for b in rep["bins"]:
+        sel = (f >= b["lo"] - 1e-6) & ((f < b["hi"] - 1e-6) | (b["hi"] >= 1))
+        assert b["n_records"] == b["n_learned"] == sel.sum()
+        assert b["mean_learned"] == pytest.approx(v[sel].mean())
+        assert b["mean_f"] == pytest.approx(f[sel].mean(), abs=1e-6)
+    means = [b["mean_learned"] for b in rep["bins"]]
+    assert means == sorted(means)  # f and V agree in order bin by bin
+    assert rep["per_backend"]["simulated:sim-noisy"]["cost_usd"] == 0.0

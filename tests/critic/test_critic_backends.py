@@ -60,8 +60,18 @@ def test_request_is_the_logged_prompt_at_temperature_zero(provider, server, doma
         assert req.body["max_tokens"] == 24 + 12  # a custom base_url: the widely supported name
     elif provider == "gemini":
         assert req.body["generationConfig"]["temperature"] == 0 and "topK" not in req.body["generationConfig"]
-    else:  # anthropic 2.x has no sampling parameters; nothing is sent
+    else:  # a model after the Claude 3 family: no sampling parameter is sent (see the next test)
         assert "temperature" not in req.body and "top_k" not in req.body
+
+
+@pytest.mark.parametrize("model, temperature", [("claude-3-5-sonnet-latest", 0), ("claude-3-5-haiku-20241022", 0),
+                                                ("claude-sonnet-4-5", None)])
+def test_anthropic_claude_3_family_gets_temperature_zero_and_no_top_k(model, temperature, server, domain):
+    critic = make_critic(f"anthropic:{model}", domain, CriticMode.V, base_url=server.base_url("anthropic"), **FAST)
+    assert critic.evaluate(domain.items(CriticMode.V)[:2]).provenance[0].parsed
+    (req,) = server.requests
+    assert req.body["model"] == model and req.body.get("temperature") == temperature
+    assert "top_k" not in req.body and "top_p" not in req.body
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)
@@ -231,3 +241,30 @@ def test_llm_items_with_the_same_prompt_are_one_question(server, domain):
     res = critic.evaluate([CriticItem(CorridorState(3)), CriticItem(CorridorState(3)), CriticItem(CorridorState(4))])
     assert server.requests[0].user.count("Item ") == 2  # the duplicate was not sent
     assert res.values[0] == res.values[1] and [p.cache_hit for p in res.provenance] == [False, True, False]
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+@pytest.mark.parametrize("max_concurrency", [1, 3])
+def test_concurrency_is_bounded_by_config(provider, max_concurrency, server, domain):
+    server.default = Reply(sleep_s=0.15)  # long enough for requests to overlap if they are allowed to
+    critic = critic_for(provider, server, domain, CriticMode.Q, batch_size=2, max_concurrency=max_concurrency,
+                        timeout_s=5.0)
+    items = domain.items(CriticMode.Q)[:12]
+    res = critic.evaluate(items)
+    assert server.hits == 6 and all(p.parsed for p in res.provenance)
+    assert server.max_in_flight == max_concurrency  # reached, never exceeded
+    np.testing.assert_allclose(res.values, truths(domain, items, CriticMode.Q), atol=6e-4)
+
+
+@pytest.mark.parametrize("provider, env", [("openai", "OPENAI_API_KEY"), ("anthropic", "ANTHROPIC_API_KEY"),
+                                           ("gemini", "GEMINI_API_KEY"), ("gemini", "GOOGLE_API_KEY")])
+def test_key_is_read_from_the_environment(provider, env, server, domain, monkeypatch):
+    monkeypatch.setenv(env, "sk-from-env")
+    opts = {k: v for k, v in FAST.items() if k != "api_key"}
+    critic = make_critic(f"{provider}:{MODELS[provider]}", domain, CriticMode.V, base_url=server.base_url(provider),
+                         **opts)
+    assert critic.evaluate(domain.items(CriticMode.V)[:1]).provenance[0].parsed
+    h = server.requests[0].headers
+    # openai: Authorization: Bearer; anthropic 2.x: Authorization: Bearer (older: x-api-key); gemini: x-goog-api-key
+    sent = {h.get("authorization"), h.get("x-api-key"), h.get("x-goog-api-key")}
+    assert sent & {"Bearer sk-from-env", "sk-from-env"}

@@ -53,8 +53,11 @@ class CalibrationBin:
     lo: float
     hi: float
     count: int  # records with an observed return in this bin
-    mean_f: float
-    mean_return: float
+    mean_f: float  # over every record whose f falls in this bin
+    mean_return: float  # over the records with an observed return
+    n_records: int = 0  # every record whose f falls in this bin
+    n_learned: int = 0  # records with a learned value in this bin
+    mean_learned: float = math.nan  # the learner's own estimate, in its units (PPO's V is not in [0, 1])
 
 
 @dataclass
@@ -83,6 +86,11 @@ def _backend_price(backend: str) -> tuple[float, float] | None:
     return price_for(model)
 
 
+def _bin_of(f: np.ndarray) -> np.ndarray:
+    # The epsilon keeps 0.7 (stored as 0.69999999 by a float32 round trip) in the [0.7, 0.8) bin.
+    return np.clip(np.floor(np.asarray(f, dtype=float) * N_BINS + 1e-6).astype(int), 0, N_BINS - 1)
+
+
 def audit_records(records: list[dict[str, Any]]) -> AuditReport:
     if not records:
         raise ValueError("the critic log has no records")
@@ -92,14 +100,16 @@ def audit_records(records: list[dict[str, Any]]) -> AuditReport:
     lv_a, rt_a = np.array(lv).reshape(-1, 2), np.array(rt).reshape(-1, 2)
 
     bins = []
-    if len(rt_a):
-        # The epsilon keeps 0.7 (stored as 0.69999999 by a float32 round trip) in the [0.7, 0.8) bin.
-        idx = np.clip(np.floor(rt_a[:, 0] * N_BINS + 1e-6).astype(int), 0, N_BINS - 1)
+    f_bin, rt_bin, lv_bin = _bin_of(f), _bin_of(rt_a[:, 0]), _bin_of(lv_a[:, 0])
     for b in range(N_BINS):
-        sel = rt_a[idx == b] if len(rt_a) else rt_a
-        bins.append(CalibrationBin(b / N_BINS, (b + 1) / N_BINS, int(len(sel)),
-                                   float(sel[:, 0].mean()) if len(sel) else math.nan,
-                                   float(sel[:, 1].mean()) if len(sel) else math.nan))
+        sel_f, sel_rt, sel_lv = f[f_bin == b], rt_a[rt_bin == b], lv_a[lv_bin == b]
+        bins.append(CalibrationBin(
+            b / N_BINS, (b + 1) / N_BINS, int(len(sel_rt)),
+            float(sel_f.mean()) if len(sel_f) else math.nan,
+            float(sel_rt[:, 1].mean()) if len(sel_rt) else math.nan,
+            n_records=int(len(sel_f)), n_learned=int(len(sel_lv)),
+            mean_learned=float(sel_lv[:, 1].mean()) if len(sel_lv) else math.nan,
+        ))
 
     per_backend: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
     for r in records:
@@ -145,11 +155,16 @@ def format_report(rep: AuditReport) -> str:
         f"  learned value              {_fmt(rep.corr_f_learned_pearson):>7}   {_fmt(rep.corr_f_learned_spearman):>8}",
         f"  observed discounted return {_fmt(rep.corr_f_return_pearson):>7}   {_fmt(rep.corr_f_return_spearman):>8}",
         "",
-        "calibration (bins of f)   count   mean f   mean return",
+        "calibration (bins of f)  records   mean f   with return   mean return   mean learned value",
     ]
     for b in rep.bins:
-        lines.append(f"  [{b.lo:.1f}, {b.hi:.1f}{']' if b.hi >= 1 else ')'}            {b.count:>6}   "
-                     f"{_fmt(b.mean_f):>6}   {_fmt(b.mean_return):>11}")
+        lines.append(f"  [{b.lo:.1f}, {b.hi:.1f}{']' if b.hi >= 1 else ')'}             {b.n_records:>7}   "
+                     f"{_fmt(b.mean_f):>6}   {b.count:>11}   {_fmt(b.mean_return):>11}   {_fmt(b.mean_learned):>18}")
+    if rep.n_with_return == 0:
+        lines += ["", "no observed returns in this log (observed_return is null everywhere): agreement with the "
+                      "return is not available; f is compared with the learned value only"]
+    if rep.n_with_learned == 0:
+        lines += ["", "no learned values in this log: agreement with the learner is not available"]
     lines += [
         "",
         f"parsed: {100 * rep.parsed_fraction:.1f} %   cache hits: {100 * rep.cache_hit_fraction:.1f} %",
@@ -170,23 +185,29 @@ def plot_calibration(rep: AuditReport, records: list[dict[str, Any]], out_png: s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # Against the observed return where the log has one; otherwise against the learned value
+    # (a PPO run logs V but no per-state return).
+    use_return = rep.n_with_return > 0
+    key, label = ("observed_return", "observed discounted return") if use_return else ("learned_value", "learned value")
+    corr = rep.corr_f_return_pearson if use_return else rep.corr_f_learned_pearson
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(10, 4))
     centres = [(b.lo + b.hi) / 2 for b in rep.bins]
-    means = [b.mean_return for b in rep.bins]
-    ax0.bar(centres, [b.count for b in rep.bins], width=0.09, color="0.85", label="count")
+    means = [b.mean_return if use_return else b.mean_learned for b in rep.bins]
+    ax0.bar(centres, [b.count if use_return else b.n_learned for b in rep.bins], width=0.09, color="0.85",
+            label="count")
     ax0.set_xlabel("critic feedback f (bin)")
-    ax0.set_ylabel("records with a return")
+    ax0.set_ylabel(f"records with a {label}")
     ax0b = ax0.twinx()
-    ax0b.plot(centres, means, "o-", color="C0", label="mean observed return")
-    ax0b.set_ylabel("mean observed discounted return")
+    ax0b.plot(centres, means, "o-", color="C0", label=f"mean {label}")
+    ax0b.set_ylabel(f"mean {label}")
     ax0.set_title("calibration")
-    pts = [(float(r["f"]), float(r["observed_return"])) for r in records if r.get("observed_return") is not None]
+    pts = [(float(r["f"]), float(r[key])) for r in records if r.get(key) is not None]
     if pts:
         a = np.array(pts)
         ax1.scatter(a[:, 0], a[:, 1], s=6, alpha=0.4)
     ax1.set_xlabel("critic feedback f")
-    ax1.set_ylabel("observed discounted return")
-    ax1.set_title(f"f vs return (pearson {_fmt(rep.corr_f_return_pearson, '.2f')})")
+    ax1.set_ylabel(label)
+    ax1.set_title(f"f vs {label} (pearson {_fmt(corr, '.2f')})")
     fig.tight_layout()
     fig.savefig(out_png, dpi=100)
     plt.close(fig)

@@ -1,7 +1,11 @@
 """Anthropic Messages API.
 
-anthropic 2.x no longer accepts ``temperature`` or ``top_k`` on ``messages.create`` (the SDK
-removed them), so none is sent; repeat queries are made deterministic by the cache instead.
+anthropic >= 1.0 removed ``temperature``, ``top_p`` and ``top_k`` from ``messages.create``; its
+migration guide says to pass them through ``extra_body``, and the API still accepts them on models
+that support sampling options. The paper asks for temperature 0 and no top-k, so for the Claude 3
+family (3, 3.5, 3.7: the family the paper's era used) ``temperature: 0`` is sent in the body and
+``top_k`` never is. Newer models may reject sampling parameters, so for them none is sent; repeat
+queries are then made deterministic by the cache.
 """
 
 from __future__ import annotations
@@ -15,6 +19,14 @@ from vias.training.critic.backends import (
     require_package,
     resolve_key,
 )
+
+
+# Model-name prefixes that take a sampling temperature; they get temperature 0 (and no top_k).
+TEMPERATURE_ZERO_PREFIXES = ("claude-3",)
+
+
+def sampling_body(model: str) -> dict[str, float]:
+    return {"temperature": 0} if model.startswith(TEMPERATURE_ZERO_PREFIXES) else {}
 
 
 class AnthropicBackend:
@@ -36,6 +48,7 @@ class AnthropicBackend:
                 max_tokens=max_tokens,
                 system=system,
                 messages=[{"role": "user", "content": user}],
+                **({"extra_body": body} if (body := sampling_body(self.model)) else {}),
             )
         except anthropic.APIStatusError as exc:
             raise classify_status(exc.status_code, str(exc), exc.response.headers) from exc
