@@ -7,9 +7,9 @@ Observation (``Dict``)::
 
 Action: ``Discrete(n_actions)``, an index into ``world.actions`` (``<verb, arg0, arg1>``). An
 invalid action is allowed: it changes nothing, costs a step, and the next observation says why.
-Reward: 1 when every goal predicate holds (the episode terminates); with ``subgoal_reward > 0``,
-also ``subgoal_reward / n_goals`` for each predicate newly made true (and minus that when one is
-undone). Episodes truncate at the task's step limit. ``info["text"]`` is the observation text.
+Reward: ``1 - subgoal_reward`` when every goal predicate holds (the episode terminates), plus
+``subgoal_reward / n_goals`` for each predicate newly made true (minus that when one is undone), so
+the undiscounted return of a success is 1 whatever ``subgoal_reward`` is (0: purely sparse). Episodes truncate at the task's step limit. ``info["text"]`` is the observation text.
 
 Observation text, tokens and masks are cached per state, so stepping is mostly dictionary lookups.
 """
@@ -110,8 +110,8 @@ class HouseholdEnv(gym.Env):
         self.state, reason = w.apply(prev, a)
         self.t += 1
         success = reason == OK and w.is_goal(goal, self.state)
-        reward = 1.0 if success else 0.0
-        if self.subgoal_reward and reason == OK and not success:
+        reward = (1.0 - self.subgoal_reward) if success else 0.0
+        if self.subgoal_reward and reason == OK:
             reward += self.subgoal_reward * (w.n_satisfied(goal, self.state) - w.n_satisfied(goal, prev)) / len(goal)
         truncated = not success and self.t >= w.step_limit
         obs, info = self._obs(a, reason)

@@ -206,6 +206,38 @@ class World:
             return self.sample_episode(seed + 7919)
         return Episode(self.task, gi, goal, state, seed)
 
+    def random_state(self, rng: np.random.Generator) -> tuple[int, tuple]:
+        """(goal_index, state) drawn broadly, not by acting: any goal variant, objects on or in any
+        furniture or held, containers open or closed, switches on or off, the agent anywhere.
+        These are the "randomly generated observations" of value initialization; the goal may hold."""
+        gi = int(rng.integers(len(self.goals)))
+        goal_objs = {p.obj for p in self.goals[gi]}
+        supports = [(REL_ON, f) for f in self.furniture if self.surface[f]] + [
+            (REL_IN, f) for f in self.furniture if self.container[f]
+        ]
+        locs, held = [REL_NOWHERE] * len(self.smalls), []
+        for o in self.smalls:
+            if o not in goal_objs and rng.random() > self.distractor_p:
+                continue
+            u = rng.random()
+            if u < 0.2 and len(held) < HANDS:
+                held.append(o)
+                locs[self.small_slot[o]] = REL_HELD
+                continue
+            cands = self.placements[o] if u < 0.6 else supports
+            rel, parent = cands[int(rng.integers(len(cands)))]
+            locs[self.small_slot[o]] = parent * 4 + rel
+        open_mask = sum(1 << f for f in self.furniture if self.openable[f] and rng.random() < 0.4)
+        on_mask = sum(1 << f for f in self.furniture if self.switch[f] and rng.random() < 0.3)
+        room = int(rng.integers(self.n_rooms))
+        state = (room, NO_ENTITY, tuple(sorted(held)), tuple(locs), open_mask, on_mask)
+        near_choices = [x for x in self.room_furniture[room]] + [
+            o for o in self.smalls if o not in held and self.visible(state, o)
+        ]
+        if near_choices and rng.random() < 0.75:
+            state = (room, near_choices[int(rng.integers(len(near_choices)))], *state[2:])
+        return gi, state
+
     # --- queries on a state ----------------------------------------------------------------------
     def loc(self, state: tuple, o: int) -> tuple[int, int]:
         v = state[3][self.small_slot[o]]

@@ -1,0 +1,14 @@
+#!/usr/bin/env python
+"""Print the household text world's throughput (steps/s). Same as `vias-household bench`.
+
+    .venv/bin/python tools/bench_household.py --steps 100000
+"""
+
+import argparse
+
+from vias.training.household.bench import main
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--steps", type=int, default=100_000)
+    main(p.parse_args().steps)

@@ -1,0 +1,137 @@
+"""``vias-household``: train one agent, or run one of the seed paper's household experiments.
+
+    vias-household train --task setup_table --agent vias --total-steps 10000 --out results/household/one
+    vias-household fig3 --seeds 5 --workers 2          # TDQN, R Shaping, Q Shaping, VIAS on 3 tasks
+    vias-household fig4 --seeds 5 --workers 2          # VIAS vs w/o AS vs w/o VI (reuses fig3's VIAS runs)
+    vias-household table2 --seeds 3 --workers 2        # VIAS under sim-clean / sim-noisy / sim-poor (+ real LLMs if keys)
+    vias-household llm-policy --episodes 100           # LLM-as-policy vs the VIAS-trained policy
+    vias-household export --run results/household/runs/sim-noisy/setup_table/vias/seed0
+    vias-household bench                               # text-world steps/s
+
+Experiments are resumable: rerun the same command and completed runs are skipped. Outputs go under
+``--out`` (default results/household). The default critic ``sim-noisy`` is SIMULATED (privileged
+planner values plus noise), not an LLM.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+from dataclasses import dataclass, field
+from typing import Annotated
+
+import tyro
+
+from vias.training.household.experiments import Grid, fig3, fig4, llm_policy, table2
+from vias.training.household.train import Args, train
+from vias.training.household.world import TASKS
+
+
+@dataclass
+class ExperimentArgs:
+    out: str = "results/household"
+    """output root: runs/, critic_cache.sqlite and one folder per experiment"""
+    seeds: int = 5
+    """seeds per (task, agent); the paper used 10"""
+    workers: int = 1
+    """training processes in parallel (one torch thread each)"""
+    critic: str = "sim-noisy"
+    """critic spec (sim-* are SIMULATED)"""
+    tasks: tuple[str, ...] = TASKS
+    steps_scale: float = 1.0
+    """multiply each task's environment-step budget"""
+    set: tuple[str, ...] = ()
+    """extra train Args for every run, as key=value (e.g. --set eval_episodes=5 beta0=0.5)"""
+    force: bool = False
+    """rerun runs that are already complete"""
+
+    def grid(self) -> Grid:
+        overrides = {}
+        for kv in self.set:
+            k, _, v = kv.partition("=")
+            try:
+                overrides[k] = ast.literal_eval(v)
+            except (ValueError, SyntaxError):
+                overrides[k] = v
+        return Grid(out=self.out, tasks=tuple(self.tasks), seeds=self.seeds, critic=self.critic,
+                    workers=self.workers, steps_scale=self.steps_scale, overrides=overrides, force=self.force)
+
+
+@dataclass
+class Table2Args(ExperimentArgs):
+    seeds: int = 3
+    critics: tuple[str, ...] = ()
+    """critic specs to compare (default: real LLMs whose API key is set, then sim-clean, sim-noisy, sim-poor)"""
+
+
+@dataclass
+class PolicyArgs(ExperimentArgs):
+    episodes: int = 100
+    """episodes per task for each policy"""
+    chooser: str | None = None
+    """LLM-as-policy backend (default: the same spec as --critic)"""
+
+
+@dataclass
+class ExportArgs:
+    run: str
+    """a run directory holding model.pt and result.json"""
+    out: str | None = None
+    """output folder (default: <run>/export)"""
+
+
+@dataclass
+class BenchArgs:
+    steps: int = 100_000
+    """environment steps per task"""
+
+
+def main(argv: list[str] | None = None) -> None:
+    cmd = tyro.extras.subcommand_cli_from_dict(
+        {
+            "train": Args,
+            "fig3": ExperimentArgs,
+            "fig4": ExperimentArgs,
+            "table2": Table2Args,
+            "llm-policy": PolicyArgs,
+            "export": ExportArgs,
+            "bench": BenchArgs,
+        },
+        args=argv,
+        description=__doc__,
+        prog="vias-household",
+    )
+    _dispatch(cmd, argv)
+
+
+def _dispatch(cmd, argv) -> None:
+    name = _subcommand(argv)
+    if isinstance(cmd, Args):
+        res = train(cmd, progress=lambda s, n: print(f"step {s}/{n}", flush=True))
+        res.pop("model")
+        print(json.dumps({k: v for k, v in res.items() if k not in ("curve", "args")}, indent=1))
+    elif isinstance(cmd, Table2Args):
+        table2(cmd.grid(), list(cmd.critics) or None)
+    elif isinstance(cmd, PolicyArgs):
+        llm_policy(cmd.grid(), cmd.episodes, cmd.chooser)
+    elif isinstance(cmd, ExperimentArgs):
+        (fig3 if name == "fig3" else fig4)(cmd.grid())
+    elif isinstance(cmd, ExportArgs):
+        from vias.training.household.export import export_run  # noqa: PLC0415
+
+        print(json.dumps(export_run(cmd.run, cmd.out), indent=1))
+    elif isinstance(cmd, BenchArgs):
+        from vias.training.household.bench import main as bench  # noqa: PLC0415
+
+        bench(cmd.steps)
+
+
+def _subcommand(argv) -> str:
+    import sys  # noqa: PLC0415
+
+    args = sys.argv[1:] if argv is None else argv
+    return next((a for a in args if not a.startswith("-")), "")
+
+
+__all__ = ["main"]
+_ = (Annotated, field)

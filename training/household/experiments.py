@@ -1,0 +1,443 @@
+"""The seed paper's household experiments: Fig 3, Fig 4, Table II and LLM-as-policy.
+
+Each experiment is a grid of training runs (task x agent x seed [x critic]). A run lives in its own
+directory ``<out>/runs/<critic>/<task>/<agent>/seed<k>/`` and is complete once ``result.json`` is
+there, so an interrupted experiment resumes where it stopped and experiments share runs (Fig 4
+reuses Fig 3's VIAS runs; Table II reuses the default critic's). Runs go to a process pool
+(``--workers``), one torch thread each. Every experiment writes a CSV, a PNG and a markdown table
+under ``<out>/<experiment>/``.
+
+Every ``sim-*`` critic is SIMULATED: values computed by the world's planner from privileged
+simulator state, passed through the noise model of vias.training.critic. It is not an LLM.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from vias.training.household.train import Args, steps_to
+from vias.training.household.world import TASKS
+
+TASK_TITLES = {"setup_table": "Setup Table", "prepare_food": "Prepare Food", "turn_on_tv": "Turn on TV"}
+AGENT_LABELS = {"tdqn": "TDQN", "rshape": "R Shaping", "qshape": "Q Shaping", "vias": "VIAS",
+                "vias_no_as": "VIAS w/o AS", "vias_no_vi": "VIAS w/o VI"}
+# Environment-step budgets per task (chosen so Fig 3 fits the time budget; see README).
+TASK_STEPS = {"setup_table": 10_000, "prepare_food": 15_000, "turn_on_tv": 20_000}
+REAL_BACKENDS = {  # used in Table II only when the key is in the environment
+    "OPENAI_API_KEY": "openai:gpt-4o",
+    "GEMINI_API_KEY": "gemini:gemini-1.5-pro",
+    "ANTHROPIC_API_KEY": "anthropic:claude-3-5-sonnet-latest",
+}
+SIM_CRITICS = ("sim-clean", "sim-noisy", "sim-poor")
+
+
+@dataclass
+class Grid:
+    out: str = "results/household"
+    tasks: tuple[str, ...] = TASKS
+    seeds: int = 5
+    critic: str = "sim-noisy"
+    workers: int = 1
+    steps_scale: float = 1.0
+    """multiply every task's step budget (smoke tests use a tiny value)"""
+    overrides: dict = field(default_factory=dict)
+    """extra Args fields for every run (e.g. {"eval_episodes": 2})"""
+    force: bool = False
+
+
+def critic_dirname(spec: str) -> str:
+    return spec.replace(":", "_").replace("/", "_")
+
+
+def run_dir(grid: Grid, critic: str, task: str, agent: str, seed: int) -> Path:
+    return Path(grid.out) / "runs" / critic_dirname(critic) / task / agent / f"seed{seed}"
+
+
+def run_args(grid: Grid, critic: str, task: str, agent: str, seed: int) -> Args:
+    steps = max(1, int(TASK_STEPS[task] * grid.steps_scale))
+    args = Args(task=task, agent=agent, seed=seed, total_steps=steps, critic=critic,
+                critic_cache=str(Path(grid.out) / "critic_cache.sqlite"),
+                out=str(run_dir(grid, critic, task, agent, seed)))
+    return replace(args, **grid.overrides)
+
+
+def _run_one(args_dict: dict) -> dict:
+    from vias.training.household.train import train  # noqa: PLC0415 - imported in the worker process
+
+    res = train(Args(**args_dict))
+    res.pop("model", None)
+    return res
+
+
+def _same_config(a: dict, b: dict) -> bool:
+    ignore = {"out", "critic_cache"}
+    return {k: v for k, v in a.items() if k not in ignore} == {k: v for k, v in b.items() if k not in ignore}
+
+
+def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callable[[str], None] = print) -> list[dict]:
+    """Run every (critic, task, agent, seed) job not already complete; return all results."""
+    from tqdm import tqdm  # noqa: PLC0415
+
+    todo, results = [], {}
+    for job in jobs:
+        args = run_args(grid, *job)
+        done = Path(args.out) / "result.json"
+        if done.exists() and not grid.force:
+            res = json.loads(done.read_text())
+            if not _same_config(res["args"], asdict(args)):
+                raise SystemExit(f"{done} was made with other settings; pass --force or another --out")
+            results[job] = res
+        else:
+            todo.append((job, args))
+    log(f"{len(jobs)} runs: {len(results)} complete, {len(todo)} to do, {grid.workers} worker(s)")
+    if todo:
+        t0 = time.perf_counter()
+        bar = tqdm(total=len(todo), desc="runs", unit="run", dynamic_ncols=True)
+        if grid.workers <= 1:
+            for job, args in todo:
+                results[job] = _run_one(asdict(args))
+                bar.set_postfix_str(_short(results[job]))
+                bar.update()
+        else:
+            with ProcessPoolExecutor(max_workers=grid.workers) as pool:
+                futs = {pool.submit(_run_one, asdict(args)): job for job, args in todo}
+                pending = set(futs)
+                while pending:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for fu in finished:
+                        results[futs[fu]] = fu.result()
+                        bar.set_postfix_str(_short(results[futs[fu]]))
+                        bar.update()
+        bar.close()
+        log(f"ran {len(todo)} runs in {time.perf_counter() - t0:.0f} s")
+    return [results[j] for j in jobs]
+
+
+def _short(res: dict) -> str:
+    return f"{res['task']}/{res['agent']}/s{res['seed']}: final {res['final_success']:.2f} ({res['wall_s']:.0f}s)"
+
+
+# --- aggregation --------------------------------------------------------------------------------
+def curves_table(results: list[dict], key: Callable[[dict], str]) -> dict[tuple[str, str], dict]:
+    """(task, label) -> steps, per-seed success matrix, mean, std, per-seed steps to 0.9."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["task"], key(r)), []).append(r)
+    out = {}
+    for (task, label), rs in groups.items():
+        steps = [row["step"] for row in rs[0]["curve"]]
+        mat = np.array([[row["success_rate"] for row in r["curve"]] for r in rs])
+        mean = mat.mean(0)
+        out[(task, label)] = {
+            "steps": steps, "success": mat, "mean": mean, "std": mat.std(0),
+            "seed_steps_to_0.9": [r["steps_to_0.9"] for r in rs],
+            "mean_curve_steps_to_0.9": next((s for s, m in zip(steps, mean) if m >= 0.9), None),
+            "final": np.array([r.get("final_success_100", r["final_success"]) for r in rs]),
+            "wall_s": float(sum(r["wall_s"] for r in rs)), "n": len(rs),
+            "critic": rs[0]["critic"],
+        }
+    return out
+
+
+def write_curves_csv(path: Path, table: dict) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["task", "agent", "step", "success_mean", "success_std", "n_seeds"])
+        for (task, label), t in table.items():
+            for i, s in enumerate(t["steps"]):
+                w.writerow([task, label, s, f"{t['mean'][i]:.4f}", f"{t['std'][i]:.4f}", t["n"]])
+
+
+def plot_curves(path: Path, table: dict, labels: Sequence[str], title: str, note: str) -> None:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    tasks = [t for t in TASKS if any(k[0] == t for k in table)]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.6 * len(tasks), 3.6), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for label in labels:
+            t = table.get((task, label))
+            if t is None:
+                continue
+            x = np.array(t["steps"]) / 1000
+            ax.plot(x, t["mean"], label=label, lw=1.8)
+            ax.fill_between(x, np.clip(t["mean"] - t["std"], 0, 1), np.clip(t["mean"] + t["std"], 0, 1), alpha=0.18)
+        ax.set_title(TASK_TITLES[task])
+        ax.set_xlabel("environment steps (x1000)")
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success rate (10 greedy episodes)")
+    axes[0][-1].legend(loc="lower right", fontsize=8)
+    fig.suptitle(title, fontsize=11)
+    fig.text(0.5, 0.005, note, ha="center", fontsize=7.5, style="italic")
+    fig.tight_layout(rect=(0, 0.04, 1, 0.96))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _fmt_steps(seed_steps: list, total: int) -> str:
+    reached = [s for s in seed_steps if s is not None]
+    if not reached:
+        return f"never (> {total})"
+    txt = f"{np.mean(reached):.0f}"
+    return txt if len(reached) == len(seed_steps) else f"{txt} ({len(reached)}/{len(seed_steps)} seeds)"
+
+
+def curves_markdown(table: dict, labels: Sequence[str], baseline: str | None, critic_note: str) -> str:
+    lines = [critic_note, "",
+             "| task | agent | final success (100 ep.) | mean-curve steps to 0.9 | per-seed steps to 0.9 (mean) | seeds |",
+             "|---|---|---|---|---|---|"]
+    ratios = []
+    for task in TASKS:
+        for label in labels:
+            t = table.get((task, label))
+            if t is None:
+                continue
+            total = t["steps"][-1]
+            mc = t["mean_curve_steps_to_0.9"]
+            lines.append(f"| {TASK_TITLES[task]} | {label} | {t['final'].mean():.2f} ± {t['final'].std():.2f} | "
+                         f"{mc if mc is not None else f'never (> {total})'} | "
+                         f"{_fmt_steps(t['seed_steps_to_0.9'], total)} | {t['n']} |")
+        if baseline and (task, "VIAS") in table and (task, baseline) in table:
+            v, b = table[(task, "VIAS")]["mean_curve_steps_to_0.9"], table[(task, baseline)]["mean_curve_steps_to_0.9"]
+            total = table[(task, baseline)]["steps"][-1]
+            if v is None:
+                ratios.append(f"| {TASK_TITLES[task]} | VIAS never reached 0.9 | | |")
+            elif b is None:
+                ratios.append(f"| {TASK_TITLES[task]} | {v} | never (> {total}) | < {v / total:.2f} (bound) |")
+            else:
+                ratios.append(f"| {TASK_TITLES[task]} | {v} | {b} | {v / b:.2f} |" if b else
+                              f"| {TASK_TITLES[task]} | {v} | {b} | n/a |")
+    if ratios:
+        lines += ["", f"Steps to reach 0.9 success on the mean curve, VIAS vs {baseline} (target ratio <= 1/3):", "",
+                  f"| task | VIAS steps | {baseline} steps | ratio |", "|---|---|---|---|"] + ratios
+    return "\n".join(lines) + "\n"
+
+
+def critic_note(spec: str) -> str:
+    if spec.startswith("sim") or spec == "simulated":
+        return (f"Critic: `{spec}`, a SIMULATED critic (planner values from privileged simulator state, plus the "
+                f"preset's noise), not GPT-4o and not any LLM.")
+    return f"Critic: `{spec}` (real LLM backend)."
+
+
+def curve_experiment(name: str, grid: Grid, agents: Sequence[str], baseline: str | None, title: str) -> dict:
+    jobs = [(grid.critic, task, agent, seed) for task in grid.tasks for agent in agents for seed in range(grid.seeds)]
+    t0 = time.perf_counter()
+    results = run_grid(grid, jobs)
+    wall = time.perf_counter() - t0
+    table = curves_table(results, key=lambda r: AGENT_LABELS[r["agent"]])
+    out = Path(grid.out) / name
+    out.mkdir(parents=True, exist_ok=True)
+    labels = [AGENT_LABELS[a] for a in agents]
+    note = critic_note(grid.critic)
+    write_curves_csv(out / f"{name}.csv", table)
+    plot_curves(out / f"{name}.png", table, labels, f"{title}: mean ± std over {grid.seeds} seeds", note)
+    md = curves_markdown(table, labels, AGENT_LABELS.get(baseline) if baseline else None, note)
+    run_s = sum(r["wall_s"] for r in results)
+    md += (f"\nWall time of this invocation: {wall:.0f} s with {grid.workers} worker(s) "
+           f"(sum of run wall times: {run_s:.0f} s; runs already complete were not rerun).\n")
+    (out / f"{name}.md").write_text(md)
+    print(md)
+    return {"table": table, "wall_s": wall, "results": results}
+
+
+def fig3(grid: Grid) -> dict:
+    return curve_experiment("fig3", grid, ("tdqn", "rshape", "qshape", "vias"), "tdqn",
+                            "Fig 3: success rate vs environment steps")
+
+
+def fig4(grid: Grid) -> dict:
+    return curve_experiment("fig4", grid, ("vias", "vias_no_as", "vias_no_vi"), None,
+                            "Fig 4: ablation, VIAS vs w/o AS vs w/o VI")
+
+
+def table2_critics(include_real: bool = True) -> list[str]:
+    specs = list(SIM_CRITICS)
+    if include_real:
+        specs = [spec for key, spec in REAL_BACKENDS.items() if os.environ.get(key)] + specs
+    return specs
+
+
+def table2(grid: Grid, critics: Sequence[str] | None = None) -> dict:
+    critics = list(critics or table2_critics())
+    jobs = [(c, task, "vias", seed) for c in critics for task in grid.tasks for seed in range(grid.seeds)]
+    t0 = time.perf_counter()
+    results = run_grid(grid, jobs)
+    by = {}
+    for (c, task, _, _), r in zip(jobs, results):
+        by.setdefault((task, c), []).append(r.get("final_success_100", r["final_success"]))
+    out = Path(grid.out) / "table2"
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "table2.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["task", "critic", "simulated", "success_mean", "success_std", "n_seeds"])
+        for (task, c), v in by.items():
+            w.writerow([task, c, c.startswith("sim"), f"{np.mean(v):.4f}", f"{np.std(v):.4f}", len(v)])
+    head = " | ".join(f"`{c}`" + (" (SIMULATED)" if c.startswith("sim") else "") for c in critics)
+    lines = ["Final success rate of VIAS (greedy, 100 evaluation episodes at the end of training), mean ± std over "
+             f"{grid.seeds} seeds. Every `sim-*` column is a SIMULATED critic (planner values from privileged "
+             "state plus noise of increasing strength: clean < noisy < poor), not an LLM."
+             + ("" if any(not c.startswith("sim") for c in critics) else
+                " No LLM API key was present, so no real-LLM column was run."), "",
+             f"| task | {head} |", "|---|" + "---|" * len(critics)]
+    for task in grid.tasks:
+        cells = [f"{np.mean(by[(task, c)]):.2f} ± {np.std(by[(task, c)]):.2f}" for c in critics]
+        lines.append(f"| {TASK_TITLES[task]} | " + " | ".join(cells) + " |")
+    md = "\n".join(lines) + f"\n\nWall time of this invocation: {time.perf_counter() - t0:.0f} s.\n"
+    (out / "table2.md").write_text(md)
+    _plot_table2(out / "table2.png", by, grid.tasks, critics)
+    print(md)
+    return {"by": by}
+
+
+def _plot_table2(path: Path, by: dict, tasks: Sequence[str], critics: Sequence[str]) -> None:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    width = 0.8 / len(critics)
+    for k, c in enumerate(critics):
+        m = [np.mean(by[(t, c)]) for t in tasks]
+        s = [np.std(by[(t, c)]) for t in tasks]
+        ax.bar(np.arange(len(tasks)) + k * width, m, width, yerr=s, capsize=3,
+               label=c + (" (simulated)" if c.startswith("sim") else ""))
+    ax.set_xticks(np.arange(len(tasks)) + width * (len(critics) - 1) / 2, [TASK_TITLES[t] for t in tasks])
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("VIAS final success")
+    ax.set_title("Table II: VIAS under different critics (sim-* are SIMULATED, not LLMs)", fontsize=9)
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --- LLM as policy ------------------------------------------------------------------------------
+POLICY_SEED_BASE = 2_000_000
+
+
+def llm_policy(grid: Grid, episodes: int = 100, chooser_spec: str | None = None) -> dict:
+    """The critic backend prompted to pick the action directly vs the VIAS-trained TDQN policy
+    (the seed-k VIAS runs of Fig 3), on the same ``episodes`` episodes per task."""
+    import torch  # noqa: PLC0415
+
+    from vias.training.critic import make_action_chooser  # noqa: PLC0415
+    from vias.training.household.domain import HouseholdDomain  # noqa: PLC0415
+    from vias.training.household.env import HouseholdEnv  # noqa: PLC0415
+    from vias.training.household.train import greedy_action, seed_everything  # noqa: PLC0415
+    from vias.training.tdqn import make_tdqn  # noqa: PLC0415
+
+    spec = chooser_spec or grid.critic
+    seed_everything(0)
+    rows = []
+    for task in grid.tasks:
+        domain = HouseholdDomain(task)
+        env = HouseholdEnv(task)
+        chooser = make_action_chooser(spec, domain, seed=0, cache_path=str(Path(grid.out) / "critic_cache.sqlite"))
+        stats = {"success": [], "steps": [], "oscillation": 0}
+        for i in range(episodes):
+            obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
+            history = []
+            for t in range(1, env.world.step_limit + 1):
+                cands = [int(a) for a in np.flatnonzero(obs["action_mask"])]
+                k, _prov = chooser.choose(env.last_snapshot, cands)
+                a = cands[k] if 0 <= k < len(cands) else cands[0]
+                history.append(a)
+                obs, _, term, trunc, _ = env.step(a)
+                if term or trunc:
+                    break
+            stats["success"].append(bool(term))
+            stats["steps"].append(t)
+            stats["oscillation"] += (not term) and len(history) >= 4 and history[-1] == history[-3] and history[-2] == history[-4]
+        rows.append(_policy_row(task, f"LLM-as-policy ({spec})", stats))
+        # VIAS-trained policies, one per available seed
+        vstats = {"success": [], "steps": [], "oscillation": 0}
+        n_models = 0
+        for seed in range(grid.seeds):
+            path = run_dir(grid, grid.critic, task, "vias", seed) / "model.pt"
+            if not path.exists():
+                continue
+            n_models += 1
+            q = make_tdqn(env.world, env.tokenizer, json.loads((path.parent / "result.json").read_text())["args"]["hidden"])
+            q.load_state_dict(torch.load(path, weights_only=True))
+            q.eval()
+            for i in range(episodes):
+                obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
+                for t in range(1, env.world.step_limit + 1):
+                    obs, _, term, trunc, _ = env.step(greedy_action(q, obs["tokens"], obs["action_mask"]))
+                    if term or trunc:
+                        break
+                vstats["success"].append(bool(term))
+                vstats["steps"].append(t)
+        if n_models:
+            rows.append(_policy_row(task, f"VIAS-trained TDQN ({n_models} seeds)", vstats))
+    out = Path(grid.out) / "llm_policy"
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "llm_policy.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    note = critic_note(spec).replace("Critic:", "Chooser:")
+    lines = [note + " The simulated chooser takes the argmax of the simulated critic's noisy Q values over the "
+             "valid actions; it has no memory of earlier steps.", "",
+             f"{episodes} episodes per task (same episodes for both policies); steps are averaged over all "
+             "episodes, failures count the step limit.", "",
+             "| task | policy | success rate | avg steps (all) | avg steps (successes) | failures ending in an A-B-A-B loop |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {TASK_TITLES[r['task']]} | {r['policy']} | {r['success_rate']:.2f} | {r['avg_steps']:.1f} ± "
+                     f"{r['std_steps']:.1f} | {r['avg_steps_success']} | {r['oscillating_failures']} |")
+    md = "\n".join(lines) + "\n"
+    (out / "llm_policy.md").write_text(md)
+    _plot_policy(out / "llm_policy.png", rows)
+    print(md)
+    return {"rows": rows}
+
+
+def _policy_row(task: str, policy: str, st: dict) -> dict:
+    succ = np.array(st["success"], bool)
+    steps = np.array(st["steps"], float)
+    return {"task": task, "policy": policy, "episodes": len(succ), "success_rate": float(succ.mean()),
+            "avg_steps": float(steps.mean()), "std_steps": float(steps.std()),
+            "avg_steps_success": f"{steps[succ].mean():.1f}" if succ.any() else "-",
+            "oscillating_failures": int(st["oscillation"])}
+
+
+def _plot_policy(path: Path, rows: list[dict]) -> None:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    kinds = ["LLM", "VIAS"]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for k, kind in enumerate(kinds):
+        sel = {r["task"]: r for r in rows if r["policy"].startswith(kind)}
+        x = np.arange(len(tasks)) + k * 0.38
+        axes[0].bar(x, [sel[t]["success_rate"] if t in sel else 0 for t in tasks], 0.38,
+                    label=next((r["policy"] for r in rows if r["policy"].startswith(kind)), kind))
+        axes[1].bar(x, [sel[t]["avg_steps"] if t in sel else 0 for t in tasks], 0.38,
+                    yerr=[sel[t]["std_steps"] if t in sel else 0 for t in tasks], capsize=3)
+    for ax, yl in zip(axes, ("success rate", "avg steps per episode")):
+        ax.set_xticks(np.arange(len(tasks)) + 0.19, [TASK_TITLES[t] for t in tasks], fontsize=8)
+        ax.set_ylabel(yl)
+    axes[0].set_ylim(0, 1.05)
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle("LLM-as-policy (SIMULATED chooser) vs VIAS-trained policy", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

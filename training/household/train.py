@@ -1,0 +1,398 @@
+"""One training run on one household task: Template-DQN with or without critic feedback.
+
+Reads top to bottom: arguments, seeding, env and critic, value initialization (VI), the learning
+loop with adaptive shaping (AS), evaluation. Every agent of the paper's household experiments is
+this file with a different ``--agent``:
+
+    tdqn        plain Template-DQN
+    rshape      R Shaping: critic V values as a potential, r + lam * (gamma * phi(o') - phi(o))
+    qshape      Q Shaping: critic Q values cut into two categories (f >= threshold -> 1, else 0),
+                pulled on only in early learning
+    vias        VI + AS
+    vias_no_as  VI only
+    vias_no_vi  AS only
+
+VI (seed paper eq. 1): D0 = |D0| (o, a) pairs from randomly generated observations (world states
+drawn at random, not reached by acting, so they cost no environment steps, as in the paper),
+labelled by the critic; Q is pre-trained on mean((f - Q(o, a))^2).
+AS: every M environment steps the critic is asked about the executed action; the replay buffer
+stores (o, a, r, o', f) and the loss is
+
+    mean((y - Q(o, a))^2) + beta_t * mean_{f known}((f - Q(o, a))^2),   y = r + gamma * max_a' Q_target(o', a')
+
+the least-squares form of the paper's update Q <- Q + alpha * TD + beta * (f - Q), with beta_t
+decaying (``beta_schedule``).
+
+The critic is whatever ``--critic`` names; the experiment defaults are SIMULATED critics
+(privileged planner values plus seeded noise, see vias.training.critic), not an LLM.
+
+    vias-household train --task setup_table --agent vias --total-steps 10000
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import random
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from vias.training.critic import CriticItem, CriticMode
+from vias.training.household.domain import HouseholdDomain
+from vias.training.household.env import HouseholdEnv, Snapshot
+from vias.training.household.world import OK
+from vias.training.tdqn import ReplayBuffer, beta_schedule, linear_schedule, make_tdqn, masked_q
+
+AGENTS = ("tdqn", "rshape", "qshape", "vias", "vias_no_as", "vias_no_vi")
+Agent = Literal["tdqn", "rshape", "qshape", "vias", "vias_no_as", "vias_no_vi"]
+Task = Literal["setup_table", "prepare_food", "turn_on_tv"]
+EVAL_SEED_BASE = 1_000_000  # evaluation episodes are the same for every agent and run seed
+FINAL_SEED_BASE = 3_000_000  # the 100 final-evaluation episodes (not the curve's, not LLM-as-policy's)
+
+
+@dataclass
+class Args:
+    task: Task = "setup_table"
+    """household task"""
+    agent: Agent = "vias"
+    """which learner (see module docstring)"""
+    seed: int = 0
+    """seeds python, numpy, torch, the training episodes and the critic's noise"""
+    total_steps: int = 15000
+    """environment steps"""
+    critic: str = "sim-noisy"
+    """critic spec for make_critic: sim-clean | sim-noisy | sim-poor | openai:<model> | ... (sim-* are SIMULATED)"""
+    critic_cache: str | None = None
+    """SQLite answer cache shared across runs (None: in-memory for this run)"""
+    out: str | None = None
+    """run directory: curve.csv, result.json, model.pt, critic_log.jsonl"""
+
+    # Template-DQN
+    hidden: int = 128
+    lr: float = 5e-4
+    gamma: float = 0.9
+    batch_size: int = 32
+    buffer_size: int = 20000
+    learning_starts: int = 500
+    train_freq: int = 1
+    target_update: int = 500
+    """environment steps between target-network syncs"""
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    exploration_fraction: float = 0.3
+    """fraction of total_steps over which epsilon decays linearly"""
+    subgoal_reward: float = 0.0
+    """extra reward per newly satisfied goal predicate (0: sparse reward, 1 only at the goal)"""
+    max_grad_norm: float = 10.0
+
+    # evaluation (seed paper: every 1,000 steps, 10 greedy episodes)
+    eval_every: int = 1000
+    eval_episodes: int = 10
+    final_eval_episodes: int = 100
+    """greedy episodes after training (Table II, LLM-as-policy comparison), distinct from the curve's episodes"""
+
+    # VI
+    d0_size: int = 3000
+    """|D0|: (o, a) pairs labelled by the critic before learning"""
+    d0_actions_per_obs: int = 6
+    """valid actions labelled per random observation"""
+    vi_updates: int = 1500
+    """pre-training gradient steps on D0"""
+    vi_eps_start: float = 0.3
+    """initial epsilon for agents with VI: exploration starts from the warm-started Q"""
+
+    # AS
+    as_every: int = 2
+    """M: query the critic about the executed action every M environment steps (all critic agents)"""
+    beta0: float = 1.0
+    beta_schedule: Literal["exp", "linear", "const"] = "exp"
+    beta_half_life: int = 4000
+    """exp schedule: beta halves every this many environment steps"""
+    beta_duration: int = 10000
+    """linear schedule: beta reaches 0 after this many environment steps"""
+
+    # baselines
+    rshape_scale: float = 1.0
+    """R Shaping: lam in r + lam * (gamma * phi(o') - phi(o))"""
+    qshape_threshold: float = 0.5
+    """Q Shaping: f >= threshold is the positive category (target 1), else negative (target 0)"""
+    qshape_beta: float = 1.0
+    qshape_fraction: float = 0.3
+    """Q Shaping is applied during this fraction of total_steps"""
+    critic_batch: int = 16
+    """critic items per request"""
+
+
+def uses_vi(agent: str) -> bool:
+    return agent in ("vias", "vias_no_as")
+
+
+def uses_as(agent: str) -> bool:
+    return agent in ("vias", "vias_no_vi")
+
+
+def critic_mode(agent: str) -> CriticMode | None:
+    if agent == "tdqn":
+        return None
+    return CriticMode.V if agent == "rshape" else CriticMode.Q
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.set_num_threads(1)  # CPU kernels are then sequential and deterministic (tested)
+
+
+def greedy_action(q_net, tokens: np.ndarray, mask: np.ndarray) -> int:
+    with torch.no_grad():
+        q = q_net(torch.from_numpy(np.array(tokens, np.int64))[None])
+        return int(masked_q(q, torch.from_numpy(np.array(mask, bool))[None]).argmax(1))
+
+
+def evaluate(q_net, env: HouseholdEnv, n_episodes: int, seed_base: int = EVAL_SEED_BASE) -> tuple[float, float]:
+    """Success rate and mean episode length of the greedy policy (epsilon 0) on fixed episodes."""
+    wins, lengths = 0, []
+    for i in range(n_episodes):
+        obs, _ = env.reset(options={"episode_seed": seed_base + i})
+        for t in range(1, env.world.step_limit + 1):
+            obs, _, term, trunc, _ = env.step(greedy_action(q_net, obs["tokens"], obs["action_mask"]))
+            if term or trunc:
+                break
+        wins += bool(term)
+        lengths.append(t)
+    return wins / n_episodes, float(np.mean(lengths))
+
+
+def build_d0(env: HouseholdEnv, n_pairs: int, per_obs: int, rng: np.random.Generator):
+    """The unlabelled part of D0: randomly generated observations (``World.random_state``: objects,
+    doors, switches and the agent placed at random, not reached by acting) and, for each, up to
+    ``per_obs`` random valid actions."""
+    w = env.world
+    items, tokens = [], []
+    while len(items) < n_pairs:
+        goal_index, state = w.random_state(rng)
+        if w.is_goal(w.goals[goal_index], state):
+            continue
+        snap = Snapshot(w.task, goal_index, state)
+        tok = env.encode(snap)[0]
+        valid = w.valid_actions(state)
+        for a in rng.choice(valid, size=min(per_obs, len(valid)), replace=False):
+            items.append(CriticItem(snap, int(a)))
+            tokens.append(tok)
+    return items[:n_pairs], np.stack(tokens[:n_pairs])
+
+
+def pretrain_q(q_net, optimizer, tokens: np.ndarray, actions: np.ndarray, f: np.ndarray, updates: int,
+               batch_size: int, rng: np.random.Generator) -> tuple[float, float]:
+    """VI: minimise mean((f - Q(o, a))^2) over D0. Returns the D0 MSE before and after."""
+    tok_t, act_t, f_t = torch.from_numpy(tokens.astype(np.int64)), torch.from_numpy(actions), torch.from_numpy(f)
+
+    def d0_mse() -> float:
+        with torch.no_grad():
+            return float(((q_net(tok_t).gather(1, act_t[:, None])[:, 0] - f_t) ** 2).mean())
+
+    before = d0_mse()
+    for _ in range(updates):
+        idx = torch.from_numpy(rng.integers(len(f), size=batch_size))
+        q_sa = q_net(tok_t[idx]).gather(1, act_t[idx, None])[:, 0]
+        loss = F.mse_loss(q_sa, f_t[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return before, d0_mse()
+
+
+def as_loss(q_sa: torch.Tensor, f: torch.Tensor, beta: float) -> torch.Tensor:
+    """beta * mean over items with a critic value of (f - Q)^2 (0 when none has one)."""
+    has_f = ~torch.isnan(f)
+    if beta == 0.0 or not bool(has_f.any()):
+        return q_sa.new_zeros(())
+    return beta * ((torch.where(has_f, f, q_sa) - q_sa) ** 2).sum() / has_f.sum()
+
+
+def shaped_reward(reward: torch.Tensor, phi: torch.Tensor, phi_next: torch.Tensor, done: torch.Tensor,
+                  gamma: float, scale: float) -> torch.Tensor:
+    """R Shaping: r + scale * (gamma * phi(o') - phi(o)), phi(terminal) = 0; r where phi is unknown."""
+    known = ~(torch.isnan(phi) | torch.isnan(phi_next))
+    bonus = scale * (gamma * (1.0 - done) * torch.nan_to_num(phi_next) - torch.nan_to_num(phi))
+    return reward + torch.where(known, bonus, torch.zeros_like(bonus))
+
+
+def steps_to(curve: list[dict], threshold: float = 0.9) -> int | None:
+    """First evaluation step whose success rate reaches ``threshold`` (None: never)."""
+    return next((row["step"] for row in curve if row["success_rate"] >= threshold), None)
+
+
+def train(args: Args, critic=None, progress=None) -> dict:
+    """Run one training; returns the result dict (also written to ``args.out`` when set).
+
+    ``critic`` replaces ``make_critic(args.critic, ...)`` (tests pass a small double); ``progress``
+    is called with (step, total) after every evaluation.
+    """
+    t_start = time.perf_counter()
+    seed_everything(args.seed)
+    rng = np.random.default_rng([args.seed, 1])
+    out = Path(args.out) if args.out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+
+    env = HouseholdEnv(args.task, subgoal_reward=args.subgoal_reward)
+    eval_env = HouseholdEnv(args.task, tokenizer=env.tokenizer)
+    world = env.world
+    domain = HouseholdDomain(args.task, gamma=args.gamma)
+
+    mode = critic_mode(args.agent)
+    log = None
+    if mode is not None and critic is None:
+        from vias.training.critic import make_critic  # noqa: PLC0415
+
+        critic = make_critic(args.critic, domain, mode, seed=args.seed, cache_path=args.critic_cache,
+                             batch_size=args.critic_batch)
+    if mode is not None and out:
+        from vias.training.critic import CriticLogWriter  # noqa: PLC0415
+
+        log = CriticLogWriter(out, append=False)
+
+    q_net = make_tdqn(world, env.tokenizer, args.hidden)
+    optimizer = torch.optim.Adam(q_net.parameters(), lr=args.lr, foreach=True)
+    rb = ReplayBuffer(args.buffer_size, env.observation_space["tokens"].shape, world.n_actions, args.seed)
+
+    # --- VI: value initialization from critic-labelled random observations -----------------------
+    vi = {}
+    if uses_vi(args.agent):
+        items, d0_tokens = build_d0(env, args.d0_size, args.d0_actions_per_obs, rng)
+        result = critic.evaluate(items)
+        d0_actions = np.array([it.action for it in items], np.int64)
+        before, after = pretrain_q(q_net, optimizer, d0_tokens, d0_actions, result.values, args.vi_updates,
+                                   args.batch_size, rng)
+        vi = {"d0_size": len(items), "d0_mse_before": before, "d0_mse_after": after,
+              "d0_invalid": int(sum(not p.parsed for p in result.provenance))}
+        if log:
+            log.write_result(0, result)
+    target_net = copy.deepcopy(q_net)
+
+    # --- learning loop ---------------------------------------------------------------------------
+    eps_start = args.vi_eps_start if uses_vi(args.agent) else args.eps_start
+    eps_steps = int(args.exploration_fraction * args.total_steps)
+    pending: list[tuple[int, CriticItem, CriticItem | None]] = []  # (replay slot, item, item for o')
+
+    def flush(step: int) -> None:
+        if not pending:
+            return
+        if mode is CriticMode.V:  # R shaping: potentials of o and o' in one request
+            items = [it for _, a, b in pending for it in (a, b)]
+            vals = critic.evaluate(items)
+            for k, (slot, _, _) in enumerate(pending):
+                rb.f[slot], rb.aux[slot] = vals.values[2 * k], vals.values[2 * k + 1]
+            if log:
+                log.write_result(step, vals)
+        else:
+            res = critic.evaluate([it for _, it, _ in pending])
+            slots = np.array([s for s, _, _ in pending])
+            rb.f[slots] = res.values
+            if log:
+                with torch.no_grad():
+                    learned = q_net(torch.from_numpy(rb.obs[slots].astype(np.int64)))
+                    learned = learned.gather(1, torch.from_numpy(rb.action[slots])[:, None])[:, 0].tolist()
+                log.write_result(step, res, learned_values=learned)
+        pending.clear()
+
+    curve = []
+
+    def record(step: int) -> None:
+        success, length = evaluate(q_net, eval_env, args.eval_episodes)
+        curve.append({"step": step, "success_rate": success, "avg_steps": length,
+                      "epsilon": linear_schedule(eps_start, args.eps_end, eps_steps, step),
+                      "beta": beta_now(step), "wall_s": round(time.perf_counter() - t_start, 2)})
+        if progress:
+            progress(step, args.total_steps)
+
+    def beta_now(step: int) -> float:
+        if not uses_as(args.agent):
+            return 0.0
+        return beta_schedule(args.beta_schedule, args.beta0, step, half_life=args.beta_half_life,
+                             duration=args.beta_duration)
+
+    record(0)
+    obs, _ = env.reset(seed=args.seed)
+    episodes, successes = 0, 0
+    for step in range(1, args.total_steps + 1):
+        eps = linear_schedule(eps_start, args.eps_end, eps_steps, step)
+        if rng.random() < eps:
+            valid = np.flatnonzero(obs["action_mask"])
+            action = int(valid[rng.integers(len(valid))])
+        else:
+            action = greedy_action(q_net, obs["tokens"], obs["action_mask"])
+        snap = env.last_snapshot
+        next_obs, reward, term, trunc, _ = env.step(action)
+        slot = rb.add(obs["tokens"], action, reward, next_obs["tokens"], term, next_obs["action_mask"])
+        if mode is not None and step % args.as_every == 0:
+            nxt = CriticItem(env.last_snapshot) if mode is CriticMode.V else None
+            pending.append((slot, CriticItem(snap) if mode is CriticMode.V else CriticItem(snap, action), nxt))
+            if len(pending) >= args.critic_batch:
+                flush(step)
+        obs = next_obs
+        if term or trunc:
+            episodes += 1
+            successes += bool(term)
+            obs, _ = env.reset()
+
+        if step > args.learning_starts and step % args.train_freq == 0:
+            b = rb.sample(args.batch_size)
+            reward_t = b["reward"]
+            if args.agent == "rshape":
+                reward_t = shaped_reward(reward_t, b["f"], b["aux"], b["done"], args.gamma, args.rshape_scale)
+            with torch.no_grad():
+                q_next = masked_q(target_net(b["next_obs"]), b["next_mask"]).max(1).values
+                y = reward_t + args.gamma * (1.0 - b["done"]) * q_next
+            q_sa = q_net(b["obs"]).gather(1, b["action"][:, None])[:, 0]
+            loss = F.mse_loss(q_sa, y)
+            if uses_as(args.agent):
+                loss = loss + as_loss(q_sa, b["f"], beta_now(step))
+            elif args.agent == "qshape" and step < args.qshape_fraction * args.total_steps:
+                label = torch.where(torch.isnan(b["f"]), b["f"], (b["f"] >= args.qshape_threshold).float())
+                loss = loss + as_loss(q_sa, label, args.qshape_beta)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(q_net.parameters(), args.max_grad_norm)
+            optimizer.step()
+        if step % args.target_update == 0:
+            target_net.load_state_dict(q_net.state_dict())
+        if step % args.eval_every == 0:
+            flush(step)
+            record(step)
+    flush(args.total_steps)
+    final_success, final_steps = evaluate(q_net, eval_env, args.final_eval_episodes, seed_base=FINAL_SEED_BASE)
+
+    stats = critic.stats() if critic is not None else {}
+    result = {
+        "task": args.task, "agent": args.agent, "seed": args.seed,
+        "critic": getattr(critic, "backend_name", None) if critic is not None else None,
+        "critic_simulated": bool(critic is not None and str(getattr(critic, "backend_name", "")).startswith("sim")),
+        "final_success": curve[-1]["success_rate"], "final_success_100": final_success,
+        "final_avg_steps_100": final_steps, "best_success": max(r["success_rate"] for r in curve),
+        "steps_to_0.9": steps_to(curve), "train_episodes": episodes, "train_successes": successes,
+        "wall_s": round(time.perf_counter() - t_start, 2), "vi": vi, "critic_stats": stats,
+        "args": asdict(args), "curve": curve,
+    }
+    if log:
+        log.close() if hasattr(log, "close") else None
+    if out:
+        torch.save(q_net.state_dict(), out / "model.pt")
+        with (out / "curve.csv").open("w", newline="") as fh:
+            wr = csv.DictWriter(fh, fieldnames=list(curve[0]))
+            wr.writeheader()
+            wr.writerows(curve)
+        tmp = out / "result.json.tmp"
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(out / "result.json")  # written last and atomically: its presence marks the run complete
+    result["model"] = q_net
+    return result
