@@ -41,7 +41,7 @@ def test_batched_success_parses_each_item(provider, server, domain):
     assert all(p.parsed and not p.cache_hit for p in res.provenance)
     assert all(p.backend == f"{provider}:{MODELS[provider]}" for p in res.provenance)
     s = critic.stats()
-    assert (s["queries"], s["backend_calls"], s["retries"], s["invalid"]) == (20, 3, 0, 0)
+    assert (s["queries"], s["backend_calls"], s["retries"], s["invalid"], s["simulated"]) == (20, 3, 0, 0, 0.0)
     assert (s["tokens_in"], s["tokens_out"]) == (300, 30)  # the fake server reports 100 / 10 per request
     assert sum(p.tokens_in for p in res.provenance) == 300
     assert s["cost_usd"] == pytest.approx((300 * 2.0 + 30 * 8.0) / 1e6)
@@ -268,3 +268,29 @@ def test_key_is_read_from_the_environment(provider, env, server, domain, monkeyp
     # openai: Authorization: Bearer; anthropic 2.x: Authorization: Bearer (older: x-api-key); gemini: x-goog-api-key
     sent = {h.get("authorization"), h.get("x-api-key"), h.get("x-goog-api-key")}
     assert sent & {"Bearer sk-from-env", "sk-from-env"}
+
+
+def test_a_custom_endpoint_does_not_share_cache_rows_with_the_vendor_api(domain, tmp_path, monkeypatch):
+    """A local server that serves a model under the name "gpt-4o" must not answer for api.openai.com."""
+    from critic_fakes import FakeLLMServer
+
+    path = tmp_path / "c.sqlite"
+    items = domain.items(CriticMode.V)[:4]
+    local, other = FakeLLMServer(domain), FakeLLMServer(domain)
+    try:
+        critic_for("openai", local, domain, cache_path=path).evaluate(items)
+        assert local.hits == 1
+        again = critic_for("openai", local, domain, cache_path=path)
+        again.evaluate(items)
+        assert local.hits == 1 and again.stats()["cache_hits"] == 4  # same endpoint: shared
+        elsewhere = critic_for("openai", other, domain, cache_path=path)
+        elsewhere.evaluate(items)
+        assert other.hits == 1 and elsewhere.stats()["cache_hits"] == 0  # another endpoint: asked again
+    finally:
+        local.close()
+        other.close()
+    from vias.training.critic import CriticCache
+
+    with CriticCache(path) as cache:
+        backends = {r.backend for r in cache.iter_rows()}
+    assert backends == {f"openai@{local.base_url('openai')}", f"openai@{other.base_url('openai')}"}

@@ -172,3 +172,17 @@ def test_states_that_read_alike_keep_their_own_simulated_values(tmp_path):
     clean = make_critic("sim-clean", d, CriticMode.V).evaluate(items)
     np.testing.assert_allclose(clean.values, truth(d, items, CriticMode.V), atol=0.005 + 1e-6)
     assert len({p.prompt for p in clean.provenance}) == 2  # ...although there are only two prompts
+
+
+def test_simulated_critic_says_so_in_logs_summary_and_stats(domain, caplog):
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="vias.training.critic"):
+        critic = make_critic("sim-poor", domain, CriticMode.V, seed=2)
+    assert any("sim-poor" in r.getMessage() and "SIMULATED" in r.getMessage() and "not an LLM" in r.getMessage()
+               for r in caplog.records)
+    critic.evaluate(domain.items(CriticMode.V))
+    assert "SIMULATED critic" in critic.summary_table() and "not an LLM" in critic.summary_table()
+    assert critic.stats()["simulated"] == 1.0 and critic.counters.rerun_scalars()["critic/simulated"] == 1.0
+    for p in critic.evaluate(domain.items(CriticMode.V)).provenance:
+        assert p.backend == "simulated:sim-poor" and p.model.startswith("simulated(")

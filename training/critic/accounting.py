@@ -79,6 +79,10 @@ class CriticStats:
                 setattr(self, name, getattr(self, name) + delta)
 
     @property
+    def simulated(self) -> bool:
+        return self.backend.startswith("simulated")
+
+    @property
     def cost_usd(self) -> float:
         return estimate_cost_usd(self.price_per_mtok_usd, self.tokens_in, self.tokens_out)
 
@@ -88,6 +92,7 @@ class CriticStats:
             d = {name: float(getattr(self, name)) for name in self.COUNTERS}
         d["cost_usd"] = self.cost_usd
         d["cost_known"] = float(self.price_per_mtok_usd is not None)
+        d["simulated"] = float(self.simulated)  # 1: not an LLM (so a Rerun log says so too)
         d["cache_hit_rate"] = d["cache_hits"] / d["queries"] if d["queries"] else 0.0
         d["invalid_rate"] = d["invalid"] / d["queries"] if d["queries"] else 0.0
         return d
@@ -115,7 +120,10 @@ class CriticStats:
             ("estimated cost", f"${d['cost_usd']:.4f}"),
         ]
         width = max(len(k) for k, _ in rows)
-        lines = [f"critic summary ({self.backend})", "-" * (width + 30)]
+        lines = [f"critic summary ({self.backend})"]
+        if self.simulated:
+            lines.append("SIMULATED critic: privileged simulator state through a noise model, not an LLM")
+        lines.append("-" * (width + 30))
         lines += [f"{k.ljust(width)}  {v}" for k, v in rows]
         return "\n".join(lines)
 

@@ -112,7 +112,10 @@ class LLMAnswerer:
     def __init__(self, backend: ChatBackend, policy: RetryPolicy, stats: CriticStats, seed: int,
                  max_tokens_base: int = 24, max_tokens_per_item: int = 12):
         self.backend, self.policy, self.stats, self.seed = backend, policy, stats, int(seed)
-        self.cache_backend = backend.provider
+        # A custom endpoint (a local vLLM / Ollama server, a proxy) is another backend for the
+        # cache: a local model served under the name "gpt-4o" must not answer for the real one.
+        endpoint = getattr(backend, "endpoint", None)
+        self.cache_backend = backend.provider if not endpoint else f"{backend.provider}@{endpoint.rstrip('/')}"
         self.cache_model = backend.model
         self.max_tokens_base, self.max_tokens_per_item = max_tokens_base, max_tokens_per_item
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
@@ -18,6 +19,8 @@ from vias.training.critic.critic import (
 )
 from vias.training.critic.noise import NOISE_FIELDS, PRESETS, NoiseModel
 from vias.training.critic.retry import RetryPolicy
+
+log = logging.getLogger("vias.training.critic")
 
 PROVIDERS = ("openai", "anthropic", "gemini")
 LLM_OVERRIDES = ("api_key", "base_url", "timeout_s", "max_retries", "backoff_base_s", "backoff_max_s",
@@ -41,6 +44,11 @@ def _simulated_setup(spec: str, overrides: dict[str, Any]) -> tuple[NoiseModel, 
     noise = NoiseModel(**{**{f: getattr(base, f) for f in NOISE_FIELDS}, **overrides})
     changed = ",".join(f"{k}={overrides[k]:g}" for k in sorted(overrides))
     return noise, f"simulated:{spec}({changed})"
+
+
+def _announce_simulated(name: str, what: str, domain: CriticDomain, mode: CriticMode | None, seed: int) -> None:
+    log.info("%s %s%s, domain %s, seed %d: SIMULATED, answers from privileged simulator state through a noise "
+             "model; it is not an LLM", what, name, "" if mode is None else f" ({mode.value} mode)", domain.name, seed)
 
 
 def _llm_setup(spec: str, overrides: dict[str, Any]):
@@ -95,10 +103,13 @@ def make_critic(
         stats = CriticStats(backend=name, price_per_mtok_usd=(0.0, 0.0))
         answerer = SimulatedAnswerer(domain, mode, noise, seed, name, stats)
         model = f"simulated({noise.describe()})"
+        _announce_simulated(name, "critic", domain, mode, seed)
     else:
         backend, policy, stats = _llm_setup(spec, overrides)
         name, model = spec, backend.model
         answerer = LLMAnswerer(backend, policy, stats, seed)
+        log.info("critic %s (%s mode, domain %s): a real LLM backend; paid queries are cached at %s",
+                 name, mode.value, domain.name, cache_path or "memory only")
     return PromptCritic(domain, mode, answerer, backend_name=name, model=model, cache=CriticCache(cache_path),
                         stats=stats, batch_size=batch_size, max_concurrency=max_concurrency)
 
@@ -115,6 +126,7 @@ def make_action_chooser(
     if spec in PRESETS or spec == "simulated":
         noise, name = _simulated_setup(spec, overrides)
         stats = CriticStats(backend=name, price_per_mtok_usd=(0.0, 0.0))
+        _announce_simulated(name, "action chooser", domain, None, seed)
         return SimulatedActionChooser(domain, noise, seed, name, backend_name=name,
                                       model=f"simulated({noise.describe()})", cache=CriticCache(cache_path),
                                       stats=stats)

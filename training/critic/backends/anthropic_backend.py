@@ -36,6 +36,7 @@ class AnthropicBackend:
         anthropic = require_package(spec, "anthropic", "anthropic")
         self._anthropic = anthropic
         self.model = model
+        self.endpoint = options.base_url or None  # None: the vendor's own API
         api_key = resolve_key(spec, options.api_key, ("ANTHROPIC_API_KEY",))
         kwargs = {"base_url": options.base_url} if options.base_url else {}
         self._client = anthropic.Anthropic(api_key=api_key, timeout=options.timeout_s, max_retries=0, **kwargs)

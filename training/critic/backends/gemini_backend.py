@@ -23,6 +23,7 @@ class GeminiBackend:
         self._errors = errors
         self._types = types
         self.model = model
+        self.endpoint = options.base_url or None  # None: the vendor's own API
         api_key = resolve_key(spec, options.api_key, ("GEMINI_API_KEY", "GOOGLE_API_KEY"))
         http_options = types.HttpOptions(
             base_url=options.base_url,

@@ -25,6 +25,7 @@ class OpenAIBackend:
         self._openai = openai
         self.model = model
         self.base_url = options.base_url or os.environ.get("OPENAI_BASE_URL") or None
+        self.endpoint = self.base_url  # None: api.openai.com
         if self.base_url and not (options.api_key or os.environ.get("OPENAI_API_KEY")):
             api_key = LOCAL_SERVER_KEY
         else:
