@@ -33,7 +33,8 @@ def test_writer_records_provenance_fields(domain, tmp_path):
     assert log.path == tmp_path / "run" / "critic_log.jsonl"
     recs = read_critic_log(tmp_path / "run")
     assert len(recs) == 10 and set(recs[0]) == {"step", "f", "learned_value", "observed_return", "cache_hit",
-                                                "parsed", "backend", "tokens_in", "tokens_out"}
+                                                "parsed", "backend", "tokens_in", "tokens_out", "prompt_sha256",
+                                                "template_version"}
     assert [r["f"] for r in recs] == [p.value for p in res.provenance]
     assert [r["parsed"] for r in recs] == [p.parsed for p in res.provenance]
     assert recs[0]["backend"] == "simulated:sim-poor" and recs[0]["step"] == 5
@@ -162,3 +163,33 @@ def test_audit_of_a_ppo_style_run_without_observed_returns(tmp_path, capsys):
     means = [b["mean_learned"] for b in rep["bins"]]
     assert means == sorted(means)  # f and V agree in order bin by bin
     assert rep["per_backend"]["simulated:sim-noisy"]["cost_usd"] == 0.0
+
+
+def test_every_logged_value_names_a_recoverable_prompt(domain, tmp_path):
+    """The exact prompt behind a logged value comes back after the run, without any cache file."""
+    from vias.training.critic import TEMPLATE_VERSION, read_prompts
+
+    critic = make_critic("sim-noisy", domain, CriticMode.Q, seed=1)  # in-memory cache only
+    items = domain.items(CriticMode.Q)
+    res = critic.evaluate(items)
+    with CriticLogWriter(tmp_path / "run") as log:
+        log.write_result(0, res)
+        log.write_result(1, critic.evaluate(items))  # the same prompts again: not stored twice
+        log.write(2, 0.5, prompt="a prompt of another shape")
+        log.write(3, 0.5)  # no prompt given: the record simply has none
+    recs = read_critic_log(tmp_path / "run")
+    prompts = read_prompts(tmp_path / "run")
+    assert len(prompts) == 21
+    for rec, prov in zip(recs[:20], res.provenance):
+        assert prompts[rec["prompt_sha256"]] == prov.prompt and rec["template_version"] == TEMPLATE_VERSION
+    assert [r["prompt_sha256"] for r in recs[20:40]] == [r["prompt_sha256"] for r in recs[:20]]
+    assert prompts[recs[40]["prompt_sha256"]] == "a prompt of another shape" and "prompt_sha256" not in recs[41]
+    sidecar = (tmp_path / "run" / "critic_prompts.jsonl").read_text()
+    assert sidecar.count("Three annotated examples") == 1  # the shared system part is stored once
+    assert audit_path(tmp_path / "run").n_with_prompt == 41
+    # a damaged sidecar entry is dropped, never returned as the wrong text
+    lines = sidecar.splitlines()
+    entry = json.loads(lines[1])
+    entry["user"] = entry["user"].replace("cell", "celI")
+    (tmp_path / "run" / "critic_prompts.jsonl").write_text("\n".join([lines[0], json.dumps(entry), *lines[2:]]) + "\n")
+    assert entry["prompt_sha256"] not in read_prompts(tmp_path / "run") and len(read_prompts(tmp_path / "run")) == 20

@@ -28,7 +28,7 @@ from vias.training.critic.base import (
 from vias.training.critic.cache import CacheError, CriticCache
 from vias.training.critic.critic import FALLBACK_INDEX, PromptCritic
 from vias.training.critic.factory import make_action_chooser, make_critic
-from vias.training.critic.log import CriticLogWriter, read_critic_log
+from vias.training.critic.log import CriticLogWriter, read_critic_log, read_prompts
 from vias.training.critic.noise import PRESETS, NoiseModel
 from vias.training.critic.parsing import parse_batch, parse_choice, parse_value
 from vias.training.critic.prompts import DomainError
@@ -42,5 +42,5 @@ __all__ = [
     "CriticDomain", "CriticItem", "CriticLogWriter", "CriticMode", "CriticResult", "CriticStats", "DomainError",
     "FewShotExample", "NoiseModel", "PromptCritic", "Provenance", "TemplateError", "estimate_cost_usd",
     "make_action_chooser", "make_critic", "parse_batch", "parse_choice", "parse_value", "price_for",
-    "read_critic_log",
+    "read_critic_log", "read_prompts",
 ]

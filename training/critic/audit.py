@@ -74,6 +74,7 @@ class AuditReport:
     bins: list[CalibrationBin] = field(default_factory=list)
     per_backend: dict[str, dict[str, float]] = field(default_factory=dict)
     total_cost_usd: float = 0.0
+    n_with_prompt: int = 0  # records that name their prompt (prompt_sha256; texts in critic_prompts*.jsonl)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -135,6 +136,7 @@ def audit_records(records: list[dict[str, Any]]) -> AuditReport:
         parsed_fraction=float(np.mean([bool(r.get("parsed", True)) for r in records])),
         cache_hit_fraction=float(np.mean([bool(r.get("cache_hit", False)) for r in records])),
         bins=bins, per_backend={k: dict(v) for k, v in per_backend.items()}, total_cost_usd=total,
+        n_with_prompt=sum(1 for r in records if r.get("prompt_sha256")),
     )
 
 
@@ -167,7 +169,8 @@ def format_report(rep: AuditReport) -> str:
         lines += ["", "no learned values in this log: agreement with the learner is not available"]
     lines += [
         "",
-        f"parsed: {100 * rep.parsed_fraction:.1f} %   cache hits: {100 * rep.cache_hit_fraction:.1f} %",
+        f"parsed: {100 * rep.parsed_fraction:.1f} %   cache hits: {100 * rep.cache_hit_fraction:.1f} %   "
+        f"records with a recoverable prompt: {rep.n_with_prompt}",
         "",
         "backend                         records   hits   invalid   tokens in   tokens out   est. cost",
     ]

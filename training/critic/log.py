@@ -13,12 +13,21 @@ Format: JSON Lines, one object per critic value used in training, file name ``cr
     backend          str    e.g. "simulated:sim-noisy", "openai:gpt-4o"
     tokens_in        int    this item's share of the request's prompt tokens
     tokens_out       int    this item's share of the answer tokens
+    prompt_sha256    str    (when the provenance or the prompt is given) sha256 of the exact prompt
+    template_version str    (likewise) the prompt templates' version
+
+The prompt texts themselves go, once each, to a sidecar ``critic_prompts.jsonl`` next to the log
+(``critic_log_x.jsonl`` gets ``critic_prompts_x.jsonl``). The shared system part of a prompt is
+stored once (``{"system_sha256", "system"}``), each prompt as ``{"prompt_sha256", "system_sha256",
+"user"}``, so every logged value's exact prompt can be recovered after the run, even without a
+cache file, at a few hundred bytes per distinct item. :func:`read_prompts` rebuilds the texts.
 
 Unknown extra fields are kept by the reader and ignored by the audit.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -29,7 +38,22 @@ from typing import Any
 from vias.training.critic.base import CriticResult, Provenance
 
 LOG_FILENAME = "critic_log.jsonl"
+PROMPTS_FILENAME = "critic_prompts.jsonl"
 FIELDS = ("step", "f", "learned_value", "observed_return", "cache_hit", "parsed", "backend", "tokens_in", "tokens_out")
+_SYSTEM, _USER = "[system]\n", "\n\n[user]\n"  # the shape of prompts.join_prompt
+
+
+def _sha(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def prompts_path_for(log_path: str | os.PathLike) -> Path:
+    """The prompt sidecar of a log file: critic_log.jsonl -> critic_prompts.jsonl."""
+    log_path = Path(log_path)
+    name = log_path.name
+    if name.startswith("critic_log"):
+        return log_path.with_name("critic_prompts" + name[len("critic_log"):])
+    return log_path.with_name(log_path.stem + ".prompts.jsonl")
 
 
 def _num(x: Any) -> float | None:
@@ -51,11 +75,41 @@ class CriticLogWriter:
             path = path / LOG_FILENAME
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
+        self.prompts_path = prompts_path_for(path)
         self._fh = path.open("a" if append else "w", encoding="utf-8", buffering=1)
+        self._seen: set[str] = set()  # hashes already in the sidecar
+        self._pfh = None
+        if append and self.prompts_path.is_file():
+            for rec in _iter_jsonl(self.prompts_path):
+                self._seen.add(rec.get("prompt_sha256") or rec.get("system_sha256") or "")
+        elif not append:
+            self.prompts_path.unlink(missing_ok=True)
+
+    def _record_prompt(self, prompt: str) -> str:
+        """Put ``prompt`` in the sidecar (once) and return its sha256."""
+        sha = _sha(prompt)
+        if sha in self._seen:
+            return sha
+        if self._pfh is None:
+            self._pfh = self.prompts_path.open("a", encoding="utf-8", buffering=1)
+        system, sep, user = prompt.partition(_USER)
+        if sep and system.startswith(_SYSTEM):  # join_prompt's shape: store the shared system part once
+            system = system[len(_SYSTEM):]
+            sys_sha = _sha(system)
+            if sys_sha not in self._seen:
+                self._pfh.write(json.dumps({"system_sha256": sys_sha, "system": system}) + "\n")
+                self._seen.add(sys_sha)
+            self._pfh.write(json.dumps({"prompt_sha256": sha, "system_sha256": sys_sha, "user": user}) + "\n")
+        else:
+            self._pfh.write(json.dumps({"prompt_sha256": sha, "prompt": prompt}) + "\n")
+        self._seen.add(sha)
+        return sha
 
     def write(self, step: int, f: float, *, learned_value: float | None = None, observed_return: float | None = None,
               provenance: Provenance | None = None, cache_hit: bool | None = None, parsed: bool | None = None,
-              backend: str | None = None, tokens_in: int | None = None, tokens_out: int | None = None) -> None:
+              backend: str | None = None, tokens_in: int | None = None, tokens_out: int | None = None,
+              prompt: str | None = None) -> None:
+        """One record. Pass ``provenance`` (or at least ``prompt``) to make the value's prompt recoverable."""
         p = provenance
         record = {
             "step": int(step),
@@ -68,6 +122,12 @@ class CriticLogWriter:
             "tokens_in": int(tokens_in if tokens_in is not None else (p.tokens_in if p else 0)),
             "tokens_out": int(tokens_out if tokens_out is not None else (p.tokens_out if p else 0)),
         }
+        prompt = prompt if prompt is not None else (p.prompt if p else None)
+        if prompt is not None:
+            # The prompt goes to the sidecar before the record that points at it.
+            record["prompt_sha256"] = self._record_prompt(prompt)
+            if p is not None:
+                record["template_version"] = p.template_version
         self._fh.write(json.dumps(record) + "\n")
 
     def write_result(self, step: int, result: CriticResult, *, learned_values: Sequence[float] | None = None,
@@ -87,12 +147,48 @@ class CriticLogWriter:
 
     def close(self) -> None:
         self._fh.close()
+        if self._pfh is not None:
+            self._pfh.close()
 
     def __enter__(self) -> CriticLogWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _iter_jsonl(file: Path) -> Iterator[dict[str, Any]]:
+    with file.open(encoding="utf-8") as fh:
+        for line in fh:
+            if line.strip():
+                try:
+                    yield json.loads(line)
+                except json.JSONDecodeError:  # a run killed mid-line; the record pointing here was not written
+                    continue
+
+
+def read_prompts(path: str | os.PathLike) -> dict[str, str]:
+    """``{prompt_sha256: exact prompt}`` from the prompt sidecars of a log file or a run directory."""
+    path = Path(path)
+    files = [prompts_path_for(path)] if path.is_file() else sorted(path.rglob("critic_prompts*.jsonl"))
+    files += sorted(path.rglob("*.prompts.jsonl")) if path.is_dir() else []
+    systems: dict[str, str] = {}
+    entries = []
+    for file in files:
+        if not file.is_file():
+            continue
+        for rec in _iter_jsonl(file):
+            if "system" in rec:
+                systems[rec["system_sha256"]] = rec["system"]
+            elif "prompt_sha256" in rec:
+                entries.append(rec)
+    out = {}
+    for rec in entries:
+        text = rec["prompt"] if "prompt" in rec else (
+            _SYSTEM + systems[rec["system_sha256"]] + _USER + rec["user"] if rec["system_sha256"] in systems else None)
+        if text is not None and _sha(text) == rec["prompt_sha256"]:  # a damaged entry is left out, not trusted
+            out[rec["prompt_sha256"]] = text
+    return out
 
 
 def find_logs(path: str | os.PathLike) -> list[Path]:
