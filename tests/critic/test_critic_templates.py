@@ -82,3 +82,43 @@ def test_template_version_is_recorded():
     critic = make_critic("sim-clean", CorridorDomain(), CriticMode.V)
     p = critic.evaluate(CorridorDomain().items(CriticMode.V)[:1]).provenance[0]
     assert p.template_version == TEMPLATE_VERSION and TEMPLATE_VERSION
+
+
+@pytest.fixture
+def edited_templates(tmp_path, monkeypatch):
+    """A copy of the template folder that a test may edit, used in place of the shipped one."""
+    import shutil
+
+    import vias.training.critic.templates as templates
+
+    folder = tmp_path / "templates"
+    folder.mkdir()
+    for f in TEMPLATE_DIR.glob("*.txt"):
+        shutil.copy(f, folder / f.name)
+    monkeypatch.setattr(templates, "TEMPLATE_DIR", folder)
+    load_template.cache_clear()
+    yield folder
+    load_template.cache_clear()
+
+
+@pytest.mark.parametrize("name, old, new, match", [
+    ("item_v", "$observation", "$obsrvation", r"'item_v'.*unknown field 'obsrvation'"),
+    ("item_q", "$action", "", r"'item_q'.*field 'action' is missing"),
+    ("request", "$count", "$$count", r"'request'.*field 'count' is missing"),
+    ("critic_v", "Task: $task", "Task: $ task", r"'critic_v'.*line 2, column 7: invalid \$-placeholder"),
+])
+def test_an_edited_template_fails_at_startup_naming_template_and_field(edited_templates, name, old, new, match):
+    path = edited_templates / f"{name}.txt"
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(TemplateError, match=match):
+        make_critic("sim-clean", CorridorDomain(), CriticMode.Q if name == "item_q" else CriticMode.V)
+
+
+def test_an_edited_template_is_used_and_changes_the_prompt(edited_templates):
+    path = edited_templates / "item_v.txt"
+    path.write_text(path.read_text().replace("Observation:", "Situation:"))
+    d = CorridorDomain()
+    prov = make_critic("sim-clean", d, CriticMode.V).evaluate(d.items(CriticMode.V)[:1]).provenance[0]
+    assert "Situation: " in prov.prompt and prov.parsed

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from vias.training.critic.base import CriticDomain, CriticItem, CriticMode, FewShotExample
-from vias.training.critic.templates import TEMPLATE_VERSION, render
+from vias.training.critic.templates import TEMPLATE_VERSION, check_template, render
 
 N_FEW_SHOT = 3
 
@@ -63,6 +63,8 @@ class PromptBuilder:
     def __init__(self, domain: CriticDomain, mode: CriticMode):
         self.domain = domain
         self.mode = CriticMode(mode)
+        for name in (f"critic_{self.mode.value}", f"example_{self.mode.value}", f"item_{self.mode.value}", "request"):
+            check_template(name)  # an edited template fails here, naming itself and the field
 
     @functools.cached_property
     def system(self) -> str:
@@ -98,6 +100,8 @@ class ChoicePromptBuilder:
 
     def __init__(self, domain: CriticDomain):
         self.domain = domain
+        for name in ("choose_system", "example_q", "choose_request"):
+            check_template(name)
 
     @functools.cached_property
     def system(self) -> str:

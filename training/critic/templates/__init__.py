@@ -37,8 +37,44 @@ def load_template(name: str) -> string.Template:
     # Files end with a newline for the editor's sake; the prompt should not.
     template = string.Template(text.rstrip("\n"))
     if not template.is_valid():
-        raise TemplateError(f"prompt template {name!r} ({path}) has an invalid $-placeholder")
+        bad = next(m for m in template.pattern.finditer(template.template) if m.group("invalid") is not None)
+        at = bad.start()  # the "$" itself
+        line = template.template.count("\n", 0, at) + 1
+        col = at - (template.template.rfind("\n", 0, at) + 1) + 1
+        snippet = template.template[at : at + 12].split("\n")[0]
+        raise TemplateError(
+            f"prompt template {name!r} ({path}) line {line}, column {col}: invalid $-placeholder near {snippet!r} "
+            "(write $field or ${field}, and $$ for a literal dollar sign)"
+        )
     return template
+
+
+# The fields the critic fills in, per template. Checked when a critic is built, so an edited
+# template with a misspelt or dropped field fails at start-up, not at the first item.
+EXPECTED_FIELDS: dict[str, frozenset[str]] = {
+    "critic_v": frozenset({"task", "examples"}),
+    "critic_q": frozenset({"task", "examples"}),
+    "example_v": frozenset({"observation", "value", "rationale"}),
+    "example_q": frozenset({"observation", "action", "value", "rationale"}),
+    "item_v": frozenset({"index", "observation"}),
+    "item_q": frozenset({"index", "observation", "action"}),
+    "request": frozenset({"items", "count"}),
+    "choose_system": frozenset({"task", "examples"}),
+    "choose_request": frozenset({"observation", "candidates"}),
+}
+
+
+def check_template(name: str) -> None:
+    """Raise :class:`TemplateError` naming the template and the field if the fields are not as expected."""
+    wanted = EXPECTED_FIELDS[name]
+    have = template_fields(name)
+    unknown = sorted(have - wanted)
+    if unknown:
+        raise TemplateError(f"prompt template {name!r}: unknown field {unknown[0]!r} (this template can use "
+                            f"{sorted(wanted)})")
+    missing = sorted(wanted - have)
+    if missing:
+        raise TemplateError(f"prompt template {name!r}: field {missing[0]!r} is missing (expected {sorted(wanted)})")
 
 
 def template_fields(name: str) -> set[str]:
