@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import random
 
 import pytest
@@ -110,3 +111,38 @@ def test_dropping_or_duplicating_a_line_rejects_the_batch(millis, data):
     broken = lines[:k] + lines[k + 1:] if data.draw(st.booleans()) else lines + [lines[k]]
     random.Random(0).shuffle(broken)
     assert all(not p.ok for p in parse_batch("\n".join(broken), len(millis)))
+
+
+def test_percentages_are_never_read_as_values():
+    for text in ("0.5%", "50%", "0.5 %", "about 0.3%"):
+        p = parse_value(text)
+        assert p.value is None and "percentage" in p.reason, text
+    (line,) = parse_batch("1: 70 %", 1)
+    assert line.value is None and "percentage" in line.reason
+    assert str(parse_value("-0").value) == "0.0"
+
+
+_NON_NUMERIC = st.text(alphabet=st.characters(blacklist_categories=("Nd",), blacklist_characters=".+-%eE"), max_size=30)
+
+
+@SETTINGS
+@given(st.text())
+def test_a_parsed_value_is_a_number_written_in_the_answer(text):
+    """The parser never invents a value: an accepted value is one of the numbers in the text."""
+    p = parse_value(text)
+    if p.ok:
+        written = {float(t) for t in re.findall(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?", text)}
+        assert p.value in written
+
+
+@SETTINGS
+@given(_NON_NUMERIC, st.floats(allow_nan=False, allow_infinity=False).filter(lambda x: not 0.0 <= x <= 1.0),
+       _NON_NUMERIC)
+def test_an_out_of_range_number_is_never_accepted(before, x, after):
+    assert not parse_value(f"{before} {x!r} {after}").ok
+
+
+@SETTINGS
+@given(_NON_NUMERIC, st.integers(min_value=0, max_value=1000), _NON_NUMERIC)
+def test_a_lone_in_range_number_in_prose_is_accepted(before, millis, after):
+    assert parse_value(f"{before} {millis / 1000:.3f} {after}").value == pytest.approx(millis / 1000)

@@ -39,16 +39,21 @@ def parse_value(text: str | None) -> ParsedValue:
     """One value in [0, 1] from free text, or invalid."""
     if text is None:
         return ParsedValue(None, "no answer", "")
-    tokens = _NUMBER.findall(text)
+    matches = list(_NUMBER.finditer(text))
+    tokens = [m.group(0) for m in matches]
     if not tokens:
         return ParsedValue(None, "non-numeric answer", text)
     values = {_to_float(t) for t in tokens}
     if len(values) > 1:
         return ParsedValue(None, f"ambiguous answer ({len(tokens)} numbers)", text)
     (value,) = values
+    percent = next((m.group(0) for m in matches if text[m.end():].lstrip(" \t").startswith("%")), None)
+    if percent is not None:
+        # "70%" is out of range, and "0.5%" is not 0.5: a percentage is never read as a value.
+        return ParsedValue(None, f"out of range [0, 1]: a percentage ({percent}%), not a value", text)
     if not math.isfinite(value) or not 0.0 <= value <= 1.0:
         return ParsedValue(None, f"out of range [0, 1]: {tokens[0]}", text)
-    return ParsedValue(float(value), "", text)
+    return ParsedValue(float(value) + 0.0, "", text)  # + 0.0: "-0" reads as 0.0
 
 
 def parse_batch(text: str | None, n_items: int) -> list[ParsedValue]:
