@@ -94,7 +94,7 @@ class AdaptiveShaping(BaseCallback):
         self.args, self.critic = args, critic
         self.beta = linear_beta(args)
         self.lo = self.hi = None
-        self.pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (buffer pos, f[n_envs], V[n_envs])
+        self.pending: list[tuple] = []  # (buffer pos, CriticResult over envs, V[n_envs], timestep)
         self._calls = 0
         self.history: list[dict] = []
         self.log = CriticLogWriter(run_dir / "critic_log.jsonl", append=False)
@@ -120,11 +120,7 @@ class AdaptiveShaping(BaseCallback):
             return True
         res = self.critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw_now])
         v = self.locals["values"].detach().cpu().numpy().reshape(-1)
-        self.pending.append((self.model.rollout_buffer.pos, res.values.astype(np.float64), v.copy()))
-        for i, f in enumerate(res.values):
-            p = res.provenance[i]
-            self.log.write(self.num_timesteps, float(f), learned_value=float(v[i]), cache_hit=p.cache_hit, parsed=p.parsed,
-                           backend=p.backend, tokens_in=p.tokens_in, tokens_out=p.tokens_out)
+        self.pending.append((self.model.rollout_buffer.pos, res, v.copy(), self.num_timesteps))
         return True
 
     def _on_rollout_end(self) -> None:
@@ -135,7 +131,11 @@ class AdaptiveShaping(BaseCallback):
         self.hi = hi if self.hi is None else 0.9 * self.hi + 0.1 * hi
         beta = self.beta(self.model._current_progress_remaining)
         fs, vs = [], []
-        for pos, f, v in self.pending:
+        for pos, res, v, step in self.pending:
+            f = res.values.astype(np.float64)
+            # the critic log keeps the prompt link (provenance), the learned V at query time and the
+            # rollout's unshaped lambda-return target as the observed return
+            self.log.write_result(step, res, learned_values=v.tolist(), observed_returns=R[pos].astype(float).tolist())
             f_hat = self.lo + f * (self.hi - self.lo)
             if beta > 0:
                 R[pos] = (R[pos] + beta * f_hat) / (1.0 + beta)

@@ -60,9 +60,11 @@ PLACE_RADIUS = 0.02  # [m]
 SUCCESS_BONUS = 10.0
 FAIL_PENALTY = -10.0
 # Grab's holding shaping is kept small enough that holding forever never beats succeeding:
-# (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * LIFT_HEIGHT) / (1 - gamma=0.98) = 8.75 < SUCCESS_BONUS
-GRAB_HOLD_BONUS = 0.1
-GRAB_LIFT_GAIN = 2.5
+# (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * LIFT_CAP) / (1 - gamma=0.98) = 7.5 < SUCCESS_BONUS.
+# The lift term saturates above the success height, so its gradient leads across the threshold.
+GRAB_HOLD_BONUS = 0.05
+GRAB_LIFT_GAIN = 2.0
+LIFT_CAP = 0.05
 GRIPPER_OPEN = 0.02
 
 # workspace regions (base frame, metres)
@@ -113,7 +115,7 @@ def grab_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
     o = split_observation(obs)
     d = float(np.linalg.norm(o["tcp_pos"] - o["block_pos"]))
     lift = max(0.0, float(o["block_pos"][2]) - BLOCK_HALF)
-    r = -d + (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * min(lift, LIFT_HEIGHT) if is_held(obs) else 0.0)
+    r = -d + (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * min(lift, LIFT_CAP) if is_held(obs) else 0.0)
     return r + (SUCCESS_BONUS if success else 0.0)
 
 
