@@ -151,12 +151,53 @@ def test_bad_input_gives_one_clear_line(args, needle, tmp_path, tiny_profile):
     assert len(err) == 1 and err[0].startswith("vias-runtime: error:") and needle in err[0], r.stderr
 
 
+def test_sigint_flushes_and_closes_the_log(tiny_profile, tmp_path):
+    """A real Ctrl-C (SIGINT) to a paced run: exit 130, summary printed, the .rrd readable."""
+    import signal
+    import time
+
+    rrd = tmp_path / "sigint.rrd"
+    proc = subprocess.Popen([sys.executable, "-m", "vias.runtime.cli", "--profile", str(tiny_profile), "--realtime", "--episodes", "50",
+                             "--rrd", str(rrd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+    deadline = time.monotonic() + 120
+    while not rrd.exists() and time.monotonic() < deadline:  # the file sink opens once the loop starts
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in out
+    ticks, q = read_scalars(rrd, "joints/position")
+    assert len(ticks) > 10 and np.all(np.isfinite(q))
+    np.testing.assert_array_equal(ticks, np.arange(len(ticks)))  # nothing lost before the interrupt
+
+
+def test_pacer_counts_deadline_misses():
+    import time
+
+    from vias.runtime.loop import Pacer
+
+    p = Pacer(0.01)
+    for k in range(5):
+        if k == 2:
+            time.sleep(0.05)  # overrun one period by far
+        p.wait()
+    assert p.misses >= 1 and len(p.lateness) == 5 and max(p.lateness) > 0.02
+
+
 @pytest.mark.skipif(not SHIPPED, reason="shipped policies not trained yet")
-def test_cli_ned_sim_with_shipped_policies(tmp_path):
-    rrd = tmp_path / "demo.rrd"
-    r = cli("--profile", "ned_sim", "--seed", "0", "--episodes", "2", "--rrd", str(rrd))
-    assert r.returncode == 0, r.stderr
-    out = r.stdout
-    for word in ("episodes", "success grab", "success put", "ticks", "real-time factor", "faults", str(rrd)):
-        assert word in out, out
-    assert rrd.exists() and rrd.stat().st_size > 10_000
+def test_cli_ned_sim_with_shipped_policies_is_deterministic(tmp_path):
+    outs = []
+    for name in ("a", "b"):
+        rrd = tmp_path / f"{name}.rrd"
+        r = cli("--profile", "ned_sim", "--seed", "0", "--episodes", "2", "--rrd", str(rrd))
+        assert r.returncode == 0, r.stderr
+        for word in ("episodes", "success grab", "success put", "ticks", "real-time factor", "faults", str(rrd)):
+            assert word in r.stdout, r.stdout
+        outs.append(rrd)
+    for entity in ("joints/position", "joints/command", "policy/observation", "policy/action"):
+        ta, va = read_scalars(outs[0], entity)
+        tb, vb = read_scalars(outs[1], entity)
+        assert len(ta) > 0
+        np.testing.assert_array_equal(ta, tb)
+        np.testing.assert_array_equal(va, vb)
