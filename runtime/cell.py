@@ -85,7 +85,12 @@ class NedCell:
         if task == "put":
             tcp = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1), rng.uniform(*ned.PUT_START_HEIGHT)])
             q = self.solve_tcp(tcp, self.q_home)
-            return dict(task=task, joint_pos=q, gripper=ned.BLOCK_HALF, block=tcp.copy(), place=place, held=True)
+            # where the block sits between the pads varies from grasp to grasp (measured after real
+            # Grab episodes: up to ~1 cm sideways along the pads and ~1.3 cm below the TCP)
+            yaw = float(np.arctan2(tcp[1], tcp[0]))
+            tangential = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+            block = tcp + tangential * rng.uniform(-0.008, 0.008) + np.array([0.0, 0.0, rng.uniform(-0.013, 0.0)])
+            return dict(task=task, joint_pos=q, gripper=ned.BLOCK_HALF, block=block, place=place, held=True)
         raise ValueError(f"unknown task {task!r}")
 
     def reset(self, task: str, rng: np.random.Generator) -> np.ndarray:
@@ -116,7 +121,13 @@ class NedCell:
         return ned.build_observation(state, tcp, self.ctrl.gravity_angle_of(R))
 
     def step(self, action: np.ndarray) -> StepResult:
-        out = self.ctrl.step(self.state, action, self.t)
+        return self._advance(self.ctrl.step(self.state, action, self.t))
+
+    def hold(self) -> StepResult:
+        """One tick of holding still (jerk-limited stop at the current set-point, gripper unchanged)."""
+        return self._advance(self.ctrl.hold_tick(self.state, self.t))
+
+    def _advance(self, out: TickOutput) -> StepResult:
         self.backend.write(self.t, self.ctrl_dt, out.command)
         self.sw.lap("physics")
         self.t += self.ctrl_dt

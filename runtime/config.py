@@ -80,6 +80,7 @@ class TaskConfig:
     episodes: int = 5
     max_ticks: int = 150  # per task episode
     seed: int = 0
+    settle_ticks: int = 10  # between skills: hold the TCP and the gripper so the next skill starts at rest
 
 
 @dataclass(frozen=True)

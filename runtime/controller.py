@@ -118,8 +118,20 @@ class ArmController:
         c = float(np.clip(-(oRtcp @ self.approach_axis)[2], -1.0, 1.0))
         return float(np.arccos(c))
 
+    @property
+    def gripper_closing(self) -> bool:
+        """True when the last gripper command was toward closed."""
+        return self._gripper_cmd < 0.5 * self.gripper_open
+
     def hold(self) -> TrajectoryStep:
         return self.tg.step(self.tg.q)
+
+    def hold_tick(self, state: RobotState, t: float) -> TickOutput:
+        """A tick with no policy action: come to rest at the current set-point, gripper as it is."""
+        self.tick += 1
+        tcp_now = self.kin.tcp_position(state.joint_pos)
+        traj = self.hold()
+        return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj)
 
     # -- one control tick ---------------------------------------------------------------------
     def step(self, state: RobotState, action: np.ndarray, t: float) -> TickOutput:

@@ -145,6 +145,17 @@ def run(
             summary.episodes = ep + 1
             obs = None
             for ti, task in enumerate(profile.task.sequence):
+                if ti > 0:
+                    # hand-over between skills: hold the TCP still with the gripper as it is, so the
+                    # next skill starts from rest, as it did in its training episodes
+                    hold = np.array([0.0, 0.0, 0.0, 1.0 if cell.ctrl.gripper_closing else -1.0])  # logged as the action
+                    for _ in range(profile.task.settle_ticks):
+                        res = cell.hold()
+                        if recorder:
+                            recorder.log_tick(tick, cell.t, res.obs, hold, res, -1)
+                        tick += 1
+                        if pacer:
+                            pacer.wait()
                 obs = cell.reset(task, rng) if ti == 0 else cell.begin(task)
                 if recorder:
                     recorder.log_event(tick, cell.t, "task", f"episode {ep}: start {task}", level="INFO")

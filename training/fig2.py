@@ -52,7 +52,7 @@ def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
     if done.exists():
         return json.loads(done.read_text()) | {"skipped": True}
     common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
-                  n_envs=a.n_envs, export=False, progress=False, run_dir=str(run_dir))
+                  n_envs=a.n_envs, export=True, out=str(run_dir / f"{task}_{agent}.onnx"), progress=False, run_dir=str(run_dir))
     t0 = time.perf_counter()
     if agent == "ppo":
         from .ppo_ned import Args as PA
@@ -157,16 +157,26 @@ def main() -> None:
     t0 = time.perf_counter()
     from tqdm import tqdm
 
-    with ProcessPoolExecutor(max_workers=a.workers) as ex:
+    failed = []
+    # one fresh process per run: no module or RNG state carries over between runs
+    with ProcessPoolExecutor(max_workers=a.workers, max_tasks_per_child=1) as ex:
         futs = {ex.submit(run_one, t, ag, s, a): (t, ag, s) for t, ag, s in jobs}
         with tqdm(total=len(jobs), desc="fig2 runs") as bar:
             for fut in as_completed(futs):
                 t, ag, s = futs[fut]
-                res = fut.result()
+                try:
+                    res = fut.result()
+                except Exception as e:  # one broken run must not lose the others
+                    failed.append((t, ag, s, repr(e)))
+                    bar.write(f"{t}/{ag}/seed{s}: FAILED {e!r}")
+                    bar.update()
+                    continue
                 status = "skipped (done)" if res.get("skipped") else f"{res.get('wall_seconds', 0.0):.0f} s"
                 bar.write(f"{t}/{ag}/seed{s}: {status}")
                 bar.update()
     print(aggregate(a))
+    for t, ag, s, e in failed:
+        print(f"run {t}/{ag}/seed{s} failed: {e}")
     print(f"fig2 wall time {time.perf_counter() - t0:.0f} s; outputs in {a.out}/fig2.{{csv,png,md}}")
 
 
