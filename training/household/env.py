@@ -90,7 +90,8 @@ class HouseholdEnv(gym.Env):
     def _obs(self, last_action: int, reason: int) -> tuple[dict, dict]:
         self.last_snapshot = self.snapshot(last_action, reason)
         tokens, text = self.encode(self.last_snapshot)
-        return {"tokens": tokens, "action_mask": self.mask(self.state)}, {"text": text}
+        # fresh arrays each call (gymnasium's contract); the cached originals stay read-only
+        return {"tokens": tokens.copy(), "action_mask": self.mask(self.state).copy()}, {"text": text}
 
     # --- gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -31,7 +31,7 @@ TASK_TITLES = {"setup_table": "Setup Table", "prepare_food": "Prepare Food", "tu
 AGENT_LABELS = {"tdqn": "TDQN", "rshape": "R Shaping", "qshape": "Q Shaping", "vias": "VIAS",
                 "vias_no_as": "VIAS w/o AS", "vias_no_vi": "VIAS w/o VI"}
 # Environment-step budgets per task (chosen so Fig 3 fits the time budget; see README).
-TASK_STEPS = {"setup_table": 10_000, "prepare_food": 15_000, "turn_on_tv": 20_000}
+TASK_STEPS = {"setup_table": 8_000, "prepare_food": 12_000, "turn_on_tv": 12_000}
 REAL_BACKENDS = {  # used in Table II only when the key is in the environment
     "OPENAI_API_KEY": "openai:gpt-4o",
     "GEMINI_API_KEY": "gemini:gemini-1.5-pro",

@@ -13,7 +13,8 @@ this file with a different ``--agent``:
     vias_no_vi  AS only
 
 VI (seed paper eq. 1): D0 = |D0| (o, a) pairs from randomly generated observations (world states
-drawn at random, not reached by acting, so they cost no environment steps, as in the paper),
+drawn at random, and random walks in freshly drawn episodes; neither uses the training environment,
+so D0 costs no environment steps, as in the paper),
 labelled by the critic; Q is pre-trained on mean((f - Q(o, a))^2).
 AS: every M environment steps the critic is asked about the executed action; the replay buffer
 stores (o, a, r, o', f) and the loss is
@@ -75,13 +76,14 @@ class Args:
     """run directory: curve.csv, result.json, model.pt, critic_log.jsonl"""
 
     # Template-DQN
-    hidden: int = 128
+    hidden: int = 64
     lr: float = 5e-4
     gamma: float = 0.9
-    batch_size: int = 32
+    batch_size: int = 64
     buffer_size: int = 20000
     learning_starts: int = 500
-    train_freq: int = 1
+    train_freq: int = 2
+    """one gradient step every this many environment steps"""
     target_update: int = 500
     """environment steps between target-network syncs"""
     eps_start: float = 1.0
@@ -99,13 +101,13 @@ class Args:
     """greedy episodes after training (Table II, LLM-as-policy comparison), distinct from the curve's episodes"""
 
     # VI
-    d0_size: int = 3000
+    d0_size: int = 6000
     """|D0|: (o, a) pairs labelled by the critic before learning"""
-    d0_actions_per_obs: int = 6
+    d0_actions_per_obs: int = 8
     """valid actions labelled per random observation"""
-    vi_updates: int = 1500
+    vi_updates: int = 3000
     """pre-training gradient steps on D0"""
-    vi_eps_start: float = 0.3
+    vi_eps_start: float = 0.2
     """initial epsilon for agents with VI: exploration starts from the warm-started Q"""
 
     # AS
@@ -171,17 +173,28 @@ def evaluate(q_net, env: HouseholdEnv, n_episodes: int, seed_base: int = EVAL_SE
     return wins / n_episodes, float(np.mean(lengths))
 
 
-def build_d0(env: HouseholdEnv, n_pairs: int, per_obs: int, rng: np.random.Generator):
-    """The unlabelled part of D0: randomly generated observations (``World.random_state``: objects,
-    doors, switches and the agent placed at random, not reached by acting) and, for each, up to
-    ``per_obs`` random valid actions."""
+def build_d0(env: HouseholdEnv, n_pairs: int, per_obs: int, rng: np.random.Generator, walk_fraction: float = 0.5):
+    """The unlabelled part of D0: randomly generated observations and, for each, up to ``per_obs``
+    random valid actions. Observations come from two generators: ``World.random_state`` (objects,
+    doors, switches and the agent placed at random) and, for ``walk_fraction`` of them, a random
+    walk of random length from a freshly sampled episode (states that look like the start of a task).
+    Neither touches the training environment, so D0 costs no environment steps."""
     w = env.world
     items, tokens = [], []
     while len(items) < n_pairs:
-        goal_index, state = w.random_state(rng)
+        last, reason = -1, OK
+        if rng.random() < walk_fraction:
+            ep = w.sample_episode(int(rng.integers(2**31 - 1)))
+            goal_index, state = ep.goal_index, ep.initial_state
+            for _ in range(int(rng.integers(0, w.step_limit // 2))):
+                valid = w.valid_actions(state)
+                last = valid[int(rng.integers(len(valid)))]
+                state, reason = w.apply(state, last)
+        else:
+            goal_index, state = w.random_state(rng)
         if w.is_goal(w.goals[goal_index], state):
             continue
-        snap = Snapshot(w.task, goal_index, state)
+        snap = Snapshot(w.task, goal_index, state, last, reason)
         tok = env.encode(snap)[0]
         valid = w.valid_actions(state)
         for a in rng.choice(valid, size=min(per_obs, len(valid)), replace=False):

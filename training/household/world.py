@@ -52,7 +52,7 @@ OK = 0
 REASONS = (
     "ok",
     "{0} is not here",  # 1 not in this room / absent
-    "you cannot see {0}",  # 2 inside a closed container
+    "{0} is inside a closed container",  # 2 walk to something inside a closed container
     "you are already close to {0}",  # 3
     "you are already in the {0}",  # 4
     "{0} cannot be grabbed",  # 5
@@ -220,15 +220,15 @@ class World:
             if o not in goal_objs and rng.random() > self.distractor_p:
                 continue
             u = rng.random()
-            if u < 0.2 and len(held) < HANDS:
+            if u < 0.25 and len(held) < HANDS:
                 held.append(o)
                 locs[self.small_slot[o]] = REL_HELD
                 continue
-            cands = self.placements[o] if u < 0.6 else supports
+            cands = self.placements[o] if u < 0.7 else supports
             rel, parent = cands[int(rng.integers(len(cands)))]
             locs[self.small_slot[o]] = parent * 4 + rel
-        open_mask = sum(1 << f for f in self.furniture if self.openable[f] and rng.random() < 0.4)
-        on_mask = sum(1 << f for f in self.furniture if self.switch[f] and rng.random() < 0.3)
+        open_mask = sum(1 << f for f in self.furniture if self.openable[f] and rng.random() < 0.25)
+        on_mask = sum(1 << f for f in self.furniture if self.switch[f] and rng.random() < 0.25)
         room = int(rng.integers(self.n_rooms))
         state = (room, NO_ENTITY, tuple(sorted(held)), tuple(locs), open_mask, on_mask)
         near_choices = [x for x in self.room_furniture[room]] + [
@@ -435,8 +435,8 @@ class World:
             rel, parent = v & 3, v >> 2
             if rel in (REL_NOWHERE, REL_HELD) or self.furniture_room[parent] != room:
                 continue
-            if rel == REL_IN and self.openable[parent] and not open_mask >> parent & 1:
-                continue
+            # Like VirtualHome's scene graph, contents of closed containers are listed (the room is
+            # what the agent observes); reaching them still needs the container opened.
             seen.append(f"{n[o]} {'on' if rel == REL_ON else 'inside'} {n[parent]}")
         location = n[room] + (f". close to {n[near]}" if near >= 0 else "")
         holding = ". ".join(n[o] for o in held) if held else "nothing"

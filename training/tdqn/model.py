@@ -12,9 +12,10 @@ with verb-independent object heads "walk to wineglass" and "grab wineglass" can 
 state-wide verb offset; and the three heads are fitted jointly through their sum (tdqn regresses each
 head on the TD target separately), so the valid-action argmax uses one number per action.
 
-Encoder: each observation is a set of clauses of ``words`` word ids (tokenizer.py). A clause
-vector is ReLU(sum_k E_k[word_k] + b): one embedding table per word position, i.e. a linear layer
-over the clause's positional one-hot words, which keeps "plate on kitchencounter" bound. Clause
+Encoder: each observation is a set of clauses of ``words`` word ids (tokenizer.py). A clause's
+code is sum_k E_k[word_k]: one embedding table per word position, i.e. a linear layer over the
+clause's positional one-hot words, which keeps "plate on kitchencounter" bound; then two ReLU
+layers per clause. Clause
 vectors are summed (padding clauses masked out) and passed through an MLP trunk. The pooled goal
 clauses condition every clause code (a learned shift), so objects named in the goal are told apart
 from look-alike distractors before pooling. Every op is a
@@ -42,6 +43,9 @@ class TDQN(nn.Module):
         self.goal_tag = int(goal_tag)
         self.goal_bias = nn.Parameter(torch.zeros(hidden))
         self.goal_film = nn.Linear(hidden, hidden)
+        # A second per-clause layer: one ReLU layer over summed embeddings cannot express
+        # "this clause's object is one of the goal's objects AND it is inside that container".
+        self.clause_mlp = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU())
         self.trunk = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
         self.q_verb = nn.Linear(hidden, n_verbs)
         # Object heads are conditioned on the template: one block of n_args scores per verb.
@@ -74,7 +78,7 @@ class TDQN(nn.Module):
         present = (tokens[..., 0] > 0).unsqueeze(-1).to(pre.dtype)
         is_goal = (tokens[..., 0] == self.goal_tag).unsqueeze(-1).to(pre.dtype)
         goal = (torch.relu(pre + self.goal_bias) * is_goal).sum(1)  # [B, H]
-        clause = torch.relu(pre + self.clause_bias + self.goal_film(goal).unsqueeze(1))
+        clause = self.clause_mlp(torch.relu(pre + self.clause_bias + self.goal_film(goal).unsqueeze(1)))
         return (clause * present).sum(1)
 
     def pooled_packed(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -87,7 +91,7 @@ class TDQN(nn.Module):
         pre = F.embedding_bag((rows + self.offsets) * (rows > 0), self.clause_embed.weight, mode="sum", padding_idx=0)
         is_goal = (rows[:, 0] == self.goal_tag).unsqueeze(-1).to(pre.dtype)
         goal = pre.new_zeros(b, pre.shape[1]).index_add_(0, owner, torch.relu(pre + self.goal_bias) * is_goal)
-        clause = torch.relu(pre + self.clause_bias + self.goal_film(goal)[owner])
+        clause = self.clause_mlp(torch.relu(pre + self.clause_bias + self.goal_film(goal)[owner]))
         return clause.new_zeros(b, clause.shape[1]).index_add_(0, owner, clause)
 
     def heads(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

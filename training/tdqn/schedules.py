@@ -7,7 +7,7 @@ import math
 
 def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
     """``start`` at t=0, ``end`` from t=duration on, linear between."""
-    if duration <= 0:
+    if duration <= 0 or t >= duration:
         return end
     return start + (end - start) * min(1.0, t / duration)
 

@@ -1,0 +1,109 @@
+"""Training runs end to end: determinism, every agent runs, the CLI with tiny budgets, ONNX export."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vias.training.household.train import AGENTS, Args, train
+
+TINY = dict(total_steps=300, learning_starts=50, eval_every=100, eval_episodes=2, final_eval_episodes=3,
+            d0_size=64, vi_updates=20, batch_size=16, buffer_size=1000, hidden=32, critic_batch=8)
+VENV_BIN = Path(sys.executable).parent
+
+
+def _tiny(**kw):
+    return Args(**{**TINY, **kw})
+
+
+def test_same_seed_same_weights_different_seed_different():
+    a = train(_tiny(agent="vias", seed=3, critic="sim-noisy"))
+    b = train(_tiny(agent="vias", seed=3, critic="sim-noisy"))
+    c = train(_tiny(agent="vias", seed=4, critic="sim-noisy"))
+    sa, sb, sc = (r["model"].state_dict() for r in (a, b, c))
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    assert any(not torch.equal(sa[k], sc[k]) for k in sa)
+    assert a["curve"] == b["curve"] or [r["success_rate"] for r in a["curve"]] == [r["success_rate"] for r in b["curve"]]
+
+
+@pytest.mark.parametrize("agent", AGENTS)
+def test_every_agent_trains_and_reports(agent, tmp_path):
+    res = train(_tiny(agent=agent, task="turn_on_tv", out=str(tmp_path / agent)))
+    out = tmp_path / agent
+    for name in ("result.json", "curve.csv", "model.pt"):
+        assert (out / name).exists()
+    saved = json.loads((out / "result.json").read_text())
+    assert [r["step"] for r in saved["curve"]] == [0, 100, 200, 300]
+    assert 0.0 <= saved["final_success_100"] <= 1.0
+    if agent == "tdqn":
+        assert saved["critic"] is None and not (out / "critic_log.jsonl").exists()
+    else:
+        assert saved["critic"] == "simulated:sim-noisy" and saved["critic_simulated"]
+        lines = (out / "critic_log.jsonl").read_text().splitlines()
+        assert lines and all(0.0 <= json.loads(x)["f"] <= 1.0 for x in lines)
+    if agent in ("vias", "vias_no_as"):
+        assert saved["vi"]["d0_size"] == 64 and saved["vi"]["d0_mse_after"] < saved["vi"]["d0_mse_before"]
+    assert np.isfinite(res["curve"][-1]["success_rate"])
+
+
+def _cli(*args, cwd):
+    exe = VENV_BIN / "vias-household"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vias.training.household.cli"]
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    return subprocess.run(cmd + list(args), cwd=cwd, capture_output=True, text=True, timeout=240, env=env)
+
+
+def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
+    common = ["--out", str(tmp_path / "res"), "--seeds", "1", "--tasks", "setup_table", "--steps-scale", "0.02",
+              "--set", "eval_every=100", "eval_episodes=2", "final_eval_episodes=2", "d0_size=64", "vi_updates=10",
+              "learning_starts=50", "hidden=32", "batch_size=16"]
+    p = _cli("fig3", *common, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    fig = tmp_path / "res" / "fig3"
+    for name in ("fig3.csv", "fig3.png", "fig3.md"):
+        assert (fig / name).stat().st_size > 0
+    md = (fig / "fig3.md").read_text()
+    assert "SIMULATED" in md and "TDQN" in md and "VIAS" in md
+    # rerun: everything is complete, nothing trains
+    p2 = _cli("fig3", *common, cwd=tmp_path)
+    assert p2.returncode == 0 and "0 to do" in p2.stdout
+    # forced rerun with the warm cache: same results, zero backend calls
+    vias_run = tmp_path / "res" / "runs" / "sim-noisy" / "setup_table" / "vias" / "seed0"
+    first = json.loads((vias_run / "result.json").read_text())
+    assert first["critic_stats"]["backend_calls"] > 0
+    p3 = _cli("fig3", *common, "--force", cwd=tmp_path)
+    assert p3.returncode == 0, p3.stderr[-3000:]
+    again = json.loads((vias_run / "result.json").read_text())
+    assert again["critic_stats"]["backend_calls"] == 0
+    assert again["critic_stats"]["cache_hits"] == again["critic_stats"]["queries"] > 0
+    assert again["curve"] == [dict(r, wall_s=s["wall_s"]) for r, s in zip(first["curve"], again["curve"])]
+
+
+def test_cli_train_and_export_torch_ort_agree(tmp_path):
+    out = tmp_path / "run"
+    p = _cli("train", "--task", "prepare_food", "--agent", "vias", "--total-steps", "200", "--learning-starts", "50",
+             "--eval-every", "100", "--eval-episodes", "2", "--final-eval-episodes", "2", "--d0-size", "64",
+             "--vi-updates", "10", "--hidden", "32", "--out", str(out), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    p = _cli("export", "--run", str(out), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rep = json.loads(p.stdout[p.stdout.index("{"):])
+    assert rep["argmax_agreement"] == 1.0 and rep["max_abs_dq_valid"] < 1e-4
+    import onnx
+
+    from vias.training.household.tokenizer import Tokenizer
+
+    model = onnx.load(rep["onnx"])
+    meta = {m.key: m.value for m in model.metadata_props}
+    assert meta["task"] == "prepare_food" and meta["critic"].startswith("simulated")
+    tok = Tokenizer.from_json(Path(rep["tokenizer"]).read_text())
+    assert tok.vocab == Tokenizer.default().vocab
+    assert len(json.loads(Path(rep["actions"]).read_text())) == len(json.loads(meta["actions"]))
+    shutil.rmtree(out)
