@@ -208,6 +208,7 @@ def test_env_mask_matches_world_and_obs_in_space(task):
     for _ in range(300):
         assert env.observation_space.contains(obs)
         assert list(np.flatnonzero(obs["action_mask"])) == env.world.valid_actions(env.state)
+        assert np.array_equal(obs["tokens"], env.tokenizer.encode(env.render()))  # fast path == text path
         valid = np.flatnonzero(obs["action_mask"])
         obs, r, term, trunc, _ = env.step(int(valid[rng.integers(len(valid))]))
         assert r >= 0 if env.subgoal_reward == 0 else True
@@ -248,6 +249,7 @@ def test_tokenizer_roundtrip_and_capacity():
             gi, state = w.random_state(rng)
             text = w.render(w.goals[gi], state, 0, 7)
             t = tok.encode(text)
+            assert np.array_equal(t, tok.encode_sections(w.render_sections(w.goals[gi], state, 0, 7)))
             assert t.shape == (CLAUSES, tok.words)
             assert np.array_equal(t, again.encode(text))
             assert (t == 1).sum() == 0  # no unknown words

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from vias.training.household.tokenizer import Tokenizer
-from vias.training.household.world import OK, Episode, World, load_world
+from vias.training.household.world import OK, Episode, World, join_sections, load_world
 
 _CACHE_MAX = 200_000
 
@@ -67,8 +67,10 @@ class HouseholdEnv(gym.Env):
         if hit is None:
             if len(self._obs_cache) > _CACHE_MAX:
                 self._obs_cache.clear()
-            text = self.world.render(self.world.goals[snap.goal_index], snap.state, snap.last_action, snap.reason)
-            tokens = self.tokenizer.encode(text)
+            w = self.world
+            sections = w.render_sections(w.goals[snap.goal_index], snap.state, snap.last_action, snap.reason)
+            tokens = self.tokenizer.encode_sections(sections)
+            text = join_sections(sections)
             tokens.flags.writeable = False
             hit = self._obs_cache[key] = (tokens, text)
         return hit

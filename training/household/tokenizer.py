@@ -26,6 +26,7 @@ WORDS = 8  # ids per clause: section tag + up to 7 words
 PAD, UNK = 0, 1
 SECTIONS = {"goal:": "<goal>", "location:": "<at>", "holding:": "<hold>", "you see:": "<see>", "last action:": "<last>"}
 _FIXED = ["close", "to", "nothing", "none", "ok", "failed", "open", "closed", "switchedon", "switchedoff", "on", "inside"]
+_TAGS = tuple(SECTIONS.values())
 _SPLIT = re.compile(r"[\s,:]+")
 
 
@@ -67,6 +68,25 @@ class Tokenizer:
                 row = self._rows.get((tag, clause))
                 if row is None:
                     row = self._rows[(tag, clause)] = self._clause_row(tag, clause)
+                if row:
+                    rows.append(row)
+        if len(rows) > self.clauses:
+            raise ValueError(f"observation has {len(rows)} clauses, more than {self.clauses}")
+        out = np.zeros((self.clauses, self.words), np.int64)
+        if rows:
+            out[: len(rows)] = rows
+        return out
+
+    def encode_sections(self, sections) -> np.ndarray:
+        """Fast path for text the world renders: the clauses of each section, in SECTIONS order.
+        Equal to ``encode(text)`` of the same observation (tested)."""
+        rows = []
+        rows_cache = self._rows
+        for tag, clauses in zip(_TAGS, sections):
+            for clause in clauses:
+                row = rows_cache.get((tag, clause))
+                if row is None:
+                    row = rows_cache[(tag, clause)] = self._clause_row(tag, clause)
                 if row:
                     rows.append(row)
         if len(rows) > self.clauses:

@@ -420,6 +420,11 @@ class World:
 
         One line per section, clauses separated by '. '; the tokenizer relies on this layout.
         """
+        return join_sections(self.render_sections(goal, state, last_action, reason))
+
+    def render_sections(self, goal: tuple[Predicate, ...], state: tuple, last_action: int = -1,
+                        reason: int = OK) -> tuple[list[str], ...]:
+        """The clauses of each section of :meth:`render`, in order (the tokenizer's fast path)."""
         room, near, held, locs, open_mask, on_mask = state
         n = self.names
         seen: list[str] = []
@@ -438,21 +443,15 @@ class World:
             # Like VirtualHome's scene graph, contents of closed containers are listed (the room is
             # what the agent observes); reaching them still needs the container opened.
             seen.append(f"{n[o]} {'on' if rel == REL_ON else 'inside'} {n[parent]}")
-        location = n[room] + (f". close to {n[near]}" if near >= 0 else "")
-        holding = ". ".join(n[o] for o in held) if held else "nothing"
+        location = [n[room], f"close to {n[near]}"] if near >= 0 else [n[room]]
+        holding = [n[o] for o in held] if held else ["nothing"]
         if last_action < 0:
-            last = "none"
+            last = ["none"]
         elif reason == OK:
-            last = f"{self.action_texts[last_action]}. ok"
+            last = [self.action_texts[last_action], "ok"]
         else:
-            last = f"{self.action_texts[last_action]}. failed: {self.reason_text(last_action, reason)}"
-        return (
-            f"Goal: {self.goal_text(goal)}.\n"
-            f"Location: {location}.\n"
-            f"Holding: {holding}.\n"
-            f"You see: {'. '.join(seen)}.\n"
-            f"Last action: {last}."
-        )
+            last = [self.action_texts[last_action], f"failed: {self.reason_text(last_action, reason)}"]
+        return [self.predicate_text(p) for p in goal], location, holding, seen, last
 
     # --- planner: optimal number of remaining steps ----------------------------------------------
     def _relevant(self, goal: tuple[Predicate, ...], state: tuple) -> frozenset[int]:
@@ -554,6 +553,18 @@ class World:
         for s in succ:
             table[s] = dist.get(s, float("inf"))
         return table[start]
+
+
+def join_sections(sections) -> str:
+    """Observation text from :meth:`World.render_sections`."""
+    g, at, hold, seen, last = sections
+    return (
+        f"Goal: {'. '.join(g)}.\n"
+        f"Location: {'. '.join(at)}.\n"
+        f"Holding: {'. '.join(hold)}.\n"
+        f"You see: {'. '.join(seen)}.\n"
+        f"Last action: {'. '.join(last)}."
+    )
 
 
 @cache
