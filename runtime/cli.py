@@ -31,6 +31,8 @@ class Args:
     """also stream live to a spawned Rerun viewer"""
     no_log: bool = False
     """disable Rerun logging"""
+    quiet: bool = False
+    """no progress lines on stderr (the summary still goes to stdout)"""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
             realtime=args.realtime or None,
             rrd_path=rrd,
             spawn=args.spawn_viewer or profile.logging.spawn_viewer,
+            progress=None if args.quiet else lambda line: print(f"[vias-runtime] {line}", file=sys.stderr, flush=True),
         )
     except (ProfileError, PolicyError, BackendError, FileNotFoundError) as e:
         print(f"vias-runtime: error: {e}", file=sys.stderr)

@@ -118,6 +118,7 @@ def run(
     spawn: bool = False,
     stopwatch: Stopwatch | None = None,
     policies: dict | None = None,
+    progress=None,
 ) -> RunSummary:
     """Run ``episodes`` episodes of the task sequence. Each episode resets the (simulated) cell."""
     lg = profile.logging
@@ -139,6 +140,9 @@ def run(
         if recorder:
             recorder.log_static(_profile_text(profile), [f"joint_{i}" for i in range(1, 7)], list(profile.task.sequence))
         rng = np.random.default_rng(seed)
+        if progress:
+            progress(f"running {episodes} episode(s) of {' -> '.join(profile.task.sequence)} on '{cell.backend.name}'"
+                     f"{' paced to real time' if pace else ''}; Ctrl-C stops and keeps the log")
         pacer = Pacer(profile.rates.ctrl_dt) if pace else None
         tick = 0
         for ep in range(episodes):
@@ -189,6 +193,8 @@ def run(
                 summary.ticks = tick
                 if recorder:
                     recorder.log_event(tick, cell.t, "task", f"episode {ep}: {task} {'succeeded' if success else 'failed'} after {k} ticks", level="INFO")
+                if progress:
+                    progress(f"episode {ep + 1}/{episodes}: {task} {'ok' if success else 'FAILED'} ({k} ticks)")
                 if not success:
                     break  # the next skill needs this one's end state
     except KeyboardInterrupt:

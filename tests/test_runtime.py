@@ -145,7 +145,7 @@ def test_bad_input_gives_one_clear_line(args, needle, tmp_path, tiny_profile):
         p = tmp_path / "wrong.toml"
         p.write_text(text.replace(str(tiny_profile.parent / "grab.onnx"), str(tiny_profile.parent / "put.onnx")))
         args = ["--profile", str(p)]
-    r = cli(*args, "--no-log")
+    r = cli(*args, "--no-log", "--quiet")
     assert r.returncode == 2
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("vias-runtime: error:") and needle in err[0], r.stderr
@@ -159,10 +159,9 @@ def test_sigint_flushes_and_closes_the_log(tiny_profile, tmp_path):
     rrd = tmp_path / "sigint.rrd"
     proc = subprocess.Popen([sys.executable, "-m", "vias.runtime.cli", "--profile", str(tiny_profile), "--realtime", "--episodes", "50",
                              "--rrd", str(rrd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
-    deadline = time.monotonic() + 120
-    while not rrd.exists() and time.monotonic() < deadline:  # the file sink opens once the loop starts
-        time.sleep(0.2)
-    time.sleep(2.0)
+    first = proc.stderr.readline()  # the progress line printed when the loop starts
+    assert "Ctrl-C stops and keeps the log" in first, first
+    time.sleep(3.0)  # paced to real time: ~75 ticks
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
