@@ -153,7 +153,8 @@ def aggregate(a: Args) -> str:
 def main() -> None:
     a = tyro.cli(Args)
     Path(a.out).mkdir(parents=True, exist_ok=True)
-    jobs = [(t, ag, s) for t in a.tasks for ag in a.agents for s in range(a.seeds)]
+    # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
+    jobs = [(t, ag, s) for s in range(a.seeds) for t in a.tasks for ag in a.agents]
     t0 = time.perf_counter()
     from tqdm import tqdm
 
