@@ -52,7 +52,7 @@ def test_failed_action_changes_nothing_and_says_why():
     walk_to(env, w.names[parent])
     before = env.state
     _, _, _, _, info = env.step(act(w, V_GRAB, w.names[food]))
-    assert env.state == before and "closed" in info["failed_reason"]
+    assert env.state == before and info["failed_reason"] == f"{w.names[food]} is inside a closed container"
     _, _, _, _, info = env.step(act(w, V_OPEN, w.names[parent]))
     assert info["failed_reason"] == ""
     _, _, _, _, info = env.step(act(w, V_GRAB, w.names[food]))

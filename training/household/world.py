@@ -70,7 +70,7 @@ REASONS = (
     "{0} has no switch",  # 17
     "{0} is already on",  # 18
     "{0} is already off",  # 19
-    "{0} is closed",  # 20 grab from inside a closed container
+    "{0} is inside a closed container",  # 20 grab from inside a closed container
 )
 
 
