@@ -48,6 +48,7 @@ class RunSummary:
     rrd_path: str | None = None
     interrupted: bool = False
     error: str | None = None
+    backend_is_hw: bool = False
 
     @property
     def real_time_factor(self) -> float:
@@ -75,8 +76,6 @@ class RunSummary:
             lines.append(f"  stopped by      {self.error}")
         lines.append(f"  rerun log       {self.rrd_path or '(logging disabled)'}")
         return "\n".join(lines)
-
-    backend_is_hw: bool = False
 
 
 class Pacer:

@@ -34,6 +34,7 @@ positions), so they are computed identically in sim and on hardware.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -142,9 +143,9 @@ def never(obs: np.ndarray) -> bool:
 @dataclass(frozen=True)
 class TaskDef:
     name: str
-    success: callable
-    failure: callable
-    reward: callable
+    success: Callable[[np.ndarray], bool]
+    failure: Callable[[np.ndarray], bool]
+    reward: Callable[[np.ndarray, bool, bool], float]
 
 
 TASKS = {
