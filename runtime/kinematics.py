@@ -59,6 +59,8 @@ class ArmKinematics:
         self.q_min = self.model.lowerPositionLimit.copy()
         self.q_max = self.model.upperPositionLimit.copy()
         self.v_max = published_velocity_limits(mjcf_path)
+        self._pose_q: np.ndarray | None = None
+        self._pose: tuple[np.ndarray, np.ndarray] | None = None
 
     def fk(self, q: np.ndarray) -> pin.SE3:
         """oMtcp: the TCP pose in the base (world) frame."""
@@ -66,13 +68,20 @@ class ArmKinematics:
         return self.data.oMf[self.tcp_id].copy()
 
     def tcp_position(self, q: np.ndarray) -> np.ndarray:
-        return self.fk(q).translation.copy()
+        return self.tcp_pose(q)[0]
 
     def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(position [3], rotation [3, 3]) of the TCP in the base frame."""
+        """(position [3], rotation [3, 3]) of the TCP in the base frame.
+
+        The control loop asks for the pose of the same measured configuration several times a tick
+        (observation, action target); the last answer is kept and returned for an identical ``q``."""
+        if self._pose_q is not None and np.array_equal(q, self._pose_q):
+            return self._pose[0].copy(), self._pose[1].copy()
         pin.forwardKinematics(self.model, self.data, q)
         oMtcp = pin.updateFramePlacement(self.model, self.data, self.tcp_id)
-        return oMtcp.translation.copy(), oMtcp.rotation.copy()
+        self._pose_q = np.array(q, dtype=float)
+        self._pose = (oMtcp.translation.copy(), oMtcp.rotation.copy())
+        return self._pose[0].copy(), self._pose[1].copy()
 
     def solve(
         self,
