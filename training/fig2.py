@@ -40,6 +40,8 @@ class Args:
     critic: str = "sim-noisy"
     workers: int = 2
     out: str = "results/fig2"
+    aggregate_only: bool = False
+    """only rebuild fig2.{csv,png,md} from the completed runs under --out"""
     n_envs: int = 4
 
 
@@ -93,7 +95,7 @@ def aggregate(a: Args) -> str:
     fig, axes = plt.subplots(1, len(a.tasks), figsize=(5.5 * len(a.tasks), 4), squeeze=False)
     lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
     lines.append(f"{a.seeds} seeds, {a.total_timesteps} steps per run, deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes.\n")
-    lines.append("| task | agent | final mean return | final success (last eval) | steps to PPO's final return | ratio VIAS/PPO |")
+    lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO |")
     lines.append("|---|---|---|---|---|---|")
     for ti, task in enumerate(a.tasks):
         ax = axes[0, ti]
@@ -102,7 +104,7 @@ def aggregate(a: Args) -> str:
             per_seed = []
             for s in range(a.seeds):
                 p = out / f"{task}_{agent}_seed{s}" / "curve.csv"
-                if p.exists():
+                if p.exists() and (p.parent / "result.json").exists():  # completed runs only
                     per_seed.append(load_curve(p))
             if not per_seed:
                 continue
@@ -129,12 +131,11 @@ def aggregate(a: Args) -> str:
                 t = steps_to_reach(steps, ys.mean(0), level)
                 succ = []
                 for s in range(a.seeds):
-                    with (out / f"{task}_{agent}_seed{s}" / "curve.csv").open() as f:
-                        r = list(csv.DictReader(f))
-                    if r:
-                        succ.append(float(r[-1]["success_rate"]))
+                    res = out / f"{task}_{agent}_seed{s}" / "result.json"
+                    if res.exists():
+                        succ.append(float(json.loads(res.read_text()).get("eval_success_rate", float("nan"))))
                 ratio = t / t_ppo if agent != "ppo" and t_ppo > 0 else 1.0
-                lines.append(f"| {task} | {agent} | {ys.mean(0)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
+                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {ys.mean(0)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)")
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
