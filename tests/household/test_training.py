@@ -84,6 +84,12 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
     assert again["critic_stats"]["backend_calls"] == 0
     assert again["critic_stats"]["cache_hits"] == again["critic_stats"]["queries"] > 0
     assert again["curve"] == [dict(r, wall_s=s["wall_s"]) for r, s in zip(first["curve"], again["curve"])]
+    # LLM-as-policy on the same grid: simulated choosers and the VIAS run's policy, same episodes
+    p4 = _cli("llm-policy", "--out", str(tmp_path / "res"), "--seeds", "1", "--tasks", "setup_table",
+              "--episodes", "3", cwd=tmp_path)
+    assert p4.returncode == 0, p4.stderr[-3000:]
+    rows = (tmp_path / "res" / "llm_policy" / "llm_policy.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 and "SIMULATED" in (tmp_path / "res" / "llm_policy" / "llm_policy.md").read_text()
 
 
 def test_cli_train_and_export_torch_ort_agree(tmp_path):

@@ -68,8 +68,8 @@ class Table2Args(ExperimentArgs):
 class PolicyArgs(ExperimentArgs):
     episodes: int = 100
     """episodes per task for each policy"""
-    chooser: str | None = None
-    """LLM-as-policy backend (default: the same spec as --critic)"""
+    choosers: tuple[str, ...] = ()
+    """LLM-as-policy backends (default: --critic and sim-clean)"""
 
 
 @dataclass
@@ -113,7 +113,7 @@ def _dispatch(cmd, argv) -> None:
     elif isinstance(cmd, Table2Args):
         table2(cmd.grid(), list(cmd.critics) or None)
     elif isinstance(cmd, PolicyArgs):
-        llm_policy(cmd.grid(), cmd.episodes, cmd.chooser)
+        llm_policy(cmd.grid(), cmd.episodes, list(cmd.choosers) or None)
     elif isinstance(cmd, ExperimentArgs):
         (fig3 if name == "fig3" else fig4)(cmd.grid())
     elif isinstance(cmd, ExportArgs):

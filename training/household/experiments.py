@@ -329,7 +329,7 @@ def _plot_table2(path: Path, by: dict, tasks: Sequence[str], critics: Sequence[s
 POLICY_SEED_BASE = 2_000_000
 
 
-def llm_policy(grid: Grid, episodes: int = 100, chooser_spec: str | None = None) -> dict:
+def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None = None) -> dict:
     """The critic backend prompted to pick the action directly vs the VIAS-trained TDQN policy
     (the seed-k VIAS runs of Fig 3), on the same ``episodes`` episodes per task."""
     import torch  # noqa: PLC0415
@@ -340,29 +340,31 @@ def llm_policy(grid: Grid, episodes: int = 100, chooser_spec: str | None = None)
     from vias.training.household.train import greedy_action, seed_everything  # noqa: PLC0415
     from vias.training.tdqn import make_tdqn  # noqa: PLC0415
 
-    spec = chooser_spec or grid.critic
+    specs = list(choosers or dict.fromkeys([grid.critic, "sim-clean"]))
     seed_everything(0)
     rows = []
     for task in grid.tasks:
         domain = HouseholdDomain(task)
         env = HouseholdEnv(task)
-        chooser = make_action_chooser(spec, domain, seed=0, cache_path=str(Path(grid.out) / "critic_cache.sqlite"))
-        stats = {"success": [], "steps": [], "oscillation": 0}
-        for i in range(episodes):
-            obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
-            history = []
-            for t in range(1, env.world.step_limit + 1):
-                cands = [int(a) for a in np.flatnonzero(obs["action_mask"])]
-                k, _prov = chooser.choose(env.last_snapshot, cands)
-                a = cands[k] if 0 <= k < len(cands) else cands[0]
-                history.append(a)
-                obs, _, term, trunc, _ = env.step(a)
-                if term or trunc:
-                    break
-            stats["success"].append(bool(term))
-            stats["steps"].append(t)
-            stats["oscillation"] += (not term) and len(history) >= 4 and history[-1] == history[-3] and history[-2] == history[-4]
-        rows.append(_policy_row(task, f"LLM-as-policy ({spec})", stats))
+        for spec in specs:
+            chooser = make_action_chooser(spec, domain, seed=0,
+                                          cache_path=str(Path(grid.out) / "critic_cache.sqlite"))
+            stats = {"success": [], "steps": [], "oscillation": 0}
+            for i in range(episodes):
+                obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
+                history = []
+                for t in range(1, env.world.step_limit + 1):
+                    cands = [int(a) for a in np.flatnonzero(obs["action_mask"])]
+                    k, _prov = chooser.choose(env.last_snapshot, cands)
+                    a = cands[k] if 0 <= k < len(cands) else cands[0]
+                    history.append(a)
+                    obs, _, term, trunc, _ = env.step(a)
+                    if term or trunc:
+                        break
+                stats["success"].append(bool(term))
+                stats["steps"].append(t)
+                stats["oscillation"] += (not term) and _loops(history)
+            rows.append(_policy_row(task, f"LLM-as-policy ({spec})", stats))
         # VIAS-trained policies, one per available seed
         vstats = {"success": [], "steps": [], "oscillation": 0}
         n_models = 0
@@ -376,12 +378,15 @@ def llm_policy(grid: Grid, episodes: int = 100, chooser_spec: str | None = None)
             q.eval()
             for i in range(episodes):
                 obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
+                history = []
                 for t in range(1, env.world.step_limit + 1):
-                    obs, _, term, trunc, _ = env.step(greedy_action(q, obs["tokens"], obs["action_mask"]))
+                    history.append(greedy_action(q, obs["tokens"], obs["action_mask"]))
+                    obs, _, term, trunc, _ = env.step(history[-1])
                     if term or trunc:
                         break
                 vstats["success"].append(bool(term))
                 vstats["steps"].append(t)
+                vstats["oscillation"] += (not term) and _loops(history)
         if n_models:
             rows.append(_policy_row(task, f"VIAS-trained TDQN ({n_models} seeds)", vstats))
     out = Path(grid.out) / "llm_policy"
@@ -390,9 +395,10 @@ def llm_policy(grid: Grid, episodes: int = 100, chooser_spec: str | None = None)
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    note = critic_note(spec).replace("Critic:", "Chooser:")
-    lines = [note + " The simulated chooser takes the argmax of the simulated critic's noisy Q values over the "
-             "valid actions; it has no memory of earlier steps.", "",
+    notes = " ".join(critic_note(spec).replace("Critic:", "Chooser:") for spec in specs)
+    lines = [notes + " A simulated chooser takes the argmax of the simulated critic's (noisy) Q values over the "
+             "valid actions; it has no memory of earlier steps. The VIAS-trained policies are the Fig 3 VIAS runs "
+             f"(critic `{grid.critic}`), run greedily.", "",
              f"{episodes} episodes per task (same episodes for both policies); steps are averaged over all "
              "episodes, failures count the step limit.", "",
              "| task | policy | success rate | avg steps (all) | avg steps (successes) | failures ending in an A-B-A-B loop |",
@@ -405,6 +411,12 @@ def llm_policy(grid: Grid, episodes: int = 100, chooser_spec: str | None = None)
     _plot_policy(out / "llm_policy.png", rows)
     print(md)
     return {"rows": rows}
+
+
+def _loops(history: list[int]) -> bool:
+    """The episode ended in behavioural oscillation: its last 6 actions alternate A-B-A-B-A-B."""
+    h = history[-6:]
+    return len(h) == 6 and len(set(h[0::2])) == 1 and len(set(h[1::2])) == 1 and h[0] != h[1]
 
 
 def _policy_row(task: str, policy: str, st: dict) -> dict:
@@ -423,21 +435,21 @@ def _plot_policy(path: Path, rows: list[dict]) -> None:
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
     tasks = list(dict.fromkeys(r["task"] for r in rows))
-    kinds = ["LLM", "VIAS"]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    kinds = list(dict.fromkeys(r["policy"].split(" (")[0] + (" (" + r["policy"].split(" (")[1] if r["policy"].startswith("LLM") else "") for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    width = 0.8 / len(kinds)
     for k, kind in enumerate(kinds):
         sel = {r["task"]: r for r in rows if r["policy"].startswith(kind)}
-        x = np.arange(len(tasks)) + k * 0.38
-        axes[0].bar(x, [sel[t]["success_rate"] if t in sel else 0 for t in tasks], 0.38,
-                    label=next((r["policy"] for r in rows if r["policy"].startswith(kind)), kind))
-        axes[1].bar(x, [sel[t]["avg_steps"] if t in sel else 0 for t in tasks], 0.38,
+        x = np.arange(len(tasks)) + k * width
+        axes[0].bar(x, [sel[t]["success_rate"] if t in sel else 0 for t in tasks], width, label=kind)
+        axes[1].bar(x, [sel[t]["avg_steps"] if t in sel else 0 for t in tasks], width,
                     yerr=[sel[t]["std_steps"] if t in sel else 0 for t in tasks], capsize=3)
     for ax, yl in zip(axes, ("success rate", "avg steps per episode")):
-        ax.set_xticks(np.arange(len(tasks)) + 0.19, [TASK_TITLES[t] for t in tasks], fontsize=8)
+        ax.set_xticks(np.arange(len(tasks)) + width * (len(kinds) - 1) / 2, [TASK_TITLES[t] for t in tasks], fontsize=8)
         ax.set_ylabel(yl)
     axes[0].set_ylim(0, 1.05)
     axes[0].legend(fontsize=7, loc="lower left")
-    fig.suptitle("LLM-as-policy (SIMULATED chooser) vs VIAS-trained policy", fontsize=10)
+    fig.suptitle("LLM-as-policy (SIMULATED choosers, not LLMs) vs VIAS-trained policy", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
