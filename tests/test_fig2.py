@@ -1,0 +1,22 @@
+"""Fig 2 runner: the real CLI with tiny budgets; outputs written, reruns resume."""
+
+import subprocess
+import sys
+
+from vias.runtime.config import REPO_ROOT
+
+
+def test_fig2_smoke_and_resume(tmp_path):
+    args = [sys.executable, "-m", "vias.training.fig2", "--tasks", "grab", "--seeds", "1", "--total-timesteps", "512",
+            "--eval-every", "256", "--eval-episodes", "1", "--n-envs", "2", "--workers", "1", "--out", str(tmp_path)]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for name in ("fig2.csv", "fig2.png", "fig2.md"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    md = (tmp_path / "fig2.md").read_text()
+    assert "SIMULATED" in md and "| grab | ppo | 1 |" in md and "| grab | vias | 1 |" in md
+    rows = (tmp_path / "fig2.csv").read_text().splitlines()
+    assert rows[0].startswith("task,agent,timesteps,mean_return,std_return") and len(rows) == 1 + 2 * 3  # 2 agents x evals at 0, 256, 512
+    again = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    assert again.returncode == 0
+    assert (again.stdout + again.stderr).count("skipped (done)") == 2  # resumed: nothing retrained
