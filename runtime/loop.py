@@ -164,6 +164,7 @@ def run(
                     recorder.log_event(tick, cell.t, "task", f"episode {ep}: start {task}", level="INFO")
                 success, k = False, 0
                 for k in range(1, profile.task.max_ticks + 1):
+                    sw.start()
                     action = policies[task](obs)
                     sw.lap("policy")
                     res = cell.step(action)
@@ -182,7 +183,6 @@ def run(
                     tick += 1
                     if pacer:
                         pacer.wait()
-                    sw.start()
                     if res.success:
                         success = True
                         break

@@ -39,21 +39,29 @@ def bench_loop(profile, episodes: int, seed: int) -> dict:
     sw = Stopwatch(True)
     with tempfile.TemporaryDirectory() as tmp:
         s = run(prof, seed=seed, episodes=episodes, rrd_path=str(Path(tmp) / "bench.rrd"), stopwatch=sw)
+        from vias.runtime.recorder import read_scalars
+
+        _, it = read_scalars(Path(tmp) / "bench.rrd", "ik/iterations")
+        ik_iters = it[it > 0].ravel()
     stages = {}
     for name in ("physics", "ik", "ruckig", "policy", "safety", "task", "logging"):
         xs = np.asarray(sw.samples.get(name, []))
         # several laps of one name may fall in one tick (safety); sum per tick
         per_tick = xs.sum() / max(1, s.ticks)
         stages[name] = (median_us(xs), per_tick * 1e6, len(xs))
-    return {"summary": s, "stages": stages, "tick_us": s.wall_time / max(1, s.ticks) * 1e6}
+    return {"summary": s, "stages": stages, "tick_us": s.wall_time / max(1, s.ticks) * 1e6, "ik_iters": ik_iters}
 
 
 def bench_bare_physics(profile, ticks: int = 2000) -> float:
+    """The same physics with nothing else: the twin reset to Grab's initial state, set-points held."""
     import mujoco
 
-    m = mujoco.MjModel.from_xml_path(str(profile.resolve(profile.robot.scene)))
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
+    from vias.runtime.cell import NedCell
+
+    cell = NedCell(profile)
+    cell.open(0)
+    cell.reset("grab", np.random.default_rng(0))
+    m, d = cell.backend.model, cell.backend.data
     n = profile.n_substeps
     t0 = time.perf_counter()
     for _ in range(ticks):
@@ -158,6 +166,8 @@ def main() -> None:
         total += per_tick
         print(f"{name:<10} {med:>17.1f} {per_tick:>15.1f}")
     print(f"{'sum':<10} {'':>17} {total:>15.1f}")
+    it = res["ik_iters"]
+    print(f"IK in the loop: median {np.median(it):.0f} iterations, 95th percentile {np.percentile(it, 95):.0f}, {len(it)} solves")
     tick_us = res["tick_us"]
     print(f"tick (wall time / ticks, whole loop): {tick_us:.1f} us  -> real-time factor {ctrl_dt * 1e6 / tick_us:.1f}x at {1 / ctrl_dt:.0f} Hz")
     bare = bench_bare_physics(profile)
