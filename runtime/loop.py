@@ -129,6 +129,8 @@ def run(
     pace = hw or (profile.backend.realtime if realtime is None else realtime)
     summary = RunSummary(profile.name, cell.backend.name, seed, rrd_path=rrd_path if lg.enabled else None, backend_is_hw=hw)
     recorder = RunRecorder(rrd_path, recording_id=f"{profile.name}-seed{seed}", flush_ticks=lg.flush_ticks, spawn=spawn) if lg.enabled else None
+    if recorder and recorder.warning and progress:
+        progress(recorder.warning)
     cam_every = max(1, int(round(1.0 / (lg.camera_hz * profile.rates.ctrl_dt)))) if lg.camera_hz > 0 else 0
     can_render = hasattr(cell.backend, "render")
     pacer = None

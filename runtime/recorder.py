@@ -31,9 +31,14 @@ class RunRecorder:
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(self.path)))
+        self.warning: str | None = None
         if spawn:
-            self.rec.spawn(connect=False)
-            sinks.append(rr.GrpcSink())
+            try:
+                self.rec.spawn(connect=False)
+                sinks.append(rr.GrpcSink())
+            except Exception as e:  # no viewer binary or no display: keep the file, say so
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                self.warning = f"live viewer not started ({first}); recording to file only"
         if sinks:
             self.rec.set_sinks(*sinks)
         rr.set_log_time_enabled(False, recording=self.rec)
