@@ -109,6 +109,33 @@ class NedCell:
         self.task = task
         return self.begin(task)
 
+    def reset_put_after_grab(self, rng: np.random.Generator, settle_ticks: int = 10, max_ticks: int = 150) -> np.ndarray:
+        """Put's start as the paper defines it, the pose at the end of Grab: a Grab episode run by the
+        scripted controller through the full pipeline, the same hand-over hold as the runtime, then
+        a fresh placement point. Falls back to a new Grab if the scripted one ever fails."""
+        from .tasks import scripted
+
+        for _ in range(10):
+            obs = self.reset("grab", rng)
+            for _ in range(max_ticks):
+                r = self.step(scripted.grab(obs))
+                obs = r.obs
+                if r.success:
+                    break
+            if r.success:
+                break
+        else:
+            raise RuntimeError("the scripted Grab failed 10 times in a row")
+        for _ in range(settle_ticks):
+            self.hold()
+        (px0, px1), (py0, py1) = ned.PLACE_REGION
+        place = np.array([rng.uniform(px0, px1), rng.uniform(py0, py1), 0.0005])
+        self.backend.model.site_pos[self.backend.place_site] = place
+        import mujoco
+
+        mujoco.mj_forward(self.backend.model, self.backend.data)
+        return self.begin("put")
+
     def begin(self, task: str) -> np.ndarray:
         """Start ``task`` from whatever state the cell is in (e.g. Put right after Grab)."""
         self.task = task

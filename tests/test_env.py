@@ -9,34 +9,11 @@ import vias.runtime.tasks  # noqa: F401  (registers the envs)
 from vias.runtime.cell import NedCell
 from vias.runtime.tasks import ENV_IDS, ned
 from vias.runtime.tasks.env import NedSkillEnv
+from vias.runtime.tasks.scripted import CONTROLLERS
 
 
 def scripted(task):
-    """A hand-written controller using only the observation: proves the task is solvable."""
-
-    def grab(obs):
-        o = ned.split_observation(obs)
-        d = o["block_pos"] - o["tcp_pos"]
-        if o["gripper"][0] < 0.0135 and np.linalg.norm(d) < 0.012:
-            return np.r_[0, 0, 1, 1]
-        if np.linalg.norm(d[:2]) > 0.004:
-            return np.r_[np.clip(np.r_[d[:2], d[2] + 0.03] / 0.015, -1, 1), -1]
-        if d[2] < -0.003:
-            return np.r_[np.clip(d / 0.015, -1, 1), -1]
-        return np.r_[0, 0, 0, 1]
-
-    def put(obs):
-        o = ned.split_observation(obs)
-        goal = o["place_pos"].copy()
-        goal[2] = ned.BLOCK_HALF
-        d = goal - o["block_pos"]
-        if np.linalg.norm(d[:2]) > 0.004:
-            return np.r_[np.clip(np.r_[d[:2], 0] / 0.015, -1, 1), 1]
-        if d[2] < -0.001:
-            return np.r_[np.clip(d / 0.015, -1, 1), 1]
-        return np.r_[0, 0, 0, -1]
-
-    return {"grab": grab, "put": put}[task]
+    return CONTROLLERS[task]
 
 
 @pytest.mark.parametrize("task", ["grab", "put"])
@@ -108,3 +85,20 @@ def test_describe_observation_mentions_the_scene():
     assert "block" in text and "placement point" in text and "closed on the block" in text
     assert text.startswith("Task: put.")
     env.close()
+
+
+def test_put_after_grab_starts_from_a_real_grasp():
+    env = NedSkillEnv("put", put_start="after_grab")
+    obs, _ = env.reset(seed=5)
+    assert ned.is_held(obs)
+    o = ned.split_observation(obs)
+    assert o["block_pos"][2] > ned.BLOCK_HALF + ned.LIFT_HEIGHT - 0.005  # lifted by the Grab
+    assert np.max(np.abs(o["joint_vel"])) < 0.05  # at rest after the hand-over hold
+    pol = scripted("put")
+    for _ in range(env.max_ticks):
+        obs, r, term, trunc, info = env.step(pol(obs))
+        if term or trunc:
+            break
+    assert info["success"]
+    with pytest.raises(ValueError):
+        NedSkillEnv("put", put_start="teleport")

@@ -57,6 +57,8 @@ class Args:
     """initial log std of the Gaussian policy"""
     max_ticks: int = 100
     """episode length in training [ticks]"""
+    put_start: Literal["synthetic", "after_grab"] = "synthetic"
+    """Put only: "after_grab" starts every episode from the end of a real (scripted) Grab"""
     eval_every: int = 10_000
     """evaluate the deterministic policy every N env steps (0: never)"""
     eval_episodes: int = 10
@@ -102,7 +104,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 def evaluate(act, args: Args, episodes: int, seed0: int) -> tuple[float, float]:
     """Mean episode return and success rate of ``act(obs) -> action`` over seeded episodes."""
-    env = NedSkillEnv(args.task, max_ticks=args.max_ticks)
+    env = NedSkillEnv(args.task, max_ticks=args.max_ticks, put_start=args.put_start)
     returns, successes = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed0 + i)
@@ -118,7 +120,7 @@ def evaluate(act, args: Args, episodes: int, seed0: int) -> tuple[float, float]:
 
 
 def make_env(args: Args):
-    return make_vec_env(NedSkillEnv, n_envs=args.n_envs, seed=args.seed, vec_env_cls=DummyVecEnv, env_kwargs={"task": args.task, "max_ticks": args.max_ticks})
+    return make_vec_env(NedSkillEnv, n_envs=args.n_envs, seed=args.seed, vec_env_cls=DummyVecEnv, env_kwargs={"task": args.task, "max_ticks": args.max_ticks, "put_start": args.put_start})
 
 
 def build_ppo(args: Args, venv, algo_cls=PPO, **extra) -> PPO:

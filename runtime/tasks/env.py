@@ -19,7 +19,19 @@ from . import ned
 class NedSkillEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
-    def __init__(self, task: str = "grab", profile: str | Profile = "ned_sim", max_ticks: int | None = None, render_mode: str | None = None) -> None:
+    def __init__(
+        self,
+        task: str = "grab",
+        profile: str | Profile = "ned_sim",
+        max_ticks: int | None = None,
+        render_mode: str | None = None,
+        put_start: str = "synthetic",
+    ) -> None:
+        """``put_start``: "synthetic" samples a held block directly (fast); "after_grab" starts each Put
+        episode from the end of a real (scripted) Grab episode, as the runtime chains the skills."""
+        if put_start not in ("synthetic", "after_grab"):
+            raise ValueError(f"put_start must be 'synthetic' or 'after_grab', got {put_start!r}")
+        self.put_start = put_start
         if task not in ned.TASKS:
             raise ValueError(f"unknown task {task!r} (known: {', '.join(ned.TASKS)})")
         self.task = task
@@ -39,7 +51,10 @@ class NedSkillEnv(gym.Env):
         super().reset(seed=seed)
         self._ticks = 0
         self.cell.ctrl.faults.events.clear()
-        obs = self.cell.reset(self.task, self.np_random)
+        if self.task == "put" and self.put_start == "after_grab":
+            obs = self.cell.reset_put_after_grab(self.np_random, settle_ticks=self.profile.task.settle_ticks)
+        else:
+            obs = self.cell.reset(self.task, self.np_random)
         return obs, {"success": False}
 
     def step(self, action):
