@@ -24,6 +24,10 @@ class TrajectoryStep:
     new_calculation: bool
 
 
+def _snap(values, eps: float = 1e-12) -> list[float]:
+    return [0.0 if abs(v) < eps else v for v in values]
+
+
 class JointTrajectoryGenerator:
     def __init__(self, ctrl_dt: float, v_max: np.ndarray, a_max: np.ndarray, j_max: np.ndarray) -> None:
         self.ctrl_dt = ctrl_dt
@@ -51,10 +55,20 @@ class JointTrajectoryGenerator:
 
     def step(self, q_target: np.ndarray) -> TrajectoryStep:
         self.inp.target_position = np.asarray(q_target, float).tolist()
-        res = self.otg.update(self.inp, self.out)
+        try:
+            res = self.otg.update(self.inp, self.out)
+        except ruckig.RuckigError:
+            res = ruckig.Result.Error
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
-            return TrajectoryStep(self.q.copy(), self.qd.copy(), self.qdd.copy(), 0.0, False, False)
+            # Ruckig refused this input (it raises on some numerically degenerate states). Stay at
+            # the current set-point, at rest; the caller records the fault and holds.
+            self.reset(self.q)
+            return TrajectoryStep(self.q.copy(), np.zeros(self.n), np.zeros(self.n), 0.0, False, False)
         self.out.pass_to_input(self.inp)
+        # round-off leaves velocities/accelerations of ~1e-17 at rest, an input on which Ruckig can
+        # fail ("error in step 2"); snap them to exact zero
+        self.inp.current_velocity = _snap(self.inp.current_velocity)
+        self.inp.current_acceleration = _snap(self.inp.current_acceleration)
         self.q = np.array(self.out.new_position)
         self.qd = np.array(self.out.new_velocity)
         self.qdd = np.array(self.out.new_acceleration)

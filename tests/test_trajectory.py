@@ -40,3 +40,19 @@ def test_sampled_path_starts_near_the_setpoint_and_ends_at_target():
     assert path.shape == (10, 6)
     np.testing.assert_allclose(path[-1], target, atol=1e-9)
     np.testing.assert_allclose(path[0], tg.q, atol=1e-9)
+
+
+def test_degenerate_rest_state_from_a_long_training_run_is_handled():
+    """The input on which Ruckig raised "error in step 2" during a 400k-step training run."""
+    q = np.array([-0.1158379297224911, -0.4679920945912992, -0.6513956032765673, -3.102040627909625e-06, -0.4470967594368385, 1.570644280052257])
+    v = [1.1, 1.1, 1, 1, 1, 1]
+    tg = JointTrajectoryGenerator(0.04, np.array(v), np.array([6.0, 6, 6, 8, 8, 8]), np.array([60.0, 60, 60, 80, 80, 80]))
+    tg.reset(q)
+    tg.inp.current_velocity = [6.310887241768094e-30, -6.505213034913027e-19, 0, -3.683434997087787e-18, 1.690730772199028e-17, -2.872612131471107e-18]
+    tg.inp.current_acceleration = [0, 0, 0, 0, -2.220446049250313e-16, 0]
+    step = tg.step(q)  # hold at the current position
+    assert np.all(np.isfinite(step.q))
+    np.testing.assert_allclose(step.q, q, atol=1e-12)
+    # whatever Ruckig made of it, the generator is usable again afterwards
+    nxt = tg.step(q + 0.01)
+    assert nxt.ok and np.all(np.isfinite(nxt.q))
