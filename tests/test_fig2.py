@@ -20,3 +20,11 @@ def test_fig2_smoke_and_resume(tmp_path):
     again = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
     assert again.returncode == 0
     assert (again.stdout + again.stderr).count("skipped (done)") == 2  # resumed: nothing retrained
+
+
+def test_aggregate_only_trains_nothing(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--aggregate-only", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert not any(p.is_dir() for p in tmp_path.iterdir())  # no run directories were created
+    assert (tmp_path / "fig2.md").exists()

@@ -154,6 +154,9 @@ def aggregate(a: Args) -> str:
 def main() -> None:
     a = tyro.cli(Args)
     Path(a.out).mkdir(parents=True, exist_ok=True)
+    if a.aggregate_only:
+        print(aggregate(a))
+        return
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
     jobs = [(t, ag, s) for s in range(a.seeds) for t in a.tasks for ag in a.agents]
     t0 = time.perf_counter()
