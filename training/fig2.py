@@ -79,8 +79,20 @@ def load_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["mean_return"]) for r in rows])
 
 
+SMOOTH = 3  # evaluation points in the moving average used for "final return" and "steps to reach it"
+
+
+def smooth(curve: np.ndarray, k: int = SMOOTH) -> np.ndarray:
+    """Trailing moving average (the first points average what exists so far)."""
+    c = np.cumsum(np.insert(np.asarray(curve, float), 0, 0.0))
+    idx = np.arange(1, len(curve) + 1)
+    lo = np.maximum(0, idx - k)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
 def steps_to_reach(steps: np.ndarray, curve: np.ndarray, level: float) -> float:
-    hit = np.flatnonzero(curve >= level)
+    """First step at which the smoothed curve reaches ``level`` (nan if it never does)."""
+    hit = np.flatnonzero(smooth(curve) >= level)
     return float(steps[hit[0]]) if hit.size else float("nan")
 
 
@@ -94,9 +106,11 @@ def aggregate(a: Args) -> str:
     rows, lines = [], []
     fig, axes = plt.subplots(1, len(a.tasks), figsize=(5.5 * len(a.tasks), 4), squeeze=False)
     lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
-    lines.append(f"{a.seeds} seeds, {a.total_timesteps} steps per run, deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes.\n")
+    lines.append(f"{a.seeds} seeds requested, {a.total_timesteps} steps per run, deterministic evaluation every {a.eval_every} steps on "
+                 f"{a.eval_episodes} episodes. 'Final mean return' and 'steps to reach' use a {SMOOTH}-point moving average of the "
+                 "seed-mean curve; only completed runs are counted (column 'seeds').\n")
     lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO |")
-    lines.append("|---|---|---|---|---|---|")
+    lines.append("|---|---|---|---|---|---|---|")
     for ti, task in enumerate(a.tasks):
         ax = axes[0, ti]
         curves = {}
@@ -125,7 +139,7 @@ def aggregate(a: Args) -> str:
         ax.legend()
         if "ppo" in curves:
             steps_p, ys_p = curves["ppo"]
-            level = float(ys_p.mean(0)[-1])
+            level = float(smooth(ys_p.mean(0))[-1])  # PPO's final mean return, smoothed over the last evaluations
             t_ppo = steps_to_reach(steps_p, ys_p.mean(0), level)
             for agent, (steps, ys) in curves.items():
                 t = steps_to_reach(steps, ys.mean(0), level)
@@ -135,7 +149,7 @@ def aggregate(a: Args) -> str:
                     if res.exists():
                         succ.append(float(json.loads(res.read_text()).get("eval_success_rate", float("nan"))))
                 ratio = t / t_ppo if agent != "ppo" and t_ppo > 0 else 1.0
-                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {ys.mean(0)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
+                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0))[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)")
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
