@@ -108,18 +108,16 @@ def aggregate(a: Args) -> str:
     lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
     lines.append(f"{a.seeds} seeds requested, {a.total_timesteps} steps per run, deterministic evaluation every {a.eval_every} steps on "
                  f"{a.eval_episodes} episodes. 'Final mean return' and 'steps to reach' use a {SMOOTH}-point moving average of the "
-                 "seed-mean curve; only completed runs are counted (column 'seeds').\n")
+                 "seed-mean curve; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
     lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO |")
     lines.append("|---|---|---|---|---|---|---|")
     for ti, task in enumerate(a.tasks):
         ax = axes[0, ti]
         curves = {}
+        # paired comparison: only seeds for which every agent's run of this task completed
+        seeds = [s for s in range(a.seeds) if all((out / f"{task}_{ag}_seed{s}" / "result.json").exists() for ag in a.agents)]
         for agent in a.agents:
-            per_seed = []
-            for s in range(a.seeds):
-                p = out / f"{task}_{agent}_seed{s}" / "curve.csv"
-                if p.exists() and (p.parent / "result.json").exists():  # completed runs only
-                    per_seed.append(load_curve(p))
+            per_seed = [load_curve(out / f"{task}_{agent}_seed{s}" / "curve.csv") for s in seeds]
             if not per_seed:
                 continue
             n = min(len(c[0]) for c in per_seed)
@@ -143,11 +141,8 @@ def aggregate(a: Args) -> str:
             t_ppo = steps_to_reach(steps_p, ys_p.mean(0), level)
             for agent, (steps, ys) in curves.items():
                 t = steps_to_reach(steps, ys.mean(0), level)
-                succ = []
-                for s in range(a.seeds):
-                    res = out / f"{task}_{agent}_seed{s}" / "result.json"
-                    if res.exists():
-                        succ.append(float(json.loads(res.read_text()).get("eval_success_rate", float("nan"))))
+                succ = [float(json.loads((out / f"{task}_{agent}_seed{s}" / "result.json").read_text()).get("eval_success_rate", float("nan")))
+                        for s in seeds]
                 ratio = t / t_ppo if agent != "ppo" and t_ppo > 0 else 1.0
                 lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0))[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)")
