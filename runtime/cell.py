@@ -83,7 +83,8 @@ class NedCell:
             q = np.clip(q, self.kin.q_min, self.kin.q_max)
             return dict(task=task, joint_pos=q, gripper=ned.GRIPPER_OPEN, block=block, place=place, held=False)
         if task == "put":
-            tcp = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1), rng.uniform(*ned.PUT_START_HEIGHT)])
+            (sx0, sx1), (sy0, sy1) = ned.PUT_START_REGION
+            tcp = np.array([rng.uniform(sx0, sx1), rng.uniform(sy0, sy1), rng.uniform(*ned.PUT_START_HEIGHT)])
             q = self.solve_tcp(tcp, self.q_home)
             # where the block sits between the pads varies from grasp to grasp (measured after real
             # Grab episodes: up to ~1 cm sideways along the pads and ~1.3 cm below the TCP)

@@ -72,6 +72,9 @@ GRIPPER_OPEN = 0.02
 BLOCK_REGION = ((0.22, 0.28), (-0.04, 0.04))
 PLACE_REGION = ((0.20, 0.25), (0.10, 0.14))
 PUT_START_HEIGHT = (0.045, 0.08)  # TCP height range for Put's initial held pose (Grab's end state)
+# Put's initial TCP area: the block area widened by where the trained Grab policy ends (it drifts
+# up to ~2 cm outward while lifting; measured through vias-runtime)
+PUT_START_REGION = ((0.20, 0.31), (-0.06, 0.06))
 
 
 def build_observation(state: RobotState, tcp_pos: np.ndarray, tcp_gravity_angle: float) -> np.ndarray:
