@@ -7,5 +7,5 @@ cd "$(dirname "$0")/.."
 bash tools/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 .venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 &
-.venv/bin/vias-train-ppo --task put --total-timesteps 400000 --seed 0 &
+.venv/bin/vias-train-ppo --task put --total-timesteps 300000 --seed 0 &
 wait
