@@ -14,6 +14,7 @@ Orientation is kept gripper-down with its heading pointing radially away from th
 
 from __future__ import annotations
 
+import math
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ import pinocchio as pin
 
 from .backends.base import JointCommand, RobotState
 from .config import Profile
-from .kinematics import ArmKinematics, IKResult, tcp_down_rotation
+from .kinematics import ArmKinematics, IKResult, down_heading_frame, tcp_down_rotation
 from .safety import FaultEvent, FaultLog, check_setpoint, clamp_workspace, validate_action
 from .trajectory import JointTrajectoryGenerator, TrajectoryStep
 
@@ -75,6 +76,8 @@ class ArmController:
         self.faults = FaultLog()
         self.sw = stopwatch or Stopwatch(False)
         self.approach_axis, self.heading_axis = self._tcp_axes()
+        a, h = self.approach_axis, self.heading_axis
+        self._local_T = np.column_stack([a, h, np.cross(a, h)]).T  # TCP-frame axes, constant
         self.gripper_open = 0.02
         self.gripper_closed = 0.0
         self.tick = 0
@@ -108,7 +111,8 @@ class ArmController:
         self.tick = tick
 
     def tcp_rotation_for(self, p: np.ndarray) -> np.ndarray:
-        return tcp_down_rotation(float(np.arctan2(p[1], p[0])), self.approach_axis, self.heading_axis)
+        """Gripper down, heading radially away from the base (the hot path: one small matmul)."""
+        return down_heading_frame(math.atan2(p[1], p[0])) @ self._local_T
 
     def gravity_angle(self, q: np.ndarray) -> float:
         """Angle [rad] between the TCP approach axis and gravity: 0 when the gripper points straight down."""

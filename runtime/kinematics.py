@@ -8,6 +8,7 @@ caller never receives a silent wrong answer.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -128,9 +129,12 @@ class ArmKinematics:
 def tcp_down_rotation(yaw: float, approach_axis: np.ndarray, heading_axis: np.ndarray) -> np.ndarray:
     """oRtcp with the TCP's ``approach_axis`` (a unit axis of the TCP frame) pointing along gravity
     and its ``heading_axis`` pointing horizontally at angle ``yaw``: the gripper kept vertical."""
-    down = np.array([0.0, 0.0, -1.0])
-    heading = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    # world directions of two TCP axes are fixed; complete both triads and map one onto the other
-    world = np.column_stack([down, heading, np.cross(down, heading)])
     local = np.column_stack([approach_axis, heading_axis, np.cross(approach_axis, heading_axis)])
-    return world @ local.T
+    return down_heading_frame(yaw) @ local.T
+
+
+def down_heading_frame(yaw: float) -> np.ndarray:
+    """World frame whose columns are (down, heading, down x heading) for heading angle ``yaw``."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    # columns: down = (0, 0, -1), heading = (c, s, 0), down x heading = (s, -c, 0)
+    return np.array([[0.0, c, s], [0.0, s, -c], [-1.0, 0.0, 0.0]])

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pinocchio as pin
+import pytest
 
 from vias.runtime.cell import NedCell
 from vias.runtime.config import load_profile
@@ -48,3 +49,17 @@ def test_home_pose_is_gripper_down():
     p, R = cell.kin.tcp_pose(cell.q_home)
     np.testing.assert_allclose(p, [0.25, 0.0, 0.08], atol=1e-5)
     assert cell.ctrl.gravity_angle_of(R) < 1e-3
+
+
+def test_fast_tcp_rotation_equals_the_reference_construction():
+    from vias.runtime.kinematics import tcp_down_rotation
+
+    cell = NedCell(load_profile("ned_sim"))
+    c = cell.ctrl
+    for yaw in np.linspace(-3, 3, 13):
+        p = np.array([np.cos(yaw), np.sin(yaw), 0.1]) * 0.25
+        R = c.tcp_rotation_for(p)
+        np.testing.assert_allclose(R, tcp_down_rotation(float(np.arctan2(p[1], p[0])), c.approach_axis, c.heading_axis), atol=1e-12)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(R @ c.approach_axis, [0, 0, -1], atol=1e-12)  # gripper points down
