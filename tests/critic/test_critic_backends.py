@@ -17,7 +17,11 @@ from critic_fakes import MODELS, PROVIDERS, Reply, corridor_truth
 from vias.training.critic import BackendConfigError, CriticMode, make_critic
 from vias.training.critic.prompts import join_prompt
 
-FAST = dict(api_key="test-key", timeout_s=0.3, max_retries=2, backoff_base_s=0.01, backoff_max_s=0.2)
+# A generous client timeout for tests that are not about timeouts: under CPU load an SDK's first
+# request can take longer than a tight one and be retried, which those tests would miscount.
+FAST = dict(api_key="test-key", timeout_s=3.0, max_retries=2, backoff_base_s=0.01, backoff_max_s=0.2)
+TIMEOUT = 0.5  # client timeout in the timeout tests; the server sleeps SLOW > TIMEOUT
+SLOW = 1.5
 
 
 def critic_for(provider, server, domain, mode=CriticMode.V, **kw):
@@ -105,20 +109,20 @@ def test_500_retries_to_the_bound_then_falls_back(provider, server, domain, tmp_
 
 @pytest.mark.parametrize("provider", PROVIDERS)
 def test_timeout_is_retried_then_falls_back(provider, server, domain):
-    server.default = Reply(sleep_s=0.8)
-    critic = critic_for(provider, server, domain, max_retries=1)
+    server.default = Reply(sleep_s=SLOW)
+    critic = critic_for(provider, server, domain, max_retries=1, timeout_s=TIMEOUT)
     t0 = time.perf_counter()
     res = critic.evaluate(domain.items(CriticMode.V)[:2])
     elapsed = time.perf_counter() - t0
     assert server.hits == 2 and critic.stats()["retries"] == 1
     assert all(not p.parsed for p in res.provenance) and np.all(res.values == 0.0)
-    assert elapsed < 2.0  # two 0.3 s client timeouts, not two 0.8 s server sleeps and SDK retries
+    assert elapsed < 2 * SLOW  # two 0.5 s client timeouts, not two 1.5 s server sleeps and SDK retries
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)
 def test_timeout_then_success(provider, server, domain):
-    server.script = [Reply(sleep_s=0.8)]
-    critic = critic_for(provider, server, domain)
+    server.script = [Reply(sleep_s=SLOW)]
+    critic = critic_for(provider, server, domain, timeout_s=TIMEOUT)
     items = domain.items(CriticMode.V)[:2]
     res = critic.evaluate(items)
     assert critic.stats()["retries"] == 1 and critic.stats()["invalid"] == 0
@@ -208,7 +212,7 @@ def test_missing_package_is_a_startup_error(provider, module, domain, monkeypatc
 
 def test_openai_compatible_local_server_needs_no_key(server, domain, monkeypatch):
     monkeypatch.setenv("OPENAI_BASE_URL", server.base_url("openai"))
-    critic = make_critic("openai:llama-3.1-8b-instruct", domain, CriticMode.V, timeout_s=0.5)
+    critic = make_critic("openai:llama-3.1-8b-instruct", domain, CriticMode.V, timeout_s=3.0)
     item = domain.items(CriticMode.V)[5]
     res = critic.evaluate([item])
     assert res.provenance[0].parsed

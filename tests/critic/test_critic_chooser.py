@@ -9,7 +9,7 @@ from critic_fakes import MODELS, PROVIDERS, Reply
 from vias.training.critic import ActionChooser, CriticItem, CriticMode, make_action_chooser, make_critic
 from vias.training.critic.toy_domain import EAST, WEST, CorridorDomain, CorridorState
 
-FAST = dict(api_key="test-key", timeout_s=0.3, max_retries=1, backoff_base_s=0.01)
+FAST = dict(api_key="test-key", timeout_s=3.0, max_retries=1, backoff_base_s=0.01)  # generous: these tests are not about timeouts
 
 
 def test_clean_simulated_chooser_walks_to_the_door(domain):
