@@ -34,6 +34,13 @@ class RunRecorder:
         self.warning: str | None = None
         if spawn:
             try:
+                # the viewer binary is installed beside this interpreter (rerun-sdk's `rerun`)
+                import os
+                import sys
+
+                bindir = os.path.dirname(sys.executable)
+                if bindir not in os.environ.get("PATH", "").split(os.pathsep):
+                    os.environ["PATH"] = bindir + os.pathsep + os.environ.get("PATH", "")
                 self.rec.spawn(connect=False)
                 sinks.append(rr.GrpcSink())
             except Exception as e:  # no viewer binary or no display: keep the file, say so
