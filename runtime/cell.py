@@ -101,12 +101,11 @@ class NedCell:
         quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])  # block faces aligned with the fingers
         if not hasattr(self.backend, "set_scene"):
             raise RuntimeError(f"backend '{self.backend.name}' cannot be reset to a task state")
-        self.backend.set_scene(init["joint_pos"], init["gripper"], init["block"], init["place"], quat)
+        # a held block: fingers at the block's width, commanded closed, so they squeeze it
+        self.backend.set_scene(init["joint_pos"], init["gripper"], init["block"], init["place"], quat,
+                               gripper_command=0.0 if init["held"] else None)
         if init["held"] and hasattr(self.backend, "settle"):
-            # close the fingers on the block and let the grasp settle before the episode starts
-            self.backend.data.ctrl[self.backend.finger_act] = 0.0
-            self.backend._last_cmd.gripper = 0.0
-            self.backend.settle(0.3)
+            self.backend.settle(0.3)  # let the grasp settle before the episode starts
         self.task = task
         return self.begin(task)
 

@@ -24,7 +24,7 @@ import pinocchio as pin
 
 from .backends.base import JointCommand, RobotState
 from .config import Profile
-from .kinematics import ArmKinematics, IKResult, down_heading_frame, tcp_down_rotation
+from .kinematics import ArmKinematics, IKResult, down_heading_frame
 from .safety import FaultEvent, FaultLog, check_setpoint, clamp_workspace, validate_action
 from .trajectory import JointTrajectoryGenerator, TrajectoryStep
 

@@ -34,7 +34,7 @@ class MirrorMock(Backend):
         self._qd = np.zeros(6)
         self._g = 0.02
 
-    def set_scene(self, joint_pos, gripper, block_pos, place_pos, block_quat=None) -> None:
+    def set_scene(self, joint_pos, gripper, block_pos, place_pos, block_quat=None, gripper_command=None) -> None:
         self._q = np.asarray(joint_pos, float).copy()
         self._qd = np.zeros(6)
         self._g = float(gripper)

@@ -76,7 +76,11 @@ class MujocoTwin(Backend):
         block_pos: np.ndarray,
         place_pos: np.ndarray,
         block_quat: np.ndarray | None = None,
+        gripper_command: float | None = None,
     ) -> None:
+        """Reset the scene. ``gripper_command`` (default: ``gripper``) is the finger set-point, e.g.
+        0 to squeeze a block placed between fingers that are at ``gripper``."""
+        g_cmd = float(gripper) if gripper_command is None else float(gripper_command)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[self.arm_qadr] = joint_pos
@@ -85,9 +89,9 @@ class MujocoTwin(Backend):
         d.qpos[self.block_qadr + 3 : self.block_qadr + 7] = (1, 0, 0, 0) if block_quat is None else block_quat
         m.site_pos[self.place_site] = place_pos  # the marker is a world-fixed site
         d.ctrl[self.arm_act] = joint_pos
-        d.ctrl[self.finger_act] = gripper
+        d.ctrl[self.finger_act] = g_cmd
         mujoco.mj_forward(m, d)
-        self._last_cmd = JointCommand(np.asarray(joint_pos, float).copy(), float(gripper))
+        self._last_cmd = JointCommand(np.asarray(joint_pos, float).copy(), g_cmd)
 
     def settle(self, seconds: float) -> None:
         """Step physics with the current set-points held (used to settle a grasp at reset)."""

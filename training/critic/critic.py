@@ -155,7 +155,27 @@ def _split(total: int, n: int) -> list[int]:
     return [q + (1 if i < r else 0) for i in range(n)]
 
 
-class PromptCritic:
+class _Accounted:
+    """Accounting and cache lifetime shared by critics and action choosers (``_stats``, ``cache``)."""
+
+    _stats: CriticStats
+    cache: CriticCache
+
+    def stats(self) -> dict[str, float]:
+        return self._stats.as_dict()
+
+    @property
+    def counters(self) -> CriticStats:
+        return self._stats
+
+    def summary_table(self) -> str:
+        return self._stats.summary_table()
+
+    def close(self) -> None:
+        self.cache.close()
+
+
+class PromptCritic(_Accounted):
     """A :class:`~vias.training.critic.base.Critic` built from a prompt builder, a cache and an answerer."""
 
     def __init__(self, domain: CriticDomain, mode: CriticMode, answerer: Answerer, *, backend_name: str,
@@ -173,19 +193,6 @@ class PromptCritic:
         self._stats = stats
         self.batch_size = int(batch_size)
         self.max_concurrency = int(max_concurrency)
-
-    def stats(self) -> dict[str, float]:
-        return self._stats.as_dict()
-
-    @property
-    def counters(self) -> CriticStats:
-        return self._stats
-
-    def summary_table(self) -> str:
-        return self._stats.summary_table()
-
-    def close(self) -> None:
-        self.cache.close()
 
     def _provenance(self, prompt: str, raw: str | None, parsed: ParsedValue | None, *, cache_hit: bool,
                     latency_s: float = 0.0, tokens_in: int = 0, tokens_out: int = 0, reason: str = "") -> Provenance:
@@ -272,7 +279,7 @@ def _as_hit(p: Provenance) -> Provenance:
 # --- LLM as policy ---------------------------------------------------------------------------
 
 
-class _ChooserBase:
+class _ChooserBase(_Accounted):
     def __init__(self, domain: CriticDomain, *, backend_name: str, model: str, cache: CriticCache,
                  stats: CriticStats, cache_backend: str, cache_model: str):
         self.domain = domain
@@ -283,19 +290,6 @@ class _ChooserBase:
         self.cache = cache
         self._stats = stats
         self._cache_key = (cache_backend, cache_model, CHOICE_TEMPLATE_VERSION)
-
-    def stats(self) -> dict[str, float]:
-        return self._stats.as_dict()
-
-    @property
-    def counters(self) -> CriticStats:
-        return self._stats
-
-    def summary_table(self) -> str:
-        return self._stats.summary_table()
-
-    def close(self) -> None:
-        self.cache.close()
 
     def _ask(self, observation: Any, candidates: Sequence[Any], prompt: str) -> BatchAnswer:
         raise NotImplementedError
