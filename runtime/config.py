@@ -217,13 +217,44 @@ def resolve_profile_path(name_or_path: str) -> Path:
     return cand
 
 
-def load_profile(name_or_path: str) -> Profile:
-    path = resolve_profile_path(name_or_path)
+def _merge(base: dict, child: dict) -> dict:
+    """Deep merge of TOML tables: the child's values win, tables merge key by key."""
+    out = dict(base)
+    for k, v in child.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_toml(path: Path, chain: tuple[str, ...] = ()) -> dict:
+    """The profile's table, with ``extends = "<profile>"`` resolved (a base profile's tables, overridden)."""
     src = str(path)
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ProfileError(f"{src}: not valid TOML: {e}") from None
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ProfileError(f"{src}: field 'extends' must be a profile name or path, got {base!r}")
+    try:
+        base_path = resolve_profile_path(base)
+    except ProfileError as e:
+        raise ProfileError(f"{src}: field 'extends': {e}") from None
+    key = str(base_path.resolve())
+    if key in chain or key == str(path.resolve()):
+        raise ProfileError(f"{src}: field 'extends' makes a cycle through {base_path}")
+    parent = _read_toml(base_path, (*chain, str(path.resolve())))
+    parent.pop("name", None)  # a derived profile is named by its own file unless it says otherwise
+    return _merge(parent, data)
+
+
+def load_profile(name_or_path: str) -> Profile:
+    """Load and validate a profile. ``extends = "ned_sim"`` at the top of a file takes that profile's
+    tables and overrides only what the file sets (e.g. ``[policy]`` for another pair of policies)."""
+    path = resolve_profile_path(name_or_path)
+    src = str(path)
+    data = _read_toml(path)
     data.setdefault("name", path.stem)
     prof = _build(Profile, data, "", src)
     prof = dataclasses.replace(prof, path=src)

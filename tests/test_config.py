@@ -67,3 +67,32 @@ def test_invalid_toml_and_unknown_names(tmp_path):
         load_profile("no_such_profile")
     with pytest.raises(ProfileError, match="not found"):
         load_profile(str(tmp_path / "absent.toml"))
+
+
+def test_ned_sim_ppo_extends_ned_sim_with_only_the_policies_changed():
+    base, ppo = load_profile("ned_sim"), load_profile("ned_sim_ppo")
+    assert ppo.name == "ned_sim_ppo"
+    assert ppo.policy.grab.endswith("grab_ppo.onnx") and ppo.policy.put.endswith("put_ppo.onnx")
+    assert ppo.policy != base.policy
+    for part in ("robot", "backend", "rates", "limits", "ik", "task", "logging"):
+        assert getattr(ppo, part) == getattr(base, part), part
+
+
+def test_extends_overrides_key_by_key_and_reports_errors_in_the_child(tmp_path):
+    child = write(tmp_path, 'extends = "ned_sim"\n[task]\nepisodes = 2\n', "child.toml")
+    p = load_profile(child)
+    assert p.task.episodes == 2 and p.task.sequence == ["grab", "put"] and p.name == "child"
+    bad = write(tmp_path, 'extends = "ned_sim"\n[task]\nepisodes = "two"\n', "bad.toml")
+    with pytest.raises(ProfileError, match=r"bad\.toml: field 'task\.episodes'"):
+        load_profile(bad)
+    with pytest.raises(ProfileError, match=r"field 'extends': no_such: no such profile"):
+        load_profile(write(tmp_path, 'extends = "no_such"\n', "orphan.toml"))
+
+
+def test_extends_cycle_is_refused(tmp_path):
+    a = tmp_path / "a.toml"
+    b = tmp_path / "b.toml"
+    a.write_text(f'extends = "{b}"\n')
+    b.write_text(f'extends = "{a}"\n')
+    with pytest.raises(ProfileError, match="cycle"):
+        load_profile(str(a))

@@ -16,7 +16,17 @@ def test_fig2_smoke_and_resume(tmp_path):
     md = (tmp_path / "fig2.md").read_text()
     assert "SIMULATED" in md and "| grab | ppo | 1 |" in md and "| grab | vias | 1 |" in md
     rows = (tmp_path / "fig2.csv").read_text().splitlines()
-    assert rows[0].startswith("task,agent,timesteps,mean_return,std_return") and len(rows) == 1 + 2 * 3  # 2 agents x evals at 0, 256, 512
+    # default curve: training episodes per rollout; 2 envs x 256 steps = one rollout of 512 steps
+    assert rows[0].startswith("task,agent,timesteps,mean_return,std_return") and len(rows) == 1 + 2 * 1
+    train_rows = (tmp_path / "grab_ppo_seed0" / "train_curve.csv").read_text().splitlines()
+    assert train_rows[0] == "timesteps,mean_return,success_rate,episodes" and train_rows[1].startswith("512,")
+    assert int(train_rows[1].split(",")[-1]) == 4  # 100-tick episodes: 2 finished in each env
+    # the deterministic-evaluation grid is still written, and --curve eval aggregates it instead
+    ev = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--aggregate-only", "--curve", "eval", "--tasks", "grab", "--seeds", "1",
+                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    rows = (tmp_path / "fig2.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 3  # 2 agents x evaluations at 0, 256, 512
     again = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
     assert again.returncode == 0
     assert (again.stdout + again.stderr).count("skipped (done)") == 2  # resumed: nothing retrained

@@ -119,3 +119,47 @@ def test_shaping_changes_weights_and_beta_zero_equals_plain_ppo(tmp_path):
     p, z, s = sd(plain), sd(zero), sd(shaped)
     assert all(torch.equal(p[k], z[k]) for k in p)  # querying the critic alone changes nothing
     assert any(not torch.equal(p[k], s[k]) for k in p if k.startswith("value_net") or "vf" in k)
+
+
+def test_shape_gae_recomputes_advantages_from_the_shaped_value(tmp_path):
+    """--shape-gae: V' = (V + beta f_hat) / (1 + beta) on the queried states, GAE of V', targets A' + V'."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vias.training import vias_ppo
+
+    seen = {}
+
+    class Probe(BaseCallback):  # runs right after AdaptiveShaping at the first rollout end
+        def _on_step(self):
+            return True
+
+        def _on_rollout_end(self):
+            if not seen:
+                buf = self.model.rollout_buffer
+                seen.update(values=buf.values.copy(), adv=buf.advantages.copy(), ret=buf.returns.copy(), rew=buf.rewards.copy(),
+                            starts=buf.episode_starts.copy(), last=self.locals["values"].numpy().ravel().copy(),
+                            dones=self.locals["dones"].copy(), gamma=self.model.gamma, lam=self.model.gae_lambda)
+
+    from vias.training.ppo_ned import train as ppo_train
+
+    args = Args(task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
+                progress=False, export=False, run_dir=str(tmp_path / "g"), critic="sim-clean", every_m=1, beta0=1.0, shape_gae=True,
+                rerun=False)
+    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
+    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
+    ppo_train(args, algo_name="vias_ppo", callbacks=[cb, Probe()])
+    v, T = seen["values"], seen["values"].shape[0]
+    hist = cb.history[0]
+    assert hist["beta"] == pytest.approx(1.0)
+    # the stored values are the shaped ones: (V + f_hat) / 2 with f_hat in the return range seen
+    raw = np.stack([p[2] for p in cb.pending])  # V at query time, one row per step
+    assert raw.shape == v.shape and not np.allclose(raw, v)
+    adv, last = np.zeros_like(v), 0.0
+    for t in reversed(range(T)):  # GAE exactly as SB3 defines it, over the shaped values
+        nonterm = 1.0 - (seen["dones"] if t == T - 1 else seen["starts"][t + 1])
+        nv = seen["last"] if t == T - 1 else v[t + 1]
+        delta = seen["rew"][t] + seen["gamma"] * nv * nonterm - v[t]
+        last = delta + seen["gamma"] * seen["lam"] * nonterm * last
+        adv[t] = last
+    np.testing.assert_allclose(seen["adv"], adv, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(seen["ret"], adv + v, rtol=1e-5, atol=1e-5)

@@ -3,16 +3,19 @@
     vias-fig2 --seeds 5 --total-timesteps 150000 --workers 2
 
 Each (task, agent, seed) run trains in its own process and writes ``<out>/<task>_<agent>_seed<k>/``
-(``curve.csv`` with the evaluation grid, ``result.json`` when complete). A rerun skips completed
+(``train_curve.csv`` with the learning curve, ``result.json`` when complete). A rerun skips completed
 runs, so the command is resumable. At the end the curves are aggregated into
 
 - ``fig2.csv``: mean and std over seeds of the mean accumulated episode reward at each grid point;
 - ``fig2.png``: the two panels with mean +- std bands;
 - ``fig2.md``: final returns, the steps VIAS needs to reach PPO's final mean return and their ratio.
 
-Evaluation grid: the paper evaluated every 100 timesteps; we evaluate the deterministic policy on
-``eval_episodes`` seeded episodes every ``eval_every`` steps (default 5,000) to keep 20 runs within
-the 2-core budget. The critic is whatever ``--critic`` names; by default the SIMULATED
+Evaluation grid: the paper evaluated every 100 timesteps. By default (``--curve train``) a point
+is recorded at the end of every PPO rollout (n_steps x n_envs = 1,024 steps): the mean
+accumulated reward of the training episodes that finished in it (~10 episodes, the stochastic
+policy, raw environment reward). It costs no extra environment steps, which keeps 20 runs within
+the 2-core budget. ``--curve eval --eval-every N`` uses deterministic evaluations on separate
+seeded episodes instead (each costs ``eval_episodes`` x 100 extra steps). The critic is whatever ``--critic`` names; by default the SIMULATED
 ``sim-noisy`` critic (privileged simulator state plus noise), not an LLM.
 """
 
@@ -26,7 +29,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from typing import Literal
+
 import tyro
+
+from .vias_ppo import Args as VArgs
 
 
 @dataclass
@@ -35,14 +42,26 @@ class Args:
     agents: tuple[str, ...] = ("ppo", "vias")
     seeds: int = 5
     total_timesteps: int = 150_000
-    eval_every: int = 5_000
+    curve: Literal["train", "eval"] = "train"
+    """"train": mean reward of the training episodes finished in each rollout (every n_steps*n_envs
+    = 1,024 steps; free); "eval": deterministic evaluation every --eval-every steps"""
+    eval_every: int = 0
+    """deterministic evaluation grid [steps] (0: none; needed for --curve eval)"""
     eval_episodes: int = 5
+    smooth_points: int = 10
+    """curve points in the trailing moving average behind 'final return' and 'steps to reach'"""
     critic: str = "sim-noisy"
     workers: int = 2
     out: str = "results/fig2"
     aggregate_only: bool = False
     """only rebuild fig2.{csv,png,md} from the completed runs under --out"""
     n_envs: int = 4
+    gae_lambda: float = 0.95
+    """GAE lambda, the same for both agents"""
+    every_m: int = VArgs.every_m
+    beta0: float = VArgs.beta0
+    beta_decay_fraction: float = VArgs.beta_decay_fraction
+    shape_gae: bool = VArgs.shape_gae
 
 
 def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
@@ -54,7 +73,7 @@ def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
     if done.exists():
         return json.loads(done.read_text()) | {"skipped": True}
     common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
-                  n_envs=a.n_envs, export=True, out=str(run_dir / f"{task}_{agent}.onnx"), progress=False, run_dir=str(run_dir))
+                  n_envs=a.n_envs, gae_lambda=a.gae_lambda, export=True, out=str(run_dir / f"{task}_{agent}.onnx"), progress=False, run_dir=str(run_dir))
     t0 = time.perf_counter()
     if agent == "ppo":
         from .ppo_ned import Args as PA
@@ -65,12 +84,17 @@ def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
         from .vias_ppo import Args as VA
         from .vias_ppo import train_vias
 
-        res = train_vias(VA(**common, critic=a.critic, critic_seed=seed, rerun=False))
+        res = train_vias(VA(**common, critic=a.critic, critic_seed=seed, every_m=a.every_m, beta0=a.beta0,
+                                    beta_decay_fraction=a.beta_decay_fraction, shape_gae=a.shape_gae, rerun=False))
     else:
         raise ValueError(f"unknown agent {agent!r}")
     res["wall_seconds"] = time.perf_counter() - t0
     done.write_text(json.dumps(res, indent=2, default=float))
     return res
+
+
+def curve_file(a: Args) -> str:
+    return "train_curve.csv" if a.curve == "train" else "curve.csv"
 
 
 def load_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -79,10 +103,7 @@ def load_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["mean_return"]) for r in rows])
 
 
-SMOOTH = 3  # evaluation points in the moving average used for "final return" and "steps to reach it"
-
-
-def smooth(curve: np.ndarray, k: int = SMOOTH) -> np.ndarray:
+def smooth(curve: np.ndarray, k: int) -> np.ndarray:
     """Trailing moving average (the first points average what exists so far)."""
     c = np.cumsum(np.insert(np.asarray(curve, float), 0, 0.0))
     idx = np.arange(1, len(curve) + 1)
@@ -90,9 +111,9 @@ def smooth(curve: np.ndarray, k: int = SMOOTH) -> np.ndarray:
     return (c[idx] - c[lo]) / (idx - lo)
 
 
-def steps_to_reach(steps: np.ndarray, curve: np.ndarray, level: float) -> float:
-    """First step at which the smoothed curve reaches ``level`` (nan if it never does)."""
-    hit = np.flatnonzero(smooth(curve) >= level)
+def steps_to_reach(steps: np.ndarray, curve: np.ndarray, level: float, k: int) -> float:
+    """First step at which the ``k``-point smoothed curve reaches ``level`` (nan if it never does)."""
+    hit = np.flatnonzero(smooth(curve, k) >= level)
     return float(steps[hit[0]]) if hit.size else float("nan")
 
 
@@ -106,8 +127,11 @@ def aggregate(a: Args) -> str:
     rows, lines = [], []
     fig, axes = plt.subplots(1, len(a.tasks), figsize=(5.5 * len(a.tasks), 4), squeeze=False)
     lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
-    lines.append(f"{a.seeds} seeds requested, {a.total_timesteps} steps per run, deterministic evaluation every {a.eval_every} steps on "
-                 f"{a.eval_episodes} episodes. 'Final mean return' and 'steps to reach' use a {SMOOTH}-point moving average of the "
+    grid = ("mean accumulated reward of the training episodes finished in each rollout (every 1,024 steps)" if a.curve == "train"
+            else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
+    lines.append(f"{a.seeds} seeds requested, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
+                 f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
+                 f"training, shape_gae {a.shape_gae}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
                  "seed-mean curve; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
     lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO |")
     lines.append("|---|---|---|---|---|---|---|")
@@ -117,7 +141,7 @@ def aggregate(a: Args) -> str:
         # paired comparison: only seeds for which every agent's run of this task completed
         seeds = [s for s in range(a.seeds) if all((out / f"{task}_{ag}_seed{s}" / "result.json").exists() for ag in a.agents)]
         for agent in a.agents:
-            per_seed = [load_curve(out / f"{task}_{agent}_seed{s}" / "curve.csv") for s in seeds]
+            per_seed = [load_curve(out / f"{task}_{agent}_seed{s}" / curve_file(a)) for s in seeds]
             if not per_seed:
                 continue
             n = min(len(c[0]) for c in per_seed)
@@ -137,14 +161,15 @@ def aggregate(a: Args) -> str:
         ax.legend()
         if "ppo" in curves:
             steps_p, ys_p = curves["ppo"]
-            level = float(smooth(ys_p.mean(0))[-1])  # PPO's final mean return, smoothed over the last evaluations
-            t_ppo = steps_to_reach(steps_p, ys_p.mean(0), level)
+            k = a.smooth_points
+            level = float(smooth(ys_p.mean(0), k)[-1])  # PPO's final mean return, smoothed over the last points
+            t_ppo = steps_to_reach(steps_p, ys_p.mean(0), level, k)
             for agent, (steps, ys) in curves.items():
-                t = steps_to_reach(steps, ys.mean(0), level)
+                t = steps_to_reach(steps, ys.mean(0), level, k)
                 succ = [float(json.loads((out / f"{task}_{agent}_seed{s}" / "result.json").read_text()).get("eval_success_rate", float("nan")))
                         for s in seeds]
                 ratio = t / t_ppo if agent != "ppo" and t_ppo > 0 else 1.0
-                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0))[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
+                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)")
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)

@@ -73,15 +73,40 @@ class Args:
 
 
 class EvalCurve(BaseCallback):
-    """Every ``every`` env steps: deterministic episodes on a separate env; one CSV row each."""
+    """Two learning curves, one CSV row per point.
+
+    - ``curve.csv``: every ``eval_every`` env steps, the deterministic policy on ``eval_episodes``
+      seeded episodes of a separate env (costs extra env steps; noisy with few episodes).
+    - ``train_curve.csv``: at every rollout end (``n_steps * n_envs`` steps), the mean accumulated
+      reward of the training episodes that finished during that rollout (the stochastic policy, as
+      SB3 reports ``ep_rew_mean``, but without its 100-episode lag). Free, and averaged over ~10
+      episodes per point; Fig 2 uses this one.
+    """
 
     def __init__(self, args: Args, csv_path: Path) -> None:
         super().__init__()
         self.args, self.csv_path = args, csv_path
+        self.train_csv_path = csv_path.with_name("train_curve.csv")
         self.next_eval = 0
         self.rows: list[dict] = []
+        self.train_rows: list[dict] = []
+        self._returns: list[float] = []
+        self._successes: list[float] = []
+
+    def _on_rollout_end(self) -> None:
+        if not self._returns:
+            return
+        self.train_rows.append({"timesteps": self.num_timesteps, "mean_return": float(np.mean(self._returns)),
+                                "success_rate": float(np.mean(self._successes)), "episodes": len(self._returns)})
+        self._returns.clear()
+        self._successes.clear()
+        write_csv(self.train_csv_path, self.train_rows)
 
     def _on_step(self) -> bool:
+        for info, done in zip(self.locals["infos"], self.locals["dones"]):
+            if done and "episode" in info:  # Monitor's summary of the finished episode (raw env reward)
+                self._returns.append(float(info["episode"]["r"]))
+                self._successes.append(float(info.get("success", False)))
         if self.args.eval_every and self.num_timesteps >= self.next_eval:
             self.next_eval += self.args.eval_every
             vec = self.model.get_env()
@@ -142,6 +167,13 @@ def build_ppo(args: Args, venv, algo_cls=PPO, **extra) -> PPO:
     )
 
 
+def command_line() -> str:
+    """How this process was started, with a console script named by its name rather than its path."""
+    prog = Path(sys.argv[0]).name
+    head = prog if prog.startswith("vias-") else shlex.join([Path(sys.executable).name, *sys.argv[:1]])
+    return " ".join([head, *(shlex.quote(a) for a in sys.argv[1:])])
+
+
 def seed_everything(seed: int) -> None:
     torch.set_num_threads(1)
     torch.manual_seed(seed)
@@ -166,7 +198,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     if args.export:
         from vias.runtime.policy import OnnxPolicy
 
-        command = "vias-train-ppo " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith("vias-train-ppo") else shlex.join(sys.argv)
+        command = command_line()
         meta = {
             "vias.task": args.task,
             "vias.obs_layout": [list(x) for x in OBS_LAYOUT],

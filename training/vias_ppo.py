@@ -66,6 +66,9 @@ class Args(PPOArgs):
     beta_min: float = 0.0
     beta_decay_fraction: float = 0.8
     """beta falls linearly from beta0 to beta_min over this fraction of training"""
+    shape_gae: bool = False
+    """also use the shaped value estimate V' = (V + beta f_hat) / (1 + beta) of the states with
+    feedback inside GAE (advantages recomputed, targets = A' + V'), not only as V's regression target"""
     vi_samples: int = 0
     """Value Initialization states (0: off, as in the paper for on-policy PPO)"""
     vi_scale: float = 1.0
@@ -137,10 +140,15 @@ class AdaptiveShaping(BaseCallback):
             # rollout's unshaped lambda-return target as the observed return
             self.log.write_result(step, res, learned_values=v.tolist(), observed_returns=R[pos].astype(float).tolist())
             f_hat = self.lo + f * (self.hi - self.lo)
-            if beta > 0:
+            if beta > 0 and self.args.shape_gae:
+                buf.values[pos] = (buf.values[pos] + beta * f_hat) / (1.0 + beta)
+            elif beta > 0:
                 R[pos] = (R[pos] + beta * f_hat) / (1.0 + beta)
             fs.append(f)
             vs.append(v)
+        if beta > 0 and self.args.shape_gae and self.pending:
+            # GAE again with the shaped V of the visited states; SB3 sets returns = advantages + values
+            buf.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
         stats = self.critic.stats()
         row = {"timesteps": self.num_timesteps, "beta": beta, "queries": stats.get("queries", 0), "cache_hits": stats.get("cache_hits", 0),
                "invalid": stats.get("invalid", 0)}
@@ -148,10 +156,14 @@ class AdaptiveShaping(BaseCallback):
             f_all, v_all = np.concatenate(fs), np.concatenate(vs)
             row["corr_f_V"] = float(np.corrcoef(f_all, v_all)[0, 1]) if f_all.std() > 0 and v_all.std() > 0 else float("nan")
             row["mean_f"] = float(f_all.mean())
+            # f mapped onto the return scale next to the learned V it shapes: the "f against V" curve
+            row["mean_f_hat"] = float((self.lo + f_all * (self.hi - self.lo)).mean())
+            row["mean_V"] = float(v_all.mean())
         self.history.append(row)
         if self.args.progress:
             print(f"[{self.args.task}/vias] step {self.num_timesteps:>8d}  beta {beta:.3f}  critic queries {row['queries']:.0f} "
-                  f"hits {row['cache_hits']:.0f} invalid {row['invalid']:.0f}  corr(f, V) {row.get('corr_f_V', float('nan')):+.2f}", flush=True)
+                  f"hits {row['cache_hits']:.0f} invalid {row['invalid']:.0f}  corr(f, V) {row.get('corr_f_V', float('nan')):+.2f}  "
+                  f"mean f_hat {row.get('mean_f_hat', float('nan')):+.2f} vs V {row.get('mean_V', float('nan')):+.2f}", flush=True)
         if self.rr is not None:
             self.rr.set_time("timesteps", sequence=self.num_timesteps)
             import rerun as rr
