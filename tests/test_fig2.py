@@ -38,3 +38,13 @@ def test_aggregate_only_trains_nothing(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert not any(p.is_dir() for p in tmp_path.iterdir())  # no run directories were created
     assert (tmp_path / "fig2.md").exists()
+
+
+def test_a_completed_run_with_other_settings_is_not_reused(tmp_path):
+    base = [sys.executable, "-m", "vias.training.fig2", "--tasks", "grab", "--agents", "ppo", "--seeds", "1", "--total-timesteps", "256",
+            "--n-envs", "2", "--workers", "1", "--out", str(tmp_path)]
+    r = subprocess.run(base, capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    other = subprocess.run([*base, "--gae-lambda", "0.9"], capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    out = other.stdout + other.stderr
+    assert "was made with other settings" in out and "skipped (done)" not in out

@@ -64,31 +64,45 @@ class Args:
     shape_gae: bool = VArgs.shape_gae
 
 
+def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
+    """Everything that determines one run's result; a completed run is reused only if these match."""
+    common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
+                  n_envs=a.n_envs, gae_lambda=a.gae_lambda)
+    if agent == "vias":
+        common |= dict(critic=a.critic, critic_seed=seed, every_m=a.every_m, beta0=a.beta0, beta_decay_fraction=a.beta_decay_fraction,
+                       shape_gae=a.shape_gae)
+    return common
+
+
 def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     run_dir = Path(a.out) / f"{task}_{agent}_seed{seed}"
     done = run_dir / "result.json"
+    settings = run_settings(task, agent, seed, a)
     if done.exists():
-        return json.loads(done.read_text()) | {"skipped": True}
-    common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
-                  n_envs=a.n_envs, gae_lambda=a.gae_lambda, export=True, out=str(run_dir / f"{task}_{agent}.onnx"), progress=False, run_dir=str(run_dir))
+        old = json.loads(done.read_text())
+        if old.get("settings") != settings:
+            raise RuntimeError(f"{run_dir} was made with other settings ({old.get('settings')}); "
+                               "use another --out or delete that run to retrain it")
+        return old | {"skipped": True}
+    paths = dict(export=True, out=str(run_dir / f"{task}_{agent}.onnx"), progress=False, run_dir=str(run_dir))
     t0 = time.perf_counter()
     if agent == "ppo":
         from .ppo_ned import Args as PA
         from .ppo_ned import train
 
-        res = train(PA(**common))
+        res = train(PA(**settings, **paths))
     elif agent == "vias":
         from .vias_ppo import Args as VA
         from .vias_ppo import train_vias
 
-        res = train_vias(VA(**common, critic=a.critic, critic_seed=seed, every_m=a.every_m, beta0=a.beta0,
-                                    beta_decay_fraction=a.beta_decay_fraction, shape_gae=a.shape_gae, rerun=False))
+        res = train_vias(VA(**settings, **paths, rerun=False))
     else:
         raise ValueError(f"unknown agent {agent!r}")
     res["wall_seconds"] = time.perf_counter() - t0
+    res["settings"] = settings
     done.write_text(json.dumps(res, indent=2, default=float))
     return res
 

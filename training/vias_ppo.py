@@ -59,9 +59,9 @@ class Args(PPOArgs):
     critic: str = "sim-noisy"
     """critic spec: sim-clean | sim-noisy | sim-poor (SIMULATED from privileged state) or openai:gpt-4o, ..."""
     critic_seed: int = 0
-    every_m: int = 4
+    every_m: int = 1
     """query the critic every M steps of each env (the paper's M)"""
-    beta0: float = 1.0
+    beta0: float = 3.0
     """initial shaping weight"""
     beta_min: float = 0.0
     beta_decay_fraction: float = 0.8
