@@ -49,6 +49,7 @@ class RunSummary:
     interrupted: bool = False
     error: str | None = None
     backend_is_hw: bool = False
+    policies: dict[str, str] = field(default_factory=dict)  # task -> provenance line (file, algorithm, critic, steps)
 
     @property
     def real_time_factor(self) -> float:
@@ -60,6 +61,8 @@ class RunSummary:
 
     def format(self) -> str:
         lines = [f"vias-runtime: profile {self.profile} (backend {self.backend}), seed {self.seed}"]
+        for task, line in self.policies.items():
+            lines.append(f"  policy {task:<8} {line}")
         lines.append(f"  episodes        {self.episodes}")
         for task in dict.fromkeys(o.task for o in self.outcomes):
             s, n = self.success_rate(task)
@@ -99,6 +102,21 @@ class Pacer:
         self.lateness.append(max(0.0, time.monotonic() - deadline))
 
 
+def policy_provenance(policy: OnnxPolicy) -> str:
+    """One line from the file's metadata: which training produced this policy."""
+    m = policy.metadata
+    parts = [policy.path.name, m.get("vias.algo", "?")]
+    if "vias.critic" in m:
+        parts.append(f"critic {m['vias.critic']}" + (" (SIMULATED)" if m.get("vias.critic_simulated") == "true" else ""))
+    if "vias.total_timesteps" in m:
+        parts.append(f"{int(m['vias.total_timesteps']):,} steps")
+    if "vias.seed" in m:
+        parts.append(f"seed {m['vias.seed']}")
+    if "vias.eval_success_rate" in m:
+        parts.append(f"trained-env success {float(m['vias.eval_success_rate']):.2f}")
+    return ", ".join(parts)
+
+
 def load_policies(profile: Profile) -> dict[str, OnnxPolicy]:
     out = {}
     for task in dict.fromkeys(profile.task.sequence):
@@ -127,7 +145,8 @@ def run(
     sw = cell.sw
     hw = not cell.backend.simulated
     pace = hw or (profile.backend.realtime if realtime is None else realtime)
-    summary = RunSummary(profile.name, cell.backend.name, seed, rrd_path=rrd_path if lg.enabled else None, backend_is_hw=hw)
+    summary = RunSummary(profile.name, cell.backend.name, seed, rrd_path=rrd_path if lg.enabled else None, backend_is_hw=hw,
+                         policies={task: policy_provenance(pol) for task, pol in policies.items() if isinstance(pol, OnnxPolicy)})
     recorder = RunRecorder(rrd_path, recording_id=f"{profile.name}-seed{seed}", flush_ticks=lg.flush_ticks, spawn=spawn) if lg.enabled else None
     if recorder and recorder.warning and progress:
         progress(recorder.warning)
@@ -139,7 +158,7 @@ def run(
     try:
         cell.open(seed)
         if recorder:
-            recorder.log_static(_profile_text(profile), [f"joint_{i}" for i in range(1, 7)], list(profile.task.sequence))
+            recorder.log_static(_profile_text(profile), [f"joint_{i}" for i in range(1, 7)], list(profile.task.sequence), summary.policies)
         rng = np.random.default_rng(seed)
         if progress:
             progress(f"running {episodes} episode(s) of {' -> '.join(profile.task.sequence)} on '{cell.backend.name}'"

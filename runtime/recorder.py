@@ -57,8 +57,10 @@ class RunRecorder:
         self._closed = False
 
     # -- static context -------------------------------------------------------------------------
-    def log_static(self, profile_text: str, joint_names: list[str], task_sequence: list[str]) -> None:
+    def log_static(self, profile_text: str, joint_names: list[str], task_sequence: list[str], policies: dict[str, str] | None = None) -> None:
         self.rec.log("run/profile", rr.TextDocument(profile_text, media_type="text/markdown"), static=True)
+        for task, line in (policies or {}).items():
+            self.rec.log(f"run/policy/{task}", rr.TextDocument(line), static=True)
         self.rec.log("run/joints", rr.TextDocument(", ".join(joint_names)), static=True)
         self.rec.log("run/tasks", rr.TextDocument(" -> ".join(task_sequence)), static=True)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -147,8 +149,8 @@ class RunRecorder:
 OBS_NAMES = [f"{name}[{i}]" for name, n in OBS_LAYOUT for i in range(n)]
 
 
-def read_scalars(path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
-    """(ticks, values[n, k]) of a per-tick scalar entity read back from an ``.rrd`` (tests, tools)."""
+def read_scalars(path: str | Path, entity: str, timeline: str = "tick") -> tuple[np.ndarray, np.ndarray]:
+    """(times, values[n, k]) of a scalar entity read back from an ``.rrd`` on a sequence timeline (tests, tools)."""
     from rerun.chunk import RrdReader
 
     ticks, vals = [], []
@@ -158,10 +160,10 @@ def read_scalars(path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]
             continue
         rb = chunk.to_record_batch()
         names = rb.schema.names
-        if "tick" not in names:
+        if timeline not in names:
             continue
         key = next(k for k in names if k.startswith("Scalars"))
-        ticks += rb.column("tick").to_pylist()
+        ticks += rb.column(timeline).to_pylist()
         vals += rb.column(key).to_pylist()
     order = np.argsort(ticks, kind="stable")
     return np.asarray(ticks)[order], np.asarray(vals, dtype=np.float64)[order]

@@ -1,6 +1,7 @@
 """The runtime end to end: CLI, Rerun log, determinism, faults, interruption, bad input."""
 
 import dataclasses
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ from vias.runtime.config import PROFILE_DIR, REPO_ROOT, load_profile
 from vias.runtime.loop import load_policies, run
 from vias.runtime.recorder import read_scalars
 
-SHIPPED = all((REPO_ROOT / "models" / "policies" / f"{t}_ppo.onnx").exists() for t in ("grab", "put"))
+SHIPPED = all(load_profile(name).resolve(getattr(load_profile(name).policy, t)).exists() for name in ("ned_sim", "ned_sim_ppo") for t in ("grab", "put"))
 
 
 def cli(*args, timeout=600):
@@ -31,8 +32,9 @@ def tiny_profile(tmp_path_factory):
                  eval_every=0, final_eval_episodes=1, out=str(tmp / f"{task}.onnx"), run_dir=str(tmp / task), progress=False)
         paths[task] = train(a)["onnx"]
     text = (PROFILE_DIR / "ned_sim.toml").read_text()
-    text = text.replace('grab = "models/policies/grab_ppo.onnx"', f'grab = "{paths["grab"]}"')
-    text = text.replace('put = "models/policies/put_ppo.onnx"', f'put = "{paths["put"]}"')
+    text = re.sub(r'(?m)^grab = "[^"]+"', f'grab = "{paths["grab"]}"', text)
+    text = re.sub(r'(?m)^put = "[^"]+"', f'put = "{paths["put"]}"', text)
+    assert paths["grab"] in text and paths["put"] in text
     text = text.replace("max_ticks = 100", "max_ticks = 30")
     p = tmp / "tiny.toml"
     p.write_text(text)
@@ -63,7 +65,7 @@ def test_log_contains_everything(tiny_profile, tmp_path):
     entities = {c.entity_path for c in RrdReader(str(tmp_path / "r.rrd")).stream()}
     for e in ("/joints/position", "/joints/velocity", "/joints/command", "/tcp/position", "/tcp/target",
               "/policy/observation", "/policy/action", "/trajectory/setpoint_velocity", "/camera/workspace_cam",
-              "/world/tcp", "/world/planned_tcp_path", "/events/task", "/run/profile"):
+              "/world/tcp", "/world/planned_tcp_path", "/events/task", "/run/profile", "/run/policy/grab", "/run/policy/put"):
         assert e in entities, e
     _, obs = read_scalars(tmp_path / "r.rrd", "policy/observation")
     assert obs.shape == (s.ticks, 23)
@@ -193,6 +195,9 @@ def test_cli_ned_sim_with_shipped_policies_is_deterministic(tmp_path):
         assert r.returncode == 0, r.stderr
         for word in ("episodes", "success grab", "success put", "ticks", "real-time factor", "faults", str(rrd)):
             assert word in r.stdout, r.stdout
+        # the summary names the policies and how they were trained; the default ones are VIAS-trained
+        assert re.search(r"policy grab +grab_vias_ppo\.onnx, vias_ppo, critic simulated:sim-noisy \(SIMULATED\)", r.stdout), r.stdout
+        assert re.search(r"policy put +put_vias_ppo\.onnx, vias_ppo, critic simulated:sim-noisy \(SIMULATED\)", r.stdout), r.stdout
         outs.append(rrd)
     for entity in ("joints/position", "joints/command", "policy/observation", "policy/action"):
         ta, va = read_scalars(outs[0], entity)
@@ -200,3 +205,11 @@ def test_cli_ned_sim_with_shipped_policies_is_deterministic(tmp_path):
         assert len(ta) > 0
         np.testing.assert_array_equal(ta, tb)
         np.testing.assert_array_equal(va, vb)
+
+
+@pytest.mark.skipif(not SHIPPED, reason="shipped policies not trained yet")
+def test_cli_ned_sim_ppo_runs_the_plain_ppo_policies(tmp_path):
+    r = cli("--profile", "ned_sim_ppo", "--seed", "0", "--episodes", "1", "--rrd", str(tmp_path / "p.rrd"))
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"policy grab +grab_ppo\.onnx, ppo, 400,000 steps", r.stdout), r.stdout
+    assert "critic" not in r.stdout.split("episodes")[0]  # plain PPO: no critic in its provenance

@@ -100,7 +100,15 @@ def test_vias_training_is_deterministic_and_logs_the_critic(tmp_path):
     assert len(hist) == 2 and hist[0]["beta"] > hist[1]["beta"]
     lines = (tmp_path / "a" / "critic_log.jsonl").read_text().splitlines()
     assert len(lines) == 256
-    assert (tmp_path / "a" / "critic.rrd").stat().st_size > 0
+    # the training recording holds the critic statistics and f against the learned V over time
+    from vias.runtime.recorder import read_scalars
+
+    rrd = tmp_path / "a" / "critic.rrd"
+    steps, queries = read_scalars(rrd, "critic/queries", timeline="timesteps")
+    assert list(steps) == [h["timesteps"] for h in hist] and list(queries.ravel()) == [h["queries"] for h in hist]
+    for name in ("cache_hits", "invalid", "mean_f", "mean_f_hat", "mean_V"):
+        _, vals = read_scalars(rrd, f"critic/{name}", timeline="timesteps")
+        np.testing.assert_allclose(vals.ravel(), [h[name] for h in hist], rtol=1e-6)
     import onnx
 
     meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}

@@ -2,10 +2,16 @@
 # Reproduce the shipped Ned policies in models/policies/ (same seeds and budgets as the shipped
 # files; each file's metadata records the command that produced it). Training is deterministic
 # per seed on one machine; the output path does not affect the weights.
+#   VIAS-PPO (the ned_sim default; SIMULATED critic sim-noisy): grab_vias_ppo.onnx, put_vias_ppo.onnx
+#   plain PPO (profile ned_sim_ppo, the comparison):            grab_ppo.onnx, put_ppo.onnx
+# Two jobs at a time on a 2-core machine: ~10 min per pair.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
+.venv/bin/vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 &
+.venv/bin/vias-train-vias-ppo --task put --total-timesteps 300000 --seed 0 &
+wait
 .venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 &
 .venv/bin/vias-train-ppo --task put --total-timesteps 300000 --seed 0 &
 wait

@@ -1,6 +1,6 @@
 """VIAS for PPO with GAE on the Ned skills: Adaptive Shaping of V(s) by critic feedback.
 
-    vias-train-vias-ppo --task grab --total-timesteps 200000 --seed 0 --critic sim-noisy
+    vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 --critic sim-noisy
 
 How the shaping enters Stable-Baselines3's PPO (no copy of its training loop)
 -----------------------------------------------------------------------------
@@ -17,6 +17,12 @@ constant factor (1 + beta). We chose the shaped *target* over a second loss term
 only the ``on_rollout_end`` callback hook, leaves SB3's loss, clipping and logging untouched, and
 keeps the advantages (and so the policy gradient of this rollout) exactly PPO's: the critic acts
 on V, as the paper prescribes for GAE, and reaches the policy through better V in later rollouts.
+The regression over many states also averages the critic's per-state noise.
+
+``--shape-gae`` is the other reading: put the shaped estimate ``V' = (V + beta f_hat)/(1 + beta)``
+of the queried states into GAE at once (advantages recomputed, targets A' + V'). It acts on this
+rollout's policy gradient, noise included; in our pilot (Grab, seed 0, 150k steps) it ended below
+the default (smoothed return 0.3 vs 0.9 with beta0 1), so it is off by default.
 
 ``f`` lives in [0, 1] while PPO's V is in (VecNormalize-scaled) return units, so ``f`` is mapped
 affinely onto the range of value targets seen so far: ``f_hat = lo + f * (hi - lo)`` with ``lo``,
@@ -26,13 +32,18 @@ it scaled f for PPO.
 ``beta`` decays linearly from ``beta0`` to ``beta_min`` over the first ``beta_decay_fraction`` of
 training (a ``Schedule`` in SB3's sense, fed ``progress_remaining``).
 
+Defaults (``every_m=1``, ``beta0=3``, linear decay to 0 over 80 % of training) come from a
+one-seed pilot on Grab and Put at 150k steps (README, "VIAS for PPO"): with beta0 = 1, 3, 10 and
+M = 1, beta0 = 3 was the only setting that reached PPO's final Grab return clearly sooner; on Put
+none did. The paper does not give its M or beta for PPO.
+
 Value Initialization is not used for on-policy PPO (as in the paper), but stays available with
 ``--vi-samples N``: N states from random-action rollouts are labelled by the critic and V is
 regressed onto ``f * vi_scale`` before learning.
 
 The critic's statistics (queries, cache hits, invalid answers) and f against the learned V are
-printed every rollout, written to a critic log (``vias-critic audit`` reads it) and to a Rerun
-recording of the training run.
+printed every rollout, written to a critic log (``vias-critic audit`` reads it), to
+``critic_history.json`` and to a Rerun recording of the training run (``critic.rrd``).
 """
 
 from __future__ import annotations
