@@ -147,8 +147,9 @@ def aggregate(a: Args) -> str:
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
                  f"training, shape_gae {a.shape_gae}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
                  "seed-mean curve; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
-    lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO |")
-    lines.append("|---|---|---|---|---|---|---|")
+    lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "
+                 "| steps to half of PPO's gain | ratio there |")
+    lines.append("|---|---|---|---|---|---|---|---|---|")
     for ti, task in enumerate(a.tasks):
         ax = axes[0, ti]
         curves = {}
@@ -178,12 +179,22 @@ def aggregate(a: Args) -> str:
             k = a.smooth_points
             level = float(smooth(ys_p.mean(0), k)[-1])  # PPO's final mean return, smoothed over the last points
             t_ppo = steps_to_reach(steps_p, ys_p.mean(0), level, k)
+            # a second, less end-sensitive level: half-way from PPO's first smoothed point to its final one
+            half = float(smooth(ys_p.mean(0), k)[0]) + 0.5 * (level - float(smooth(ys_p.mean(0), k)[0]))
+            h_ppo = steps_to_reach(steps_p, ys_p.mean(0), half, k)
             for agent, (steps, ys) in curves.items():
                 t = steps_to_reach(steps, ys.mean(0), level, k)
+                h = steps_to_reach(steps, ys.mean(0), half, k)
                 succ = [float(json.loads((out / f"{task}_{agent}_seed{s}" / "result.json").read_text()).get("eval_success_rate", float("nan")))
                         for s in seeds]
                 ratio = t / t_ppo if agent != "ppo" and t_ppo > 0 else 1.0
-                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {t:.0f} | {ratio:.2f} |")
+                reach = f"{t:.0f}" if np.isfinite(t) else f"never (> {int(steps[-1])})"
+                ratio_s = f"{ratio:.2f}" if np.isfinite(ratio) else "-"
+                h_ratio = h / h_ppo if agent != "ppo" and h_ppo > 0 else 1.0
+                h_s = f"{h:.0f}" if np.isfinite(h) else f"never (> {int(steps[-1])})"
+                h_ratio_s = f"{h_ratio:.2f}" if np.isfinite(h_ratio) else "-"
+                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {reach} | {ratio_s} "
+                             f"| {h_s} ({half:.2f}) | {h_ratio_s} |")
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)")
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
@@ -230,7 +241,10 @@ def main() -> None:
     print(aggregate(a))
     for t, ag, s, e in failed:
         print(f"run {t}/{ag}/seed{s} failed: {e}")
-    print(f"fig2 wall time {time.perf_counter() - t0:.0f} s; outputs in {a.out}/fig2.{{csv,png,md}}")
+    wall = time.perf_counter() - t0
+    with (Path(a.out) / "fig2.md").open("a") as f:
+        f.write(f"Wall time of this invocation: {wall:.0f} s = {wall / 60:.1f} min with {a.workers} worker(s) (runs already complete were not rerun).\n")
+    print(f"fig2 wall time {wall:.0f} s; outputs in {a.out}/fig2.{{csv,png,md}}")
 
 
 if __name__ == "__main__":
