@@ -104,3 +104,52 @@ def test_r_shaping_is_potential_based():
     done = torch.tensor([0.0, 0.0, 1.0, 0.0])
     out = shaped_reward(r, phi, phi2, done, 0.9, 1.0)
     torch.testing.assert_close(out, torch.tensor([0.9 * 0.6 - 0.5, 0.9 * 0.4 - 0.5, 1.0 - 0.9, 0.0]))
+
+
+def test_replay_n_step_chains_stop_at_episode_end_and_newest_transition():
+    from vias.training.tdqn import ReplayBuffer
+
+    rb = ReplayBuffer(8, (1, 1), 2, seed=0)
+    # episode A: 3 steps, terminated; episode B: 2 steps so far (in progress)
+    for t, (r, done, end) in enumerate([(0.0, 0, 0), (0.0, 0, 0), (1.0, 1, 1), (0.0, 0, 0), (0.5, 0, 0)]):
+        rb.add(np.full((1, 1), t), 0, r, np.full((1, 1), t + 1), bool(done), np.ones(2, bool), boundary=bool(end))
+    rb.rng = np.random.default_rng(1)
+    b = rb.sample(64, n_step=3)
+    start = b["obs"][:, 0, 0].numpy()
+    expect_len = {0: 3, 1: 2, 2: 1, 3: 2, 4: 1}
+    for i, s in enumerate(start):
+        n = expect_len[int(s)]
+        assert int(b["n_used"][i]) == n
+        assert b["cont"][i].tolist() == [1.0] * n + [0.0] * (3 - n)
+        assert int(b["last_next_obs"][i, 0, 0]) == s + n  # bootstraps from o' of the chain's last step
+        assert float(b["last_done"][i]) == (1.0 if s + n == 3 else 0.0)
+    assert set(start.tolist()) == set(expect_len)
+    # wrapped buffer: a chain never runs from the newest transition into the oldest
+    for t in range(5, 12):
+        rb.add(np.full((1, 1), t), 0, 0.0, np.full((1, 1), t + 1), False, np.ones(2, bool))
+    b = rb.sample(256, n_step=4)
+    for s, n in zip(b["obs"][:, 0, 0].tolist(), b["n_used"].tolist()):
+        assert n == min(4, 12 - s)
+
+
+def test_td_target_n_step_and_double_dqn():
+    from vias.training.household.train import td_target
+
+    class Fixed(torch.nn.Module):
+        def __init__(self, q):
+            super().__init__()
+            self.q = torch.tensor(q)
+
+        def forward(self, obs):
+            return self.q.expand(obs.shape[0], -1)
+
+    online, target = Fixed([[1.0, 0.0, 5.0]]), Fixed([[0.2, 0.6, 0.4]])
+    b = {"cont": torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 1.0]]), "n_used": torch.tensor([2, 3]),
+         "last_next_obs": torch.zeros(2, 1, 1, dtype=torch.long),
+         "last_next_mask": torch.tensor([[True, True, False], [True, True, False]]),
+         "last_done": torch.tensor([1.0, 0.0])}
+    r = torch.tensor([[0.0, 1.0, 7.0], [0.0, 0.0, 0.0]])
+    y = td_target(online, target, b, r, 0.9, double=False)
+    torch.testing.assert_close(y, torch.tensor([0.9, 0.9**3 * 0.6]))  # the masked-out reward 7 is not counted
+    y = td_target(online, target, b, r, 0.9, double=True)  # online argmax over valid actions is 0
+    torch.testing.assert_close(y, torch.tensor([0.9, 0.9**3 * 0.2]))

@@ -113,3 +113,11 @@ def test_cli_train_and_export_torch_ort_agree(tmp_path):
     assert tok.vocab == Tokenizer.default().vocab
     assert len(json.loads(Path(rep["actions"]).read_text())) == len(json.loads(meta["actions"]))
     shutil.rmtree(out)
+
+
+def test_loop_breaking_is_training_exploration_only():
+    on = train(_tiny(agent="vias_no_as", task="prepare_food", explore_repeats=True))
+    off = train(_tiny(agent="vias_no_as", task="prepare_food", explore_repeats=False))
+    assert on["train_loop_breaks"] > 0 and off["train_loop_breaks"] == 0
+    # same VI weights, so the same greedy policy before learning starts: the step-0 evaluation is identical
+    assert on["curve"][0]["success_rate"] == off["curve"][0]["success_rate"]

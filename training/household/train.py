@@ -86,10 +86,17 @@ class Args:
     """one gradient step every this many environment steps"""
     target_update: int = 500
     """environment steps between target-network syncs"""
+    n_step: int = 1
+    """n-step TD targets: r_t + ... + gamma^(n-1) r_(t+n-1) + gamma^n Q_target(o_(t+n)), cut at the episode's end"""
+    double_dqn: bool = False
+    """double DQN: the online network picks the bootstrap action, the target network scores it"""
     eps_start: float = 1.0
     eps_end: float = 0.05
     exploration_fraction: float = 0.3
     """fraction of total_steps over which epsilon decays linearly"""
+    explore_repeats: bool = True
+    """training only: when the greedy action was already taken from the same observation in this
+    episode (the agent is going round in a loop), take a random other valid action instead"""
     subgoal_reward: float = 0.0
     """extra reward per newly satisfied goal predicate (0: sparse reward, 1 only at the goal)"""
     max_grad_norm: float = 10.0
@@ -105,8 +112,14 @@ class Args:
     """|D0|: (o, a) pairs labelled by the critic before learning"""
     d0_actions_per_obs: int = 8
     """valid actions labelled per random observation"""
+    d0_by_template: bool = False
+    """pick D0's actions spread over the verb templates (else uniformly over the valid actions)"""
     vi_updates: int = 3000
     """pre-training gradient steps on D0"""
+    vi_batch_size: int = 64
+    """minibatch size of the pre-training steps"""
+    vi_holdout: float = 0.0
+    """fraction of D0 held out of pre-training; the weights with the lowest held-out MSE are kept (0: off)"""
     vi_eps_start: float = 0.2
     """initial epsilon for agents with VI: exploration starts from the warm-started Q"""
 
@@ -173,7 +186,28 @@ def evaluate(q_net, env: HouseholdEnv, n_episodes: int, seed_base: int = EVAL_SE
     return wins / n_episodes, float(np.mean(lengths))
 
 
-def build_d0(env: HouseholdEnv, n_pairs: int, per_obs: int, rng: np.random.Generator, walk_fraction: float = 0.5):
+def pick_actions(world, valid: list[int], k: int, rng: np.random.Generator, by_template: bool) -> list[int]:
+    """Up to ``k`` distinct valid actions: uniformly at random, or (``by_template``) spread over the
+    verb templates first (one action of each template present, in random order, then again), so the
+    few grab/put/open/switch actions are not drowned by the many walk actions."""
+    if len(valid) <= k:
+        return list(valid)
+    if not by_template:
+        return [int(a) for a in rng.choice(valid, size=k, replace=False)]
+    groups: dict[int, list[int]] = {}
+    for a in valid:
+        groups.setdefault(int(world.action_verb[a]), []).append(int(a))
+    queues = [list(rng.permutation(g)) for g in groups.values()]
+    out: list[int] = []
+    while len(out) < k:
+        for qi in rng.permutation(len(queues)):
+            if queues[qi] and len(out) < k:
+                out.append(int(queues[qi].pop()))
+    return out
+
+
+def build_d0(env: HouseholdEnv, n_pairs: int, per_obs: int, rng: np.random.Generator, walk_fraction: float = 0.5,
+             by_template: bool = False):
     """The unlabelled part of D0: randomly generated observations and, for each, up to ``per_obs``
     random valid actions. Observations come from two generators: ``World.random_state`` (objects,
     doors, switches and the agent placed at random) and, for ``walk_fraction`` of them, a random
@@ -197,30 +231,53 @@ def build_d0(env: HouseholdEnv, n_pairs: int, per_obs: int, rng: np.random.Gener
         snap = Snapshot(w.task, goal_index, state, last, reason)
         tok = env.encode(snap)[0]
         valid = w.valid_actions(state)
-        for a in rng.choice(valid, size=min(per_obs, len(valid)), replace=False):
+        for a in pick_actions(w, valid, per_obs, rng, by_template):
             items.append(CriticItem(snap, int(a)))
             tokens.append(tok)
     return items[:n_pairs], np.stack(tokens[:n_pairs])
 
 
 def pretrain_q(q_net, optimizer, tokens: np.ndarray, actions: np.ndarray, f: np.ndarray, updates: int,
-               batch_size: int, rng: np.random.Generator) -> tuple[float, float]:
-    """VI: minimise mean((f - Q(o, a))^2) over D0. Returns the D0 MSE before and after."""
+               batch_size: int, rng: np.random.Generator, holdout: float = 0.0, check_every: int = 250,
+               info: dict | None = None) -> tuple[float, float]:
+    """VI: minimise mean((f - Q(o, a))^2) over D0. Returns the D0 MSE before and after.
+
+    With ``holdout`` > 0 that fraction of D0 is kept out of the gradient steps and the weights with the
+    lowest held-out MSE (checked every ``check_every`` steps) are kept: the critic's noise is independent
+    per item, so the held-out MSE is noise variance + error against the noise-free value, and stopping
+    there keeps the network from memorising the noise of the items it was fitted on."""
     tok_t, act_t, f_t = torch.from_numpy(tokens.astype(np.int64)), torch.from_numpy(actions), torch.from_numpy(f)
 
-    def d0_mse() -> float:
+    def mse(sel=None) -> float:
         with torch.no_grad():
-            return float(((q_net(tok_t).gather(1, act_t[:, None])[:, 0] - f_t) ** 2).mean())
+            t, a, y = (tok_t, act_t, f_t) if sel is None else (tok_t[sel], act_t[sel], f_t[sel])
+            return float(sum(((q_net(t[i:i + 4096]).gather(1, a[i:i + 4096, None])[:, 0] - y[i:i + 4096]) ** 2).sum()
+                             for i in range(0, len(y), 4096)) / max(1, len(y)))
 
-    before = d0_mse()
-    for _ in range(updates):
-        idx = torch.from_numpy(rng.integers(len(f), size=batch_size))
+    before = mse()
+    n_val = int(holdout * len(f)) if holdout > 0 else 0
+    if n_val:
+        perm = torch.from_numpy(rng.permutation(len(f)))
+        val, train_idx = perm[:n_val], perm[n_val:]
+    else:
+        val, train_idx = None, torch.arange(len(f))
+    best, best_state, best_step = float("inf"), None, 0
+    for u in range(1, updates + 1):
+        idx = train_idx[torch.from_numpy(rng.integers(len(train_idx), size=batch_size))]
         q_sa = q_net(tok_t[idx]).gather(1, act_t[idx, None])[:, 0]
         loss = F.mse_loss(q_sa, f_t[idx])
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    return before, d0_mse()
+        if n_val and (u % check_every == 0 or u == updates):
+            m = mse(val)
+            if m < best:
+                best, best_state, best_step = m, copy.deepcopy(q_net.state_dict()), u
+    if best_state is not None:
+        q_net.load_state_dict(best_state)
+    if info is not None and n_val:
+        info.update(vi_holdout_mse=best, vi_best_step=best_step)
+    return before, mse()
 
 
 def as_loss(q_sa: torch.Tensor, f: torch.Tensor, beta: float) -> torch.Tensor:
@@ -237,6 +294,28 @@ def shaped_reward(reward: torch.Tensor, phi: torch.Tensor, phi_next: torch.Tenso
     known = ~(torch.isnan(phi) | torch.isnan(phi_next))
     bonus = scale * (gamma * (1.0 - done) * torch.nan_to_num(phi_next) - torch.nan_to_num(phi))
     return reward + torch.where(known, bonus, torch.zeros_like(bonus))
+
+
+def parsed_mask(result) -> np.ndarray:
+    """True for the critic's answers that parsed to a number (the rest carry the fallback value)."""
+    if not result.provenance:
+        return np.ones(len(result.values), bool)
+    return np.array([p.parsed for p in result.provenance], bool)
+
+
+def td_target(q_net, target_net, b: dict, reward_n: torch.Tensor, gamma: float, double: bool) -> torch.Tensor:
+    """y = sum_k gamma^k r_(t+k) over the sampled chain + gamma^n (1 - done) Q_target(o_(t+n), a*), with
+    a* = argmax of the target network (DQN) or of the online network (double DQN), over valid actions."""
+    disc = gamma ** torch.arange(reward_n.shape[1], dtype=reward_n.dtype)
+    ret = (reward_n * b["cont"] * disc).sum(1)
+    with torch.no_grad():
+        q_t = masked_q(target_net(b["last_next_obs"]), b["last_next_mask"])
+        if double:
+            a_star = masked_q(q_net(b["last_next_obs"]), b["last_next_mask"]).argmax(1, keepdim=True)
+            q_next = q_t.gather(1, a_star)[:, 0]
+        else:
+            q_next = q_t.max(1).values
+        return ret + gamma ** b["n_used"].to(ret.dtype) * (1.0 - b["last_done"]) * q_next
 
 
 def steps_to(curve: list[dict], threshold: float = 0.9) -> int | None:
@@ -281,12 +360,15 @@ def train(args: Args, critic=None, progress=None) -> dict:
     # --- VI: value initialization from critic-labelled random observations -----------------------
     vi = {}
     if uses_vi(args.agent):
-        items, d0_tokens = build_d0(env, args.d0_size, args.d0_actions_per_obs, rng)
+        items, d0_tokens = build_d0(env, args.d0_size, args.d0_actions_per_obs, rng,
+                                   by_template=args.d0_by_template)
         result = critic.evaluate(items)
         d0_actions = np.array([it.action for it in items], np.int64)
-        before, after = pretrain_q(q_net, optimizer, d0_tokens, d0_actions, result.values, args.vi_updates,
-                                   args.batch_size, rng)
-        vi = {"d0_size": len(items), "d0_mse_before": before, "d0_mse_after": after,
+        ok = parsed_mask(result)  # an unparseable answer is no label (not the critic's fallback value)
+        vi = {}
+        before, after = pretrain_q(q_net, optimizer, d0_tokens[ok], d0_actions[ok], result.values[ok],
+                                   args.vi_updates, args.vi_batch_size, rng, holdout=args.vi_holdout, info=vi)
+        vi |= {"d0_size": len(items), "d0_mse_before": before, "d0_mse_after": after,
               "d0_invalid": int(sum(not p.parsed for p in result.provenance))}
         if log:
             log.write_result(0, result)
@@ -303,14 +385,15 @@ def train(args: Args, critic=None, progress=None) -> dict:
         if mode is CriticMode.V:  # R shaping: potentials of o and o' in one request
             items = [it for _, a, b in pending for it in (a, b)]
             vals = critic.evaluate(items)
+            v = np.where(parsed_mask(vals), vals.values, np.nan)
             for k, (slot, _, _) in enumerate(pending):
-                rb.f[slot], rb.aux[slot] = vals.values[2 * k], vals.values[2 * k + 1]
+                rb.f[slot], rb.aux[slot] = v[2 * k], v[2 * k + 1]
             if log:
                 log.write_result(step, vals)
         else:
             res = critic.evaluate([it for _, it, _ in pending])
             slots = np.array([s for s, _, _ in pending])
-            rb.f[slots] = res.values
+            rb.f[slots] = np.where(parsed_mask(res), res.values, np.nan)
             if log:
                 with torch.no_grad():
                     learned = q_net(torch.from_numpy(rb.obs[slots].astype(np.int64)))
@@ -336,17 +419,26 @@ def train(args: Args, critic=None, progress=None) -> dict:
 
     record(0)
     obs, _ = env.reset(seed=args.seed)
-    episodes, successes = 0, 0
+    episodes, successes, loop_breaks = 0, 0, 0
+    taken: set[tuple] = set()  # (observation, action) pairs already taken in this training episode
     for step in range(1, args.total_steps + 1):
         eps = linear_schedule(eps_start, args.eps_end, eps_steps, step)
+        snap = env.last_snapshot
         if rng.random() < eps:
             valid = np.flatnonzero(obs["action_mask"])
             action = int(valid[rng.integers(len(valid))])
         else:
             action = greedy_action(q_net, obs["tokens"], obs["action_mask"])
-        snap = env.last_snapshot
+            if args.explore_repeats and (snap, action) in taken:
+                valid = np.flatnonzero(obs["action_mask"])
+                others = valid[valid != action]
+                if len(others):
+                    action = int(others[rng.integers(len(others))])
+                    loop_breaks += 1
+        taken.add((snap, action))
         next_obs, reward, term, trunc, _ = env.step(action)
-        slot = rb.add(obs["tokens"], action, reward, next_obs["tokens"], term, next_obs["action_mask"])
+        slot = rb.add(obs["tokens"], action, reward, next_obs["tokens"], term, next_obs["action_mask"],
+                      boundary=term or trunc)
         if mode is not None and step % args.as_every == 0:
             nxt = CriticItem(env.last_snapshot) if mode is CriticMode.V else None
             pending.append((slot, CriticItem(snap) if mode is CriticMode.V else CriticItem(snap, action), nxt))
@@ -356,16 +448,15 @@ def train(args: Args, critic=None, progress=None) -> dict:
         if term or trunc:
             episodes += 1
             successes += bool(term)
+            taken.clear()
             obs, _ = env.reset()
 
         if step > args.learning_starts and step % args.train_freq == 0:
-            b = rb.sample(args.batch_size)
-            reward_t = b["reward"]
+            b = rb.sample(args.batch_size, args.n_step)
+            reward_n = b["reward_n"]  # [B, n]: the chain's rewards
             if args.agent == "rshape":
-                reward_t = shaped_reward(reward_t, b["f"], b["aux"], b["done"], args.gamma, args.rshape_scale)
-            with torch.no_grad():
-                q_next = masked_q(target_net(b["next_obs"]), b["next_mask"]).max(1).values
-                y = reward_t + args.gamma * (1.0 - b["done"]) * q_next
+                reward_n = shaped_reward(reward_n, b["f_n"], b["aux_n"], b["done_n"], args.gamma, args.rshape_scale)
+            y = td_target(q_net, target_net, b, reward_n, args.gamma, args.double_dqn)
             q_sa = q_net(b["obs"]).gather(1, b["action"][:, None])[:, 0]
             loss = F.mse_loss(q_sa, y)
             if uses_as(args.agent):
@@ -393,6 +484,7 @@ def train(args: Args, critic=None, progress=None) -> dict:
         "final_success": curve[-1]["success_rate"], "final_success_100": final_success,
         "final_avg_steps_100": final_steps, "best_success": max(r["success_rate"] for r in curve),
         "steps_to_0.9": steps_to(curve), "train_episodes": episodes, "train_successes": successes,
+        "train_loop_breaks": loop_breaks,
         "wall_s": round(time.perf_counter() - t_start, 2), "vi": vi, "critic_stats": stats,
         "args": asdict(args), "curve": curve,
     }
