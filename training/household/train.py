@@ -97,6 +97,9 @@ class Args:
     explore_repeats: bool = True
     """training only: when the greedy action was already taken from the same observation in this
     episode (the agent is going round in a loop), take a random other valid action instead"""
+    repeat_key: Literal["observation", "situation"] = "observation"
+    """what counts as the same observation for loop breaking: the whole observation, or the
+    observation without its "Last action" line (the same situation reached by another move)"""
     subgoal_reward: float = 0.0
     """extra reward per newly satisfied goal predicate (0: sparse reward, 1 only at the goal)"""
     max_grad_norm: float = 10.0
@@ -424,18 +427,19 @@ def train(args: Args, critic=None, progress=None) -> dict:
     for step in range(1, args.total_steps + 1):
         eps = linear_schedule(eps_start, args.eps_end, eps_steps, step)
         snap = env.last_snapshot
+        seen_key = snap if args.repeat_key == "observation" else (snap.goal_index, snap.state)
         if rng.random() < eps:
             valid = np.flatnonzero(obs["action_mask"])
             action = int(valid[rng.integers(len(valid))])
         else:
             action = greedy_action(q_net, obs["tokens"], obs["action_mask"])
-            if args.explore_repeats and (snap, action) in taken:
+            if args.explore_repeats and (seen_key, action) in taken:
                 valid = np.flatnonzero(obs["action_mask"])
                 others = valid[valid != action]
                 if len(others):
                     action = int(others[rng.integers(len(others))])
                     loop_breaks += 1
-        taken.add((snap, action))
+        taken.add((seen_key, action))
         next_obs, reward, term, trunc, _ = env.step(action)
         slot = rb.add(obs["tokens"], action, reward, next_obs["tokens"], term, next_obs["action_mask"],
                       boundary=term or trunc)
