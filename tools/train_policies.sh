@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 bash tools/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 .venv/bin/vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 &
-.venv/bin/vias-train-vias-ppo --task put --total-timesteps 300000 --seed 0 &
+.venv/bin/vias-train-vias-ppo --task put --total-timesteps 500000 --seed 0 &
 wait
 .venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 &
 .venv/bin/vias-train-ppo --task put --total-timesteps 300000 --seed 0 &
