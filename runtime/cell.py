@@ -129,11 +129,7 @@ class NedCell:
         for _ in range(settle_ticks):
             self.hold()
         (px0, px1), (py0, py1) = ned.PLACE_REGION
-        place = np.array([rng.uniform(px0, px1), rng.uniform(py0, py1), 0.0005])
-        self.backend.model.site_pos[self.backend.place_site] = place
-        import mujoco
-
-        mujoco.mj_forward(self.backend.model, self.backend.data)
+        self.backend.set_place_point(np.array([rng.uniform(px0, px1), rng.uniform(py0, py1), 0.0005]))
         return self.begin("put")
 
     def begin(self, task: str) -> np.ndarray:

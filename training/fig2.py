@@ -15,8 +15,9 @@ is recorded at the end of every PPO rollout (n_steps x n_envs = 1,024 steps): th
 accumulated reward of the training episodes that finished in it (~10 episodes, the stochastic
 policy, raw environment reward). It costs no extra environment steps, which keeps 20 runs within
 the 2-core budget. ``--curve eval --eval-every N`` uses deterministic evaluations on separate
-seeded episodes instead (each costs ``eval_episodes`` x 100 extra steps). The critic is whatever ``--critic`` names; by default the SIMULATED
-``sim-noisy`` critic (privileged simulator state plus noise), not an LLM.
+seeded episodes instead (each costs ``eval_episodes`` x 100 extra steps). The critic is whatever
+``--critic`` names; by default the SIMULATED ``sim-noisy`` critic (privileged simulator state plus
+noise), not an LLM.
 """
 
 from __future__ import annotations
@@ -27,10 +28,9 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 from typing import Literal
 
+import numpy as np
 import tyro
 
 from .vias_ppo import Args as VArgs

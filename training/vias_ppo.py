@@ -144,18 +144,18 @@ class AdaptiveShaping(BaseCallback):
         self.lo = lo if self.lo is None else 0.9 * self.lo + 0.1 * lo
         self.hi = hi if self.hi is None else 0.9 * self.hi + 0.1 * hi
         beta = self.beta(self.model._current_progress_remaining)
-        fs, vs = [], []
+        fs, f_hats, vs = [], [], []
         for pos, res, v, step in self.pending:
             f = res.values.astype(np.float64)
             # the critic log keeps the prompt link (provenance), the learned V at query time and the
             # rollout's unshaped lambda-return target as the observed return
             self.log.write_result(step, res, learned_values=v.tolist(), observed_returns=R[pos].astype(float).tolist())
             f_hat = self.lo + f * (self.hi - self.lo)
-            if beta > 0 and self.args.shape_gae:
-                buf.values[pos] = (buf.values[pos] + beta * f_hat) / (1.0 + beta)
-            elif beta > 0:
-                R[pos] = (R[pos] + beta * f_hat) / (1.0 + beta)
+            if beta > 0:
+                shaped = buf.values if self.args.shape_gae else R  # V inside GAE, or V's regression target
+                shaped[pos] = (shaped[pos] + beta * f_hat) / (1.0 + beta)
             fs.append(f)
+            f_hats.append(f_hat)
             vs.append(v)
         if beta > 0 and self.args.shape_gae and self.pending:
             # GAE again with the shaped V of the visited states; SB3 sets returns = advantages + values
@@ -168,7 +168,7 @@ class AdaptiveShaping(BaseCallback):
             row["corr_f_V"] = float(np.corrcoef(f_all, v_all)[0, 1]) if f_all.std() > 0 and v_all.std() > 0 else float("nan")
             row["mean_f"] = float(f_all.mean())
             # f mapped onto the return scale next to the learned V it shapes: the "f against V" curve
-            row["mean_f_hat"] = float((self.lo + f_all * (self.hi - self.lo)).mean())
+            row["mean_f_hat"] = float(np.concatenate(f_hats).mean())
             row["mean_V"] = float(v_all.mean())
         self.history.append(row)
         if self.args.progress:

@@ -93,6 +93,11 @@ class MujocoTwin(Backend):
         mujoco.mj_forward(m, d)
         self._last_cmd = JointCommand(np.asarray(joint_pos, float).copy(), g_cmd)
 
+    def set_place_point(self, place_pos: np.ndarray) -> None:
+        """Move the placement marker, leaving the arm and the block as they are."""
+        self.model.site_pos[self.place_site] = place_pos
+        mujoco.mj_forward(self.model, self.data)
+
     def settle(self, seconds: float) -> None:
         """Step physics with the current set-points held (used to settle a grasp at reset)."""
         for _ in range(int(round(seconds / self.model.opt.timestep))):

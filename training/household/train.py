@@ -368,11 +368,10 @@ def train(args: Args, critic=None, progress=None) -> dict:
         result = critic.evaluate(items)
         d0_actions = np.array([it.action for it in items], np.int64)
         ok = parsed_mask(result)  # an unparseable answer is no label (not the critic's fallback value)
-        vi = {}
         before, after = pretrain_q(q_net, optimizer, d0_tokens[ok], d0_actions[ok], result.values[ok],
                                    args.vi_updates, args.vi_batch_size, rng, holdout=args.vi_holdout, info=vi)
         vi |= {"d0_size": len(items), "d0_mse_before": before, "d0_mse_after": after,
-              "d0_invalid": int(sum(not p.parsed for p in result.provenance))}
+              "d0_invalid": int((~ok).sum())}
         if log:
             log.write_result(0, result)
     target_net = copy.deepcopy(q_net)

@@ -53,6 +53,7 @@ class ReplayBuffer:
         """A batch of transitions i and, for n-step returns, the chain i, i+1, ..., i+n-1 cut at the
         end of i's episode and at the newest transition:
 
+        ``obs``, ``action``, ``f`` [B]: transition i itself (what Q(o, a) and the shaping terms use);
         ``reward_n``, ``f_n``, ``aux_n``, ``done_n`` [B, n]: per chain step; ``cont`` [B, n]: 1 while
         the chain is still in i's episode (``cont[:, 0] == 1``); ``last_next_obs``, ``last_next_mask``,
         ``last_done``: o', mask' and done of the chain's last transition (what the target bootstraps
@@ -71,13 +72,8 @@ class ReplayBuffer:
         last = chain_a[np.arange(batch_size), n_used - 1]
         return {
             "obs": torch.from_numpy(self.obs[idx].astype(np.int64)),
-            "next_obs": torch.from_numpy(self.next_obs[idx].astype(np.int64)),
-            "next_mask": torch.from_numpy(self.next_mask[idx]),
             "action": torch.from_numpy(self.action[idx]),
-            "reward": torch.from_numpy(self.reward[idx]),
-            "done": torch.from_numpy(self.done[idx]),
             "f": torch.from_numpy(self.f[idx]),
-            "aux": torch.from_numpy(self.aux[idx]),
             "reward_n": torch.from_numpy(self.reward[chain_a]),
             "f_n": torch.from_numpy(self.f[chain_a]),
             "aux_n": torch.from_numpy(self.aux[chain_a]),
