@@ -90,6 +90,29 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
     assert p4.returncode == 0, p4.stderr[-3000:]
     rows = (tmp_path / "res" / "llm_policy" / "llm_policy.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 and "SIMULATED" in (tmp_path / "res" / "llm_policy" / "llm_policy.md").read_text()
+    # step ratio: reuses the VIAS run above, trains TDQN alone with twice the budget in its own folder
+    p5 = _cli("ratio", *common, "--mult", "2", cwd=tmp_path)
+    assert p5.returncode == 0, p5.stderr[-3000:]
+    assert "1 runs: 1 complete, 0 to do" in p5.stdout  # the VIAS run
+    long_run = json.loads((tmp_path / "res" / "ratio" / "runs" / "sim-noisy" / "setup_table" / "tdqn" / "seed0"
+                           / "result.json").read_text())
+    assert long_run["args"]["total_steps"] == 2 * first["args"]["total_steps"]
+    ratio_rows = (tmp_path / "res" / "ratio" / "ratio.csv").read_text().splitlines()
+    assert len(ratio_rows) == 2 and ratio_rows[1].startswith("setup_table,")
+    assert (tmp_path / "res" / "ratio" / "ratio.png").stat().st_size > 0
+    assert "TDQN (2x budget)" in (tmp_path / "res" / "ratio" / "ratio.md").read_text()
+
+
+def test_step_ratio_measured_bound_and_missing():
+    from vias.training.household.experiments import step_ratio
+
+    assert step_ratio(3000, 12000, 30000) == {"ratio": 0.25, "bound": False, "met": True, "text": "0.25"}
+    assert step_ratio(6000, 12000, 30000)["met"] is False  # 0.5 > 1/3
+    b = step_ratio(9000, None, 30000)  # TDQN never reached 0.9 in 30k: ratio < 0.3
+    assert b["bound"] and b["ratio"] == pytest.approx(0.3) and b["met"] and b["text"] == "< 0.30 (bound)"
+    assert step_ratio(12000, None, 30000)["met"] is False  # a bound of 0.4 proves nothing about 1/3
+    assert step_ratio(None, 5000, 30000) == {"ratio": None, "bound": False, "met": False,
+                                              "text": "VIAS never reached 0.9"}
 
 
 def test_cli_train_and_export_torch_ort_agree(tmp_path):

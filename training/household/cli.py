@@ -3,6 +3,7 @@
     vias-household train --task setup_table --agent vias --total-steps 10000 --out results/household/one
     vias-household fig3 --seeds 5 --workers 2          # TDQN, R Shaping, Q Shaping, VIAS on 3 tasks
     vias-household fig4 --seeds 5 --workers 2          # VIAS vs w/o AS vs w/o VI (reuses fig3's VIAS runs)
+    vias-household ratio --seeds 5 --workers 2         # steps to 0.9: fig3's VIAS vs TDQN given 3x the budget
     vias-household table2 --seeds 3 --workers 2        # VIAS under sim-clean / sim-noisy / sim-poor (+ real LLMs if keys)
     vias-household llm-policy --episodes 100           # LLM-as-policy vs the VIAS-trained policy
     vias-household export --run results/household/runs/sim-noisy/setup_table/vias/seed0
@@ -22,7 +23,7 @@ from typing import Annotated
 
 import tyro
 
-from vias.training.household.experiments import Grid, fig3, fig4, llm_policy, table2
+from vias.training.household.experiments import Grid, fig3, fig4, llm_policy, ratio_experiment, table2
 from vias.training.household.train import Args, train
 from vias.training.household.world import TASKS
 
@@ -65,6 +66,12 @@ class Table2Args(ExperimentArgs):
 
 
 @dataclass
+class RatioArgs(ExperimentArgs):
+    mult: float = 3.0
+    """TDQN's budget as a multiple of each task's Fig 3 budget (3 = enough to test the 1/3 target)"""
+
+
+@dataclass
 class PolicyArgs(ExperimentArgs):
     episodes: int = 100
     """episodes per task for each policy"""
@@ -92,6 +99,7 @@ def main(argv: list[str] | None = None) -> None:
             "train": Args,
             "fig3": ExperimentArgs,
             "fig4": ExperimentArgs,
+            "ratio": RatioArgs,
             "table2": Table2Args,
             "llm-policy": PolicyArgs,
             "export": ExportArgs,
@@ -112,6 +120,8 @@ def _dispatch(cmd, argv) -> None:
         print(json.dumps({k: v for k, v in res.items() if k not in ("curve", "args")}, indent=1))
     elif isinstance(cmd, Table2Args):
         table2(cmd.grid(), list(cmd.critics) or None)
+    elif isinstance(cmd, RatioArgs):
+        ratio_experiment(cmd.grid(), cmd.mult)
     elif isinstance(cmd, PolicyArgs):
         llm_policy(cmd.grid(), cmd.episodes, list(cmd.choosers) or None)
     elif isinstance(cmd, ExperimentArgs):

@@ -30,8 +30,9 @@ from vias.training.household.world import TASKS
 TASK_TITLES = {"setup_table": "Setup Table", "prepare_food": "Prepare Food", "turn_on_tv": "Turn on TV"}
 AGENT_LABELS = {"tdqn": "TDQN", "rshape": "R Shaping", "qshape": "Q Shaping", "vias": "VIAS",
                 "vias_no_as": "VIAS w/o AS", "vias_no_vi": "VIAS w/o VI"}
-# Environment-step budgets per task (chosen so Fig 3 fits the time budget; see README).
-TASK_STEPS = {"setup_table": 8_000, "prepare_food": 12_000, "turn_on_tv": 12_000}
+# Environment-step budgets per task, all agents alike. Chosen so that Fig 3 (5 seeds, 2 workers) fits
+# its 60-minute budget; raised from 8k/12k/12k when one Prepare Food seed was still learning at 12k.
+TASK_STEPS = {"setup_table": 10_000, "prepare_food": 16_000, "turn_on_tv": 14_000}
 REAL_BACKENDS = {  # used in Table II only when the key is in the environment
     "OPENAI_API_KEY": "openai:gpt-4o",
     "GEMINI_API_KEY": "gemini:gemini-1.5-pro",
@@ -261,6 +262,81 @@ def fig3(grid: Grid) -> dict:
 def fig4(grid: Grid) -> dict:
     return curve_experiment("fig4", grid, ("vias", "vias_no_as", "vias_no_vi"), None,
                             "Fig 4: ablation, VIAS vs w/o AS vs w/o VI")
+
+
+RATIO_TARGET = 1 / 3
+
+
+def step_ratio(vias_steps: int | None, tdqn_steps: int | None, tdqn_budget: int,
+               target: float = RATIO_TARGET) -> dict:
+    """VIAS's steps to 0.9 over TDQN's, or an upper bound when TDQN never got there within its budget.
+
+    When TDQN has not reached 0.9 after ``tdqn_budget`` steps, its true steps-to-0.9 is larger than the
+    budget, so VIAS/TDQN < vias_steps / tdqn_budget: the bound is reported and counts as meeting the
+    target only if the bound itself is <= target.
+    """
+    if vias_steps is None:
+        return {"ratio": None, "bound": False, "met": False, "text": "VIAS never reached 0.9"}
+    if tdqn_steps is None:
+        r = vias_steps / tdqn_budget
+        return {"ratio": r, "bound": True, "met": r <= target, "text": f"< {r:.2f} (bound)"}
+    r = vias_steps / tdqn_steps
+    return {"ratio": r, "bound": False, "met": r <= target, "text": f"{r:.2f}"}
+
+
+def ratio_experiment(grid: Grid, mult: float = 3.0) -> dict:
+    """The step-ratio target: Fig 3's VIAS runs against TDQN given ``mult`` x each task's budget.
+
+    In Fig 3 every agent gets the same budget, and plain TDQN does not reach 0.9 within it, so Fig 3 can
+    only bound the ratio by VIAS-steps / budget. Here TDQN alone runs ``mult`` times longer (its epsilon
+    schedule stretches with it: ``exploration_fraction`` of its own budget), in its own folder
+    ``<out>/ratio/runs``; the VIAS runs are Fig 3's (trained here if missing).
+    """
+    vias_jobs = [(grid.critic, task, "vias", s) for task in grid.tasks for s in range(grid.seeds)]
+    long_grid = replace(grid, out=str(Path(grid.out) / "ratio"), steps_scale=grid.steps_scale * mult)
+    tdqn_jobs = [(grid.critic, task, "tdqn", s) for task in grid.tasks for s in range(grid.seeds)]
+    t0 = time.perf_counter()
+    vias_res = run_grid(grid, vias_jobs)
+    tdqn_res = run_grid(long_grid, tdqn_jobs)
+    wall = time.perf_counter() - t0
+    tdqn_label = f"TDQN ({mult:g}x budget)"
+    table = {**curves_table(vias_res, key=lambda r: "VIAS"), **curves_table(tdqn_res, key=lambda r: tdqn_label)}
+    out = Path(grid.out) / "ratio"
+    out.mkdir(parents=True, exist_ok=True)
+    note = critic_note(grid.critic)
+    labels = ["VIAS", tdqn_label]
+    write_curves_csv(out / "ratio_curves.csv", table)
+    plot_curves(out / "ratio.png", table, labels,
+                f"Steps to 0.9: VIAS vs TDQN with {mult:g}x the budget, mean ± std over {grid.seeds} seeds", note)
+    rows = []
+    for task in grid.tasks:
+        v, b = table[(task, "VIAS")], table[(task, tdqn_label)]
+        rows.append({"task": task, "vias_steps": v["mean_curve_steps_to_0.9"], "vias_budget": v["steps"][-1],
+                     "tdqn_steps": b["mean_curve_steps_to_0.9"], "tdqn_budget": b["steps"][-1],
+                     **step_ratio(v["mean_curve_steps_to_0.9"], b["mean_curve_steps_to_0.9"], b["steps"][-1])})
+    with (out / "ratio.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["task", "vias_steps_to_0.9", "vias_budget", "tdqn_steps_to_0.9", "tdqn_budget", "ratio",
+                    "ratio_is_upper_bound", "target_met"])
+        for r in rows:
+            w.writerow([r["task"], r["vias_steps"], r["vias_budget"], r["tdqn_steps"], r["tdqn_budget"],
+                        "" if r["ratio"] is None else f"{r['ratio']:.4f}", r["bound"], r["met"]])
+    md = curves_markdown(table, labels, None, note)
+    md += ("\nSteps to 0.9 success on the mean curve (target: VIAS needs <= 1/3 of TDQN's steps). A bound means "
+           "TDQN never reached 0.9 within its budget, so its steps are larger than the budget and the true ratio "
+           "is below the bound.\n\n| task | VIAS steps (budget) | TDQN steps (budget) | ratio | target met |\n"
+           "|---|---|---|---|---|\n")
+    for r in rows:
+        v = "never" if r["vias_steps"] is None else r["vias_steps"]
+        b = "never" if r["tdqn_steps"] is None else r["tdqn_steps"]
+        md += (f"| {TASK_TITLES[r['task']]} | {v} ({r['vias_budget']}) | {b} ({r['tdqn_budget']}) | {r['text']} | "
+               f"{'yes' if r['met'] else 'NO'} |\n")
+    run_s = sum(r["wall_s"] for r in tdqn_res)
+    md += (f"\nWall time of this invocation: {wall:.0f} s with {grid.workers} worker(s) (TDQN runs: {run_s:.0f} s "
+           "summed; runs already complete, including Fig 3's VIAS runs, were not rerun).\n")
+    (out / "ratio.md").write_text(md)
+    print(md)
+    return {"table": table, "rows": rows, "wall_s": wall}
 
 
 def table2_critics(include_real: bool = True) -> list[str]:
