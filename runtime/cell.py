@@ -7,6 +7,8 @@ passed to every component.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,23 +111,27 @@ class NedCell:
         self.task = task
         return self.begin(task)
 
-    def reset_put_after_grab(self, rng: np.random.Generator, settle_ticks: int = 10, max_ticks: int = 150) -> np.ndarray:
-        """Put's start as the paper defines it, the pose at the end of Grab: a Grab episode run by the
-        scripted controller through the full pipeline, the same hand-over hold as the runtime, then
-        a fresh placement point. Falls back to a new Grab if the scripted one ever fails."""
+    def reset_put_after_grab(self, rng: np.random.Generator, settle_ticks: int = 10, max_ticks: int = 150,
+                             grab_policy: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+        """Put's start as the paper defines it, the pose at the end of Grab: a Grab episode through the
+        full pipeline, run by ``grab_policy`` (obs -> action, e.g. the shipped Grab ONNX policy, as the
+        runtime chains the skills) or by the scripted controller, then the same hand-over hold as the
+        runtime and a fresh placement point. A failed Grab is replaced by a new one (10 tries)."""
         from .tasks import scripted
 
+        act = grab_policy or scripted.grab
         for _ in range(10):
             obs = self.reset("grab", rng)
             for _ in range(max_ticks):
-                r = self.step(scripted.grab(obs))
+                r = self.step(act(obs))
                 obs = r.obs
                 if r.success:
                     break
             if r.success:
                 break
         else:
-            raise RuntimeError("the scripted Grab failed 10 times in a row")
+            who = "the Grab policy" if grab_policy else "the scripted Grab"
+            raise RuntimeError(f"{who} failed 10 times in a row")
         for _ in range(settle_ticks):
             self.hold()
         (px0, px1), (py0, py1) = ned.PLACE_REGION

@@ -102,3 +102,23 @@ def test_put_after_grab_starts_from_a_real_grasp():
     assert info["success"]
     with pytest.raises(ValueError):
         NedSkillEnv("put", put_start="teleport")
+
+
+def test_put_after_policy_grab_starts_where_the_shipped_grab_policy_ends():
+    from vias.runtime.config import load_profile
+    from vias.runtime.policy import PolicyError
+
+    a, b = NedSkillEnv("put", put_start="after_policy_grab"), NedSkillEnv("put", put_start="after_policy_grab")
+    assert a.grab_policy.path.name == load_profile("ned_sim").policy.grab.split("/")[-1]
+    oa, _ = a.reset(seed=3)
+    ob, _ = b.reset(seed=3)
+    np.testing.assert_array_equal(oa, ob)  # deterministic per seed
+    assert ned.is_held(oa)
+    o = ned.split_observation(oa)
+    assert o["block_pos"][2] > ned.BLOCK_HALF + ned.LIFT_HEIGHT - 0.005  # lifted by the policy's Grab
+    assert np.max(np.abs(o["joint_vel"])) < 0.05  # at rest after the hand-over hold
+    oc, _ = a.reset(seed=4)
+    assert not np.array_equal(oa, oc)
+    a.close(), b.close()
+    with pytest.raises(PolicyError, match="task"):  # a Put file is not a Grab policy
+        NedSkillEnv("put", put_start="after_policy_grab", grab_policy="models/policies/put_ppo.onnx")

@@ -26,7 +26,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from vias.runtime.config import REPO_ROOT
+from vias.runtime.config import REPO_ROOT, load_profile
 from vias.runtime.controller import ACTION_DIM, ACTION_SEMANTICS
 from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
 from vias.runtime.tasks.env import NedSkillEnv
@@ -57,8 +57,11 @@ class Args:
     """initial log std of the Gaussian policy"""
     max_ticks: int = 100
     """episode length in training [ticks]"""
-    put_start: Literal["synthetic", "after_grab"] = "synthetic"
-    """Put only: "after_grab" starts every episode from the end of a real (scripted) Grab"""
+    put_start: Literal["synthetic", "after_grab", "after_policy_grab"] = "synthetic"
+    """Put only: where episodes start. "synthetic" samples a held block; "after_grab" runs a scripted Grab
+    first; "after_policy_grab" runs the Grab ONNX policy first (--grab-policy), as the runtime chains them"""
+    grab_policy: str = ""
+    """Put with after_policy_grab: the Grab ONNX file (default: the ned_sim profile's policy.grab)"""
     eval_every: int = 10_000
     """evaluate the deterministic policy every N env steps (0: never)"""
     eval_episodes: int = 10
@@ -129,7 +132,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 def evaluate(act, args: Args, episodes: int, seed0: int) -> tuple[float, float]:
     """Mean episode return and success rate of ``act(obs) -> action`` over seeded episodes."""
-    env = NedSkillEnv(args.task, max_ticks=args.max_ticks, put_start=args.put_start)
+    env = NedSkillEnv(args.task, max_ticks=args.max_ticks, **env_options(args))
     returns, successes = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed0 + i)
@@ -144,8 +147,27 @@ def evaluate(act, args: Args, episodes: int, seed0: int) -> tuple[float, float]:
     return float(np.mean(returns)), float(np.mean(successes))
 
 
+def put_start_text(args: Args) -> str:
+    """Where Put's episodes started, for the file's metadata (the Grab file by name and content hash)."""
+    if args.task != "put" or args.put_start == "synthetic":
+        return ""
+    if args.put_start == "after_grab":
+        return ", Put starts after a scripted Grab"
+    import hashlib  # noqa: PLC0415
+
+    prof = load_profile("ned_sim")
+    path = prof.resolve(args.grab_policy or prof.policy.grab)
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+    return f", Put starts after an episode of the Grab policy {Path(path).name} (sha256 {digest})"
+
+
+def env_options(args: Args) -> dict:
+    return {"put_start": args.put_start, "grab_policy": args.grab_policy or None}
+
+
 def make_env(args: Args):
-    return make_vec_env(NedSkillEnv, n_envs=args.n_envs, seed=args.seed, vec_env_cls=DummyVecEnv, env_kwargs={"task": args.task, "max_ticks": args.max_ticks, "put_start": args.put_start})
+    return make_vec_env(NedSkillEnv, n_envs=args.n_envs, seed=args.seed, vec_env_cls=DummyVecEnv,
+                        env_kwargs={"task": args.task, "max_ticks": args.max_ticks, **env_options(args)})
 
 
 def build_ppo(args: Args, venv, algo_cls=PPO, **extra) -> PPO:
@@ -218,7 +240,8 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
         ret, succ = evaluate(policy, args, args.final_eval_episodes, seed0=10_000)
         meta["vias.eval_success_rate"] = f"{succ:.3f}"
         meta["vias.eval_mean_return"] = f"{ret:.3f}"
-        meta["vias.eval_protocol"] = f"{args.final_eval_episodes} randomized episodes, seeds 10000..{10000 + args.final_eval_episodes - 1}, exported ONNX policy, max_ticks {args.max_ticks}"
+        meta["vias.eval_protocol"] = (f"{args.final_eval_episodes} randomized episodes, seeds 10000..{10000 + args.final_eval_episodes - 1}, "
+                                      f"exported ONNX policy, max_ticks {args.max_ticks}" + put_start_text(args))
         export_ppo(model, venv, out, meta)
         result.update({"onnx": str(out), "eval_success_rate": succ, "eval_mean_return": ret})
     (run_dir / "result.json").write_text(json.dumps(result, indent=2))

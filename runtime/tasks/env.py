@@ -12,8 +12,10 @@ import numpy as np
 
 from ..cell import NedCell
 from ..config import Profile, load_profile
-from ..controller import ACTION_DIM
+from ..controller import ACTION_DIM, ACTION_SEMANTICS
 from . import ned
+
+PUT_STARTS = ("synthetic", "after_grab", "after_policy_grab")
 
 
 class NedSkillEnv(gym.Env):
@@ -26,11 +28,14 @@ class NedSkillEnv(gym.Env):
         max_ticks: int | None = None,
         render_mode: str | None = None,
         put_start: str = "synthetic",
+        grab_policy: str | None = None,
     ) -> None:
-        """``put_start``: "synthetic" samples a held block directly (fast); "after_grab" starts each Put
-        episode from the end of a real (scripted) Grab episode, as the runtime chains the skills."""
-        if put_start not in ("synthetic", "after_grab"):
-            raise ValueError(f"put_start must be 'synthetic' or 'after_grab', got {put_start!r}")
+        """``put_start`` (Put only): "synthetic" samples a held block directly (fast); "after_grab" starts
+        each episode from the end of a scripted Grab episode; "after_policy_grab" from the end of an
+        episode of the Grab ONNX policy ``grab_policy`` (default: the profile's ``policy.grab``), which is
+        exactly how the runtime chains Grab and Put."""
+        if put_start not in PUT_STARTS:
+            raise ValueError(f"put_start must be one of {', '.join(map(repr, PUT_STARTS))}, got {put_start!r}")
         self.put_start = put_start
         if task not in ned.TASKS:
             raise ValueError(f"unknown task {task!r} (known: {', '.join(ned.TASKS)})")
@@ -42,6 +47,12 @@ class NedSkillEnv(gym.Env):
         self.render_mode = render_mode
         self.cell = NedCell(self.profile)
         self.cell.open()
+        self.grab_policy = None
+        if task == "put" and put_start == "after_policy_grab":
+            from ..policy import OnnxPolicy, PolicySpec  # noqa: PLC0415
+
+            path = self.profile.resolve(grab_policy or self.profile.policy.grab)
+            self.grab_policy = OnnxPolicy(path, expect=PolicySpec("grab", ned.OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS))
         hi = np.full(ned.OBS_DIM, np.inf, dtype=np.float32)
         self.observation_space = gym.spaces.Box(-hi, hi, dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
@@ -51,8 +62,9 @@ class NedSkillEnv(gym.Env):
         super().reset(seed=seed)
         self._ticks = 0
         self.cell.ctrl.faults.events.clear()
-        if self.task == "put" and self.put_start == "after_grab":
-            obs = self.cell.reset_put_after_grab(self.np_random, settle_ticks=self.profile.task.settle_ticks)
+        if self.task == "put" and self.put_start != "synthetic":
+            obs = self.cell.reset_put_after_grab(self.np_random, settle_ticks=self.profile.task.settle_ticks,
+                                                 grab_policy=self.grab_policy)
         else:
             obs = self.cell.reset(self.task, self.np_random)
         return obs, {"success": False}
