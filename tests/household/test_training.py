@@ -90,10 +90,17 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
     assert p4.returncode == 0, p4.stderr[-3000:]
     rows = (tmp_path / "res" / "llm_policy" / "llm_policy.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 and "SIMULATED" in (tmp_path / "res" / "llm_policy" / "llm_policy.md").read_text()
-    # step ratio: reuses the VIAS run above, trains TDQN alone with twice the budget in its own folder
+    # step ratio: reuses the VIAS run above; that tiny run never reaches 0.9, so no ratio and no TDQN run
+    ratio_dir = tmp_path / "res" / "ratio"
     p5 = _cli("ratio", *common, "--mult", "2", cwd=tmp_path)
     assert p5.returncode == 0, p5.stderr[-3000:]
     assert "1 runs: 1 complete, 0 to do" in p5.stdout  # the VIAS run
+    assert json.loads((vias_run / "result.json").read_text())["steps_to_0.9"] is None
+    assert not (ratio_dir / "runs").exists()
+    assert "| Setup Table | never (200) | not run | VIAS never reached 0.9 | NO |" in (ratio_dir / "ratio.md").read_text()
+    # --all-tasks trains TDQN alone with twice the budget in its own folder
+    p5 = _cli("ratio", *common, "--mult", "2", "--all-tasks", cwd=tmp_path)
+    assert p5.returncode == 0, p5.stderr[-3000:]
     long_run = json.loads((tmp_path / "res" / "ratio" / "runs" / "sim-noisy" / "setup_table" / "tdqn" / "seed0"
                            / "result.json").read_text())
     assert long_run["args"]["total_steps"] == 2 * first["args"]["total_steps"]

@@ -69,6 +69,8 @@ class Table2Args(ExperimentArgs):
 class RatioArgs(ExperimentArgs):
     mult: float = 3.0
     """TDQN's budget as a multiple of each task's Fig 3 budget (3 = enough to test the 1/3 target)"""
+    all_tasks: bool = False
+    """also run TDQN on tasks where VIAS's mean curve never reached 0.9 (no ratio exists there)"""
 
 
 @dataclass
@@ -121,7 +123,7 @@ def _dispatch(cmd, argv) -> None:
     elif isinstance(cmd, Table2Args):
         table2(cmd.grid(), list(cmd.critics) or None)
     elif isinstance(cmd, RatioArgs):
-        ratio_experiment(cmd.grid(), cmd.mult)
+        ratio_experiment(cmd.grid(), cmd.mult, cmd.all_tasks)
     elif isinstance(cmd, PolicyArgs):
         llm_policy(cmd.grid(), cmd.episodes, list(cmd.choosers) or None)
     elif isinstance(cmd, ExperimentArgs):

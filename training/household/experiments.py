@@ -284,23 +284,27 @@ def step_ratio(vias_steps: int | None, tdqn_steps: int | None, tdqn_budget: int,
     return {"ratio": r, "bound": False, "met": r <= target, "text": f"{r:.2f}"}
 
 
-def ratio_experiment(grid: Grid, mult: float = 3.0) -> dict:
+def ratio_experiment(grid: Grid, mult: float = 3.0, all_tasks: bool = False) -> dict:
     """The step-ratio target: Fig 3's VIAS runs against TDQN given ``mult`` x each task's budget.
 
     In Fig 3 every agent gets the same budget, and plain TDQN does not reach 0.9 within it, so Fig 3 can
     only bound the ratio by VIAS-steps / budget. Here TDQN alone runs ``mult`` times longer (its epsilon
     schedule stretches with it: ``exploration_fraction`` of its own budget), in its own folder
-    ``<out>/ratio/runs``; the VIAS runs are Fig 3's (trained here if missing).
+    ``<out>/ratio/runs``; the VIAS runs are Fig 3's (trained here if missing). Tasks on which VIAS's mean
+    curve never reaches 0.9 admit no ratio: TDQN is not run there (unless ``all_tasks``) and the row says so.
     """
     vias_jobs = [(grid.critic, task, "vias", s) for task in grid.tasks for s in range(grid.seeds)]
     long_grid = replace(grid, out=str(Path(grid.out) / "ratio"), steps_scale=grid.steps_scale * mult)
-    tdqn_jobs = [(grid.critic, task, "tdqn", s) for task in grid.tasks for s in range(grid.seeds)]
     t0 = time.perf_counter()
     vias_res = run_grid(grid, vias_jobs)
-    tdqn_res = run_grid(long_grid, tdqn_jobs)
+    vias_table = curves_table(vias_res, key=lambda r: "VIAS")
+    # a ratio needs VIAS to reach 0.9; where its mean curve never does, TDQN's long runs are skipped
+    reached = [t for t in grid.tasks if all_tasks or vias_table[(t, "VIAS")]["mean_curve_steps_to_0.9"] is not None]
+    tdqn_jobs = [(grid.critic, task, "tdqn", s) for task in reached for s in range(grid.seeds)]
+    tdqn_res = run_grid(long_grid, tdqn_jobs) if tdqn_jobs else []
     wall = time.perf_counter() - t0
     tdqn_label = f"TDQN ({mult:g}x budget)"
-    table = {**curves_table(vias_res, key=lambda r: "VIAS"), **curves_table(tdqn_res, key=lambda r: tdqn_label)}
+    table = {**vias_table, **curves_table(tdqn_res, key=lambda r: tdqn_label)}
     out = Path(grid.out) / "ratio"
     out.mkdir(parents=True, exist_ok=True)
     note = critic_note(grid.critic)
@@ -310,7 +314,11 @@ def ratio_experiment(grid: Grid, mult: float = 3.0) -> dict:
                 f"Steps to 0.9: VIAS vs TDQN with {mult:g}x the budget, mean ± std over {grid.seeds} seeds", note)
     rows = []
     for task in grid.tasks:
-        v, b = table[(task, "VIAS")], table[(task, tdqn_label)]
+        v, b = table[(task, "VIAS")], table.get((task, tdqn_label))
+        if b is None:  # VIAS never reached 0.9: TDQN not run
+            rows.append({"task": task, "vias_steps": None, "vias_budget": v["steps"][-1], "tdqn_steps": None,
+                         "tdqn_budget": None, **step_ratio(None, None, 1)})
+            continue  # (with all_tasks, TDQN runs anyway and the row below reports "VIAS never reached 0.9")
         rows.append({"task": task, "vias_steps": v["mean_curve_steps_to_0.9"], "vias_budget": v["steps"][-1],
                      "tdqn_steps": b["mean_curve_steps_to_0.9"], "tdqn_budget": b["steps"][-1],
                      **step_ratio(v["mean_curve_steps_to_0.9"], b["mean_curve_steps_to_0.9"], b["steps"][-1])})
@@ -328,8 +336,9 @@ def ratio_experiment(grid: Grid, mult: float = 3.0) -> dict:
            "|---|---|---|---|---|\n")
     for r in rows:
         v = "never" if r["vias_steps"] is None else r["vias_steps"]
-        b = "never" if r["tdqn_steps"] is None else r["tdqn_steps"]
-        md += (f"| {TASK_TITLES[r['task']]} | {v} ({r['vias_budget']}) | {b} ({r['tdqn_budget']}) | {r['text']} | "
+        b = ("not run" if r["tdqn_budget"] is None else
+             f"{'never' if r['tdqn_steps'] is None else r['tdqn_steps']} ({r['tdqn_budget']})")
+        md += (f"| {TASK_TITLES[r['task']]} | {v} ({r['vias_budget']}) | {b} | {r['text']} | "
                f"{'yes' if r['met'] else 'NO'} |\n")
     run_s = sum(r["wall_s"] for r in tdqn_res)
     md += (f"\nWall time of this invocation: {wall:.0f} s with {grid.workers} worker(s) (TDQN runs: {run_s:.0f} s "
