@@ -171,3 +171,42 @@ def test_shape_gae_recomputes_advantages_from_the_shaped_value(tmp_path):
         adv[t] = last
     np.testing.assert_allclose(seen["adv"], adv, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(seen["ret"], adv + v, rtol=1e-5, atol=1e-5)
+
+
+def test_f_calibration_is_monotone_and_recovers_a_nonlinear_mean_return():
+    from vias.training.vias_ppo import FCalibration
+
+    rng = np.random.default_rng(0)
+    f = rng.uniform(0, 1, 20_000)
+    R = np.where(f < 0.5, -1.5, -1.5 + 20 * (f - 0.5) ** 2) + rng.normal(0, 0.3, f.size)  # flat, then steep
+    cal = FCalibration(bins=10, ema=1.0)
+    with pytest.raises(RuntimeError):
+        cal(np.array([0.5]))
+    cal.update(f, R)
+    x = np.linspace(0.05, 0.95, 10)  # bin centres: the bin means of the true curve
+    truth = np.array([np.mean(np.where(g < 0.5, -1.5, -1.5 + 20 * (g - 0.5) ** 2)) for g in
+                      (np.linspace(c - 0.05, c + 0.05, 1001) for c in x)])
+    np.testing.assert_allclose(cal(x), truth, atol=0.05)
+    grid = np.linspace(0, 1, 101)
+    assert np.all(np.diff(cal(grid)) >= 0)
+    # an affine map through the 5th/95th percentiles would put f = 0.3 well above the flat part
+    lo, hi = np.percentile(R, 5), np.percentile(R, 95)
+    assert abs(cal(np.array([0.3]))[0] - (-1.5)) < 0.1 < abs(lo + 0.3 * (hi - lo) - (-1.5))
+    # a decreasing stretch in the data (noise) is flattened, never inverted
+    cal2 = FCalibration(bins=2, ema=1.0)
+    cal2.update(np.array([0.2, 0.8]), np.array([1.0, 0.0]))
+    assert cal2(np.array([0.8]))[0] == 1.0
+
+
+def test_calibrated_f_map_trains_deterministically_and_records_itself(tmp_path):
+    a = train_vias(tiny(tmp_path, "ca", f_map="calibrated"))
+    b = train_vias(tiny(tmp_path, "cb", f_map="calibrated"))
+    c = train_vias(tiny(tmp_path, "aff"))
+    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
+    pa, pb, pc = sd(a), sd(b), sd(c)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    assert any(not torch.equal(pa[k], pc[k]) for k in pa)  # the map matters
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}
+    assert "f_map=calibrated" in meta["vias.shaping"]

@@ -62,6 +62,8 @@ class Args:
     beta0: float = VArgs.beta0
     beta_decay_fraction: float = VArgs.beta_decay_fraction
     shape_gae: bool = VArgs.shape_gae
+    f_map: Literal["affine", "calibrated"] = VArgs.f_map
+    """affine | calibrated: how VIAS maps f onto the return scale"""
 
 
 def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
@@ -71,6 +73,8 @@ def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
     if agent == "vias":
         common |= dict(critic=a.critic, critic_seed=seed, every_m=a.every_m, beta0=a.beta0, beta_decay_fraction=a.beta_decay_fraction,
                        shape_gae=a.shape_gae)
+        if a.f_map != "affine":  # runs made before the option existed used the affine map
+            common["f_map"] = a.f_map
     return common
 
 
@@ -145,7 +149,7 @@ def aggregate(a: Args) -> str:
             else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
     lines.append(f"{a.seeds} seeds requested, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
-                 f"training, shape_gae {a.shape_gae}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
+                 f"training, shape_gae {a.shape_gae}, f_map {a.f_map}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
                  "seed-mean curve; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
     lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "
                  "| steps to half of PPO's gain | ratio there |")

@@ -25,9 +25,13 @@ rollout's policy gradient, noise included; in our pilot (Grab, seed 0, 150k step
 the default (smoothed return 0.3 vs 0.9 with beta0 1), so it is off by default.
 
 ``f`` lives in [0, 1] while PPO's V is in (VecNormalize-scaled) return units, so ``f`` is mapped
-affinely onto the range of value targets seen so far: ``f_hat = lo + f * (hi - lo)`` with ``lo``,
-``hi`` running (EMA) 5th and 95th percentiles of R. This is our choice; the paper does not say how
-it scaled f for PPO.
+onto the return scale; the paper does not say how it scaled f for PPO. ``--f-map affine`` (default):
+``f_hat = lo + f * (hi - lo)`` with ``lo``, ``hi`` running (EMA) 5th and 95th percentiles of R.
+``--f-map calibrated``: ``f_hat = E[R | f]``, a monotone piecewise-linear map through running (EMA)
+means of R in ten bins of f, fitted on the (f, R) pairs of the rollouts so far. The critic audit
+motivated it: on Grab the mean return is flat for f < 0.5 and steep above 0.6, so an affine map
+pulls V along a slope the returns do not have; a calibrated map shapes V only with what f
+actually predicts about R.
 
 ``beta`` decays linearly from ``beta0`` to ``beta_min`` over the first ``beta_decay_fraction`` of
 training (a ``Schedule`` in SB3's sense, fed ``progress_remaining``).
@@ -51,6 +55,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
+from typing import Literal
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +82,8 @@ class Args(PPOArgs):
     beta_min: float = 0.0
     beta_decay_fraction: float = 0.8
     """beta falls linearly from beta0 to beta_min over this fraction of training"""
+    f_map: Literal["affine", "calibrated"] = "affine"
+    """how f in [0, 1] is mapped onto the return scale (see the module docstring)"""
     shape_gae: bool = False
     """also use the shaped value estimate V' = (V + beta f_hat) / (1 + beta) of the states with
     feedback inside GAE (advantages recomputed, targets = A' + V'), not only as V's regression target"""
@@ -88,6 +95,30 @@ class Args(PPOArgs):
     """critic cache (SQLite); default <run_dir>/critic.sqlite"""
     rerun: bool = True
     """write <run_dir>/critic.rrd with critic statistics over training"""
+
+
+class FCalibration:
+    """A monotone map f -> E[R | f]: EMA means of R in ``bins`` equal bins of f, linearly interpolated
+    between the centres of the bins seen so far and made non-decreasing (running maximum), since a
+    higher critic value should never predict a lower return."""
+
+    def __init__(self, bins: int = 10, ema: float = 0.1) -> None:
+        self.edges = np.linspace(0.0, 1.0, bins + 1)
+        self.centres = 0.5 * (self.edges[:-1] + self.edges[1:])
+        self.means = np.full(bins, np.nan)
+        self.ema = ema
+
+    def update(self, f: np.ndarray, R: np.ndarray) -> None:
+        idx = np.clip(np.digitize(f, self.edges[1:-1]), 0, len(self.centres) - 1)
+        for b in np.unique(idx):
+            m = float(R[idx == b].mean())
+            self.means[b] = m if np.isnan(self.means[b]) else (1 - self.ema) * self.means[b] + self.ema * m
+
+    def __call__(self, f: np.ndarray) -> np.ndarray:
+        seen = ~np.isnan(self.means)
+        if not seen.any():
+            raise RuntimeError("FCalibration used before any update")
+        return np.interp(f, self.centres[seen], np.maximum.accumulate(self.means[seen]))
 
 
 def linear_beta(args: Args):
@@ -108,6 +139,7 @@ class AdaptiveShaping(BaseCallback):
         self.args, self.critic = args, critic
         self.beta = linear_beta(args)
         self.lo = self.hi = None
+        self.calibration = FCalibration() if args.f_map == "calibrated" else None
         self.pending: list[tuple] = []  # (buffer pos, CriticResult over envs, V[n_envs], timestep)
         self._calls = 0
         self.history: list[dict] = []
@@ -144,13 +176,16 @@ class AdaptiveShaping(BaseCallback):
         self.lo = lo if self.lo is None else 0.9 * self.lo + 0.1 * lo
         self.hi = hi if self.hi is None else 0.9 * self.hi + 0.1 * hi
         beta = self.beta(self.model._current_progress_remaining)
+        if self.calibration is not None and self.pending:  # fit on this rollout's unshaped targets first
+            self.calibration.update(np.concatenate([res.values for _, res, _, _ in self.pending]).astype(np.float64),
+                                    np.concatenate([R[pos] for pos, _, _, _ in self.pending]).astype(np.float64))
         fs, f_hats, vs = [], [], []
         for pos, res, v, step in self.pending:
             f = res.values.astype(np.float64)
             # the critic log keeps the prompt link (provenance), the learned V at query time and the
             # rollout's unshaped lambda-return target as the observed return
             self.log.write_result(step, res, learned_values=v.tolist(), observed_returns=R[pos].astype(float).tolist())
-            f_hat = self.lo + f * (self.hi - self.lo)
+            f_hat = self.calibration(f) if self.calibration is not None else self.lo + f * (self.hi - self.lo)
             if beta > 0:
                 shaped = buf.values if self.args.shape_gae else R  # V inside GAE, or V's regression target
                 shaped[pos] = (shaped[pos] + beta * f_hat) / (1.0 + beta)
@@ -240,7 +275,8 @@ def train_vias(args: Args) -> dict:
         vi = _VIAtStart(critic, args)
         callbacks.insert(0, vi)
     meta = {"vias.critic": critic.backend_name, "vias.critic_simulated": str(critic.backend_name.startswith("simulated:")).lower(),
-            "vias.shaping": f"AS on V: every_m={args.every_m}, beta0={args.beta0}, beta_min={args.beta_min}, decay_fraction={args.beta_decay_fraction}; VI samples={args.vi_samples}"}
+            "vias.shaping": f"AS on V: every_m={args.every_m}, beta0={args.beta0}, beta_min={args.beta_min}, decay_fraction={args.beta_decay_fraction}, "
+                            f"f_map={args.f_map}, shape_gae={args.shape_gae}; VI samples={args.vi_samples}"}
     result = train(args, algo_name="vias_ppo", callbacks=callbacks, extra_metadata=meta)
     result["critic"] = critic.backend_name
     result["critic_stats"] = critic.stats()
