@@ -4,14 +4,16 @@
 # per seed on one machine; the output path does not affect the weights.
 #   VIAS-PPO (the ned_sim default; SIMULATED critic sim-noisy): grab_vias_ppo.onnx, put_vias_ppo.onnx
 #   plain PPO (profile ned_sim_ppo, the comparison):            grab_ppo.onnx, put_ppo.onnx
-# Two jobs at a time on a 2-core machine: ~10 min per pair.
+# The VIAS Put starts its episodes where the VIAS Grab policy ends (--put-start after_policy_grab,
+# reading models/policies/grab_vias_ppo.onnx), so the Grabs are trained first.
+# Two jobs at a time on a 2-core machine: ~10 min for the Grab pair, ~25 min for the Put pair.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 .venv/bin/vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 &
-.venv/bin/vias-train-vias-ppo --task put --total-timesteps 500000 --seed 0 &
-wait
 .venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 &
+wait
+.venv/bin/vias-train-vias-ppo --task put --total-timesteps 500000 --seed 0 --put-start after_policy_grab &
 .venv/bin/vias-train-ppo --task put --total-timesteps 300000 --seed 0 &
 wait
