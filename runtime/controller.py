@@ -39,11 +39,18 @@ class Stopwatch:
     def __init__(self, enabled: bool = False) -> None:
         self.enabled = enabled
         self.samples: dict[str, list[float]] = defaultdict(list)
+        self.tick_starts: list[float] = []  # one per tick(): consecutive differences are whole ticks
         self._t0 = 0.0
 
     def start(self) -> None:
         if self.enabled:
             self._t0 = time.perf_counter()
+
+    def tick(self) -> None:
+        """start() at the top of a control tick; also records the tick's start time."""
+        if self.enabled:
+            self._t0 = time.perf_counter()
+            self.tick_starts.append(self._t0)
 
     def lap(self, name: str) -> None:
         if self.enabled:

@@ -185,7 +185,7 @@ def run(
                     recorder.log_event(tick, cell.t, "task", f"episode {ep}: start {task}", level="INFO")
                 success, k = False, 0
                 for k in range(1, profile.task.max_ticks + 1):
-                    sw.start()
+                    sw.tick()
                     action = policies[task](obs)
                     sw.lap("policy")
                     res = cell.step(action)

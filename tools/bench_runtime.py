@@ -49,7 +49,11 @@ def bench_loop(profile, episodes: int, seed: int) -> dict:
         # several laps of one name may fall in one tick (safety); sum per tick
         per_tick = xs.sum() / max(1, s.ticks)
         stages[name] = (median_us(xs), per_tick * 1e6, len(xs))
-    return {"summary": s, "stages": stages, "tick_us": s.wall_time / max(1, s.ticks) * 1e6, "ik_iters": ik_iters}
+    # whole policy ticks, start to start (the few gaps that span an episode reset or a hand-over hold
+    # are outliers the median ignores)
+    tick_med = median_us(np.diff(sw.tick_starts))
+    return {"summary": s, "stages": stages, "tick_us": s.wall_time / max(1, s.ticks) * 1e6, "tick_median_us": tick_med,
+            "ik_iters": ik_iters}
 
 
 def bench_bare_physics(profile, ticks: int = 2000) -> float:
@@ -169,6 +173,7 @@ def main() -> None:
     it = res["ik_iters"]
     print(f"IK in the loop: median {np.median(it):.0f} iterations, 95th percentile {np.percentile(it, 95):.0f}, {len(it)} solves")
     tick_us = res["tick_us"]
+    print(f"median tick (policy tick start to start): {res['tick_median_us']:.1f} us  (target <= 400 us)")
     print(f"tick (wall time / ticks, whole loop): {tick_us:.1f} us  -> real-time factor {ctrl_dt * 1e6 / tick_us:.1f}x at {1 / ctrl_dt:.0f} Hz")
     bare = bench_bare_physics(profile)
     print(f"bare mj_step loop ({profile.n_substeps} steps/tick): {bare:.1f} us/tick -> tick / bare = {tick_us / bare:.2f}x")
