@@ -195,6 +195,26 @@ def _fmt_steps(seed_steps: list, total: int) -> str:
     return txt if len(reached) == len(seed_steps) else f"{txt} ({len(reached)}/{len(seed_steps)} seeds)"
 
 
+RATIO_TARGET = 1 / 3
+
+
+def step_ratio(vias_steps: int | None, tdqn_steps: int | None, tdqn_budget: int | None,
+               target: float = RATIO_TARGET) -> dict:
+    """VIAS's steps to 0.9 over TDQN's, or an upper bound when TDQN never got there within its budget.
+
+    When TDQN has not reached 0.9 after ``tdqn_budget`` steps, its true steps-to-0.9 is larger than the
+    budget, so VIAS/TDQN < vias_steps / tdqn_budget: the bound is reported and counts as meeting the
+    target only if the bound itself is <= target.
+    """
+    if vias_steps is None:
+        return {"ratio": None, "bound": False, "met": False, "text": "VIAS never reached 0.9"}
+    if tdqn_steps is None:
+        r = vias_steps / tdqn_budget
+        return {"ratio": r, "bound": True, "met": r <= target, "text": f"< {r:.2f} (bound)"}
+    r = vias_steps / tdqn_steps
+    return {"ratio": r, "bound": False, "met": r <= target, "text": f"{r:.2f}"}
+
+
 def curves_markdown(table: dict, labels: Sequence[str], baseline: str | None, critic_note: str) -> str:
     lines = [critic_note, "",
              "| task | agent | final success (100 ep.) | mean-curve steps to 0.9 | per-seed steps to 0.9 (mean) | seeds |",
@@ -215,11 +235,11 @@ def curves_markdown(table: dict, labels: Sequence[str], baseline: str | None, cr
             total = table[(task, baseline)]["steps"][-1]
             if v is None:
                 ratios.append(f"| {TASK_TITLES[task]} | VIAS never reached 0.9 | | |")
-            elif b is None:
-                ratios.append(f"| {TASK_TITLES[task]} | {v} | never (> {total}) | < {v / total:.2f} (bound) |")
+            elif b == 0:
+                ratios.append(f"| {TASK_TITLES[task]} | {v} | {b} | n/a |")
             else:
-                ratios.append(f"| {TASK_TITLES[task]} | {v} | {b} | {v / b:.2f} |" if b else
-                              f"| {TASK_TITLES[task]} | {v} | {b} | n/a |")
+                ratios.append(f"| {TASK_TITLES[task]} | {v} | {b if b is not None else f'never (> {total})'} | "
+                              f"{step_ratio(v, b, total)['text']} |")
     if ratios:
         lines += ["", f"Steps to reach 0.9 success on the mean curve, VIAS vs {baseline} (target ratio <= 1/3):", "",
                   f"| task | VIAS steps | {baseline} steps | ratio |", "|---|---|---|---|"] + ratios
@@ -264,26 +284,6 @@ def fig4(grid: Grid) -> dict:
                             "Fig 4: ablation, VIAS vs w/o AS vs w/o VI")
 
 
-RATIO_TARGET = 1 / 3
-
-
-def step_ratio(vias_steps: int | None, tdqn_steps: int | None, tdqn_budget: int,
-               target: float = RATIO_TARGET) -> dict:
-    """VIAS's steps to 0.9 over TDQN's, or an upper bound when TDQN never got there within its budget.
-
-    When TDQN has not reached 0.9 after ``tdqn_budget`` steps, its true steps-to-0.9 is larger than the
-    budget, so VIAS/TDQN < vias_steps / tdqn_budget: the bound is reported and counts as meeting the
-    target only if the bound itself is <= target.
-    """
-    if vias_steps is None:
-        return {"ratio": None, "bound": False, "met": False, "text": "VIAS never reached 0.9"}
-    if tdqn_steps is None:
-        r = vias_steps / tdqn_budget
-        return {"ratio": r, "bound": True, "met": r <= target, "text": f"< {r:.2f} (bound)"}
-    r = vias_steps / tdqn_steps
-    return {"ratio": r, "bound": False, "met": r <= target, "text": f"{r:.2f}"}
-
-
 def ratio_experiment(grid: Grid, mult: float = 3.0, all_tasks: bool = False) -> dict:
     """The step-ratio target: Fig 3's VIAS runs against TDQN given ``mult`` x each task's budget.
 
@@ -314,14 +314,10 @@ def ratio_experiment(grid: Grid, mult: float = 3.0, all_tasks: bool = False) -> 
                 f"Steps to 0.9: VIAS vs TDQN with {mult:g}x the budget, mean ± std over {grid.seeds} seeds", note)
     rows = []
     for task in grid.tasks:
-        v, b = table[(task, "VIAS")], table.get((task, tdqn_label))
-        if b is None:  # VIAS never reached 0.9: TDQN not run
-            rows.append({"task": task, "vias_steps": None, "vias_budget": v["steps"][-1], "tdqn_steps": None,
-                         "tdqn_budget": None, **step_ratio(None, None, 1)})
-            continue  # (with all_tasks, TDQN runs anyway and the row below reports "VIAS never reached 0.9")
-        rows.append({"task": task, "vias_steps": v["mean_curve_steps_to_0.9"], "vias_budget": v["steps"][-1],
-                     "tdqn_steps": b["mean_curve_steps_to_0.9"], "tdqn_budget": b["steps"][-1],
-                     **step_ratio(v["mean_curve_steps_to_0.9"], b["mean_curve_steps_to_0.9"], b["steps"][-1])})
+        v, b = table[(task, "VIAS")], table.get((task, tdqn_label))  # b is None: TDQN not run (VIAS never reached 0.9)
+        row = {"task": task, "vias_steps": v["mean_curve_steps_to_0.9"], "vias_budget": v["steps"][-1],
+               "tdqn_steps": b["mean_curve_steps_to_0.9"] if b else None, "tdqn_budget": b["steps"][-1] if b else None}
+        rows.append(row | step_ratio(row["vias_steps"], row["tdqn_steps"], row["tdqn_budget"]))
     with (out / "ratio.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["task", "vias_steps_to_0.9", "vias_budget", "tdqn_steps_to_0.9", "tdqn_budget", "ratio",
