@@ -135,6 +135,14 @@ def steps_to_reach(steps: np.ndarray, curve: np.ndarray, level: float, k: int) -
     return float(steps[hit[0]]) if hit.size else float("nan")
 
 
+def _reach_cells(steps, mean, steps_p, mean_p, level: float, k: int, is_ppo: bool) -> tuple[str, str]:
+    """Table cells for one level: the agent's steps to reach it ("never (> last)") and the ratio to PPO's."""
+    t, t_ppo = steps_to_reach(steps, mean, level, k), steps_to_reach(steps_p, mean_p, level, k)
+    ratio = t / t_ppo if not is_ppo and t_ppo > 0 else 1.0
+    return (f"{t:.0f}" if np.isfinite(t) else f"never (> {int(steps[-1])})",
+            f"{ratio:.2f}" if np.isfinite(ratio) else "-")
+
+
 def aggregate(a: Args) -> str:
     import matplotlib
 
@@ -181,24 +189,16 @@ def aggregate(a: Args) -> str:
         if "ppo" in curves:
             steps_p, ys_p = curves["ppo"]
             k = a.smooth_points
-            level = float(smooth(ys_p.mean(0), k)[-1])  # PPO's final mean return, smoothed over the last points
-            t_ppo = steps_to_reach(steps_p, ys_p.mean(0), level, k)
+            sm_p = smooth(ys_p.mean(0), k)
+            level = float(sm_p[-1])  # PPO's final mean return, smoothed over the last points
             # a second, less end-sensitive level: half-way from PPO's first smoothed point to its final one
-            half = float(smooth(ys_p.mean(0), k)[0]) + 0.5 * (level - float(smooth(ys_p.mean(0), k)[0]))
-            h_ppo = steps_to_reach(steps_p, ys_p.mean(0), half, k)
+            half = float(sm_p[0]) + 0.5 * (level - float(sm_p[0]))
             for agent, (steps, ys) in curves.items():
-                t = steps_to_reach(steps, ys.mean(0), level, k)
-                h = steps_to_reach(steps, ys.mean(0), half, k)
+                cells = [_reach_cells(steps, ys.mean(0), steps_p, ys_p.mean(0), lv, k, agent == "ppo") for lv in (level, half)]
                 succ = [float(json.loads((out / f"{task}_{agent}_seed{s}" / "result.json").read_text()).get("eval_success_rate", float("nan")))
                         for s in seeds]
-                ratio = t / t_ppo if agent != "ppo" and t_ppo > 0 else 1.0
-                reach = f"{t:.0f}" if np.isfinite(t) else f"never (> {int(steps[-1])})"
-                ratio_s = f"{ratio:.2f}" if np.isfinite(ratio) else "-"
-                h_ratio = h / h_ppo if agent != "ppo" and h_ppo > 0 else 1.0
-                h_s = f"{h:.0f}" if np.isfinite(h) else f"never (> {int(steps[-1])})"
-                h_ratio_s = f"{h_ratio:.2f}" if np.isfinite(h_ratio) else "-"
-                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | {reach} | {ratio_s} "
-                             f"| {h_s} ({half:.2f}) | {h_ratio_s} |")
+                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | "
+                             f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]} |")
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)")
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
