@@ -29,7 +29,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from vias.runtime.config import REPO_ROOT, load_profile
 from vias.runtime.controller import ACTION_DIM, ACTION_SEMANTICS
 from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
-from vias.runtime.tasks.env import NedSkillEnv
+from vias.runtime.tasks.env import NedSkillEnv, grab_policy_path
 
 from .export import export_ppo
 
@@ -155,8 +155,7 @@ def put_start_text(args: Args) -> str:
         return ", Put starts after a scripted Grab"
     import hashlib  # noqa: PLC0415
 
-    prof = load_profile("ned_sim")
-    path = prof.resolve(args.grab_policy or prof.policy.grab)
+    path = grab_policy_path(load_profile("ned_sim"), args.grab_policy or None)  # the env's default profile
     digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
     return f", Put starts after an episode of the Grab policy {Path(path).name} (sha256 {digest})"
 

@@ -7,6 +7,8 @@ MuJoCo twin: the same model, IK, Ruckig, safety layer and action semantics as th
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 
@@ -16,6 +18,11 @@ from ..controller import ACTION_DIM, ACTION_SEMANTICS
 from . import ned
 
 PUT_STARTS = ("synthetic", "after_grab", "after_policy_grab")
+
+
+def grab_policy_path(profile: Profile, grab_policy: str | None = None) -> Path:
+    """The Grab ONNX file that ``put_start="after_policy_grab"`` runs: ``grab_policy``, else the profile's."""
+    return profile.resolve(grab_policy or profile.policy.grab)
 
 
 class NedSkillEnv(gym.Env):
@@ -51,8 +58,7 @@ class NedSkillEnv(gym.Env):
         if task == "put" and put_start == "after_policy_grab":
             from ..policy import OnnxPolicy, PolicySpec  # noqa: PLC0415
 
-            path = self.profile.resolve(grab_policy or self.profile.policy.grab)
-            self.grab_policy = OnnxPolicy(path, expect=PolicySpec("grab", ned.OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS))
+            self.grab_policy = OnnxPolicy(grab_policy_path(self.profile, grab_policy), expect=PolicySpec("grab", ned.OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS))
         hi = np.full(ned.OBS_DIM, np.inf, dtype=np.float32)
         self.observation_space = gym.spaces.Box(-hi, hi, dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
