@@ -126,7 +126,7 @@ class ArmController:
         return self.gravity_angle_of(self.kin.fk(q).rotation)
 
     def gravity_angle_of(self, oRtcp: np.ndarray) -> float:
-        c = float(np.clip(-(oRtcp @ self.approach_axis)[2], -1.0, 1.0))
+        c = min(max(-float((oRtcp @ self.approach_axis)[2]), -1.0), 1.0)
         return float(np.arccos(c))
 
     @property
@@ -193,6 +193,6 @@ class ArmController:
         # gripper: rate-limited toward open/closed
         g_goal = self.gripper_closed if a[3] > 0 else self.gripper_open
         g_step = self.profile.limits.gripper_speed * self.ctrl_dt
-        self._gripper_cmd = float(self._gripper_cmd + np.clip(g_goal - self._gripper_cmd, -g_step, g_step))
+        self._gripper_cmd = float(self._gripper_cmd + min(max(g_goal - self._gripper_cmd, -g_step), g_step))
         self.sw.lap("safety")
         return TickOutput(JointCommand(traj.q, self._gripper_cmd), target, tcp_now, ik, traj, faults, clamped)

@@ -97,12 +97,17 @@ class ArmKinematics:
         rot_weight: float = 0.5,
     ) -> IKResult:
         model, data, fid = self.model, self.data, self.tcp_id
-        q = np.clip(np.asarray(q0, float), self.q_min, self.q_max)
+        q_min, q_max = self.q_min, self.q_max
+        # np.minimum(np.maximum()) is np.clip for these arrays, without its per-call overhead (the
+        # hot path: several clips per tick); likewise sqrt(x . x) is what np.linalg.norm computes
+        q = np.minimum(np.maximum(np.asarray(q0, float), q_min), q_max)
         w = np.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
+        w_col = w[:, None]
         best = (np.inf, q.copy(), np.inf, np.inf)
         pos_err = rot_err = np.inf
         it = 0
         eye6 = damping * np.eye(6)
+        err = np.empty(6)
         R_des, p_des = oMdes.rotation, oMdes.translation
         for it in range(1, max_iters + 1):
             # one pass computes joint placements and Jacobians; the frame is updated from them
@@ -111,17 +116,19 @@ class ArmKinematics:
             # error in the world frame at the TCP (LOCAL_WORLD_ALIGNED)
             dp = p_des - oMtcp.translation
             dr = pin.log3(R_des @ oMtcp.rotation.T)
-            pos_err, rot_err = float(np.linalg.norm(dp)), float(np.linalg.norm(dr))
+            pos_err, rot_err = math.sqrt(dp.dot(dp)), math.sqrt(dr.dot(dr))
             if pos_err < eps_pos and rot_err < eps_rot:
                 return IKResult(q.copy(), True, pos_err, rot_err, it)
             score = pos_err + 0.05 * rot_err
             if score < best[0]:
                 best = (score, q.copy(), pos_err, rot_err)
             J = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-            err = np.concatenate([dp, dr]) * w
-            Jw = J * w[:, None]
+            err[:3] = dp
+            err[3:] = dr
+            err *= w
+            Jw = J * w_col
             dq = Jw.T @ np.linalg.solve(Jw @ Jw.T + eye6, err)
-            q = np.clip(q + step * dq, self.q_min, self.q_max)
+            q = np.minimum(np.maximum(q + step * dq, q_min), q_max)
         _, q_best, pos_err, rot_err = best
         return IKResult(q_best, False, pos_err, rot_err, it)
 

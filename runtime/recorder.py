@@ -83,7 +83,8 @@ class RunRecorder:
         b["tcp/position"].append(out.tcp_now)
         b["tcp/target"].append(out.tcp_target)
         b["policy/observation"].append(obs.astype(np.float64))
-        b["policy/action"].append(np.nan_to_num(np.asarray(action, np.float64), nan=np.nan))
+        a = np.asarray(action, np.float64)
+        b["policy/action"].append(a if np.isfinite(a).all() else np.nan_to_num(a, nan=np.nan))  # +-inf -> finite, NaN kept
         b["policy/reward"].append(np.array([res.reward]))
         b["task/index"].append(np.array([float(task_index)]))
         b["block/position"].append(res.state.objects["block"])

@@ -42,7 +42,7 @@ def validate_action(action: np.ndarray, dim: int) -> tuple[np.ndarray | None, st
         return None, "bad_action_shape", f"expected shape ({dim},), got {a.shape}"
     if not np.all(np.isfinite(a)):
         return None, "nan_action", f"non-finite action {np.array2string(a, precision=3)}"
-    return np.clip(a, -1.0, 1.0), None, ""
+    return np.minimum(np.maximum(a, -1.0), 1.0), None, ""  # np.clip, minus its call overhead
 
 
 def check_setpoint(
@@ -65,5 +65,5 @@ def check_setpoint(
 
 
 def clamp_workspace(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, bool]:
-    c = np.clip(p, lo, hi)
+    c = np.minimum(np.maximum(p, lo), hi)
     return c, bool(np.any(c != p))

@@ -9,6 +9,9 @@ Prints
   render cost separately;
 - the real-time factor at the profile's ctrl_dt;
 - the tick cost against a bare ``mj_step`` loop doing the same physics (n_substeps per tick);
+- physics alone on the run's own states (the twin's write replayed from recorded full physics
+  states, checked to reproduce the run bit for bit), at the profile's rate and at half of it: the
+  floor under the median tick that no change outside the physics can remove;
 - ONNX Runtime policy inference against torch eager on the same network;
 - warm-started IK: median time and convergence rate on reachable targets.
 
@@ -71,6 +74,54 @@ def bench_bare_physics(profile, ticks: int = 2000) -> float:
     for _ in range(ticks):
         mujoco.mj_step(m, d, n)
     return (time.perf_counter() - t0) / ticks * 1e6
+
+
+def bench_physics_floor(profile, episodes: int, seed: int) -> dict[float, float]:
+    """What physics alone costs on the run's own states: the twin's ``write`` (the set-point ramp and
+    its mj_step calls, nothing else) replayed from the full physics state recorded before every
+    write of the same run, one after another with no Python loop around them. Returned per physics
+    rate: the profile's sim_dt, and twice it (half the rate) from the same states, for comparison."""
+    import mujoco
+
+    from vias.runtime.backends.mujoco_twin import MujocoTwin
+    from vias.runtime.loop import run
+
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    recorded: list[tuple[np.ndarray, object, object, float]] = []
+    original = MujocoTwin._write
+
+    def recording_write(self, t, dt, command):  # records, then writes as usual (this run is not timed)
+        s = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, s, spec)
+        recorded.append((s, self._last_cmd, command, dt))
+        return original(self, t, dt, command)
+
+    prof = dataclasses.replace(profile, logging=dataclasses.replace(profile.logging, enabled=False))
+    MujocoTwin._write = recording_write
+    try:
+        run(prof, seed=seed, episodes=episodes)
+    finally:
+        MujocoTwin._write = original
+    twin = MujocoTwin(profile)
+    twin.connect()
+    twin.activate(0)
+    out: dict = {}
+    after = np.empty_like(recorded[0][0])
+    for sim_dt in (profile.rates.sim_dt, 2 * profile.rates.sim_dt):
+        twin.model.opt.timestep = sim_dt
+        times, same = [], 0
+        for i, (s, last, cmd, dt) in enumerate(recorded):
+            mujoco.mj_setState(twin.model, twin.data, s, spec)
+            twin._last_cmd = last
+            t0 = time.perf_counter()
+            original(twin, 0.0, dt, cmd)
+            times.append(time.perf_counter() - t0)
+            if i + 1 < len(recorded):  # the same physics as the run: the next recorded state, bit for bit
+                mujoco.mj_getState(twin.model, twin.data, after, spec)
+                same += bool(np.array_equal(after, recorded[i + 1][0]))
+        out[sim_dt] = (median_us(times), same, len(recorded) - 1)
+    twin.disconnect()
+    return out
 
 
 def bench_camera(profile, frames: int = 30) -> float:
@@ -177,6 +228,13 @@ def main() -> None:
     print(f"tick (wall time / ticks, whole loop): {tick_us:.1f} us  -> real-time factor {ctrl_dt * 1e6 / tick_us:.1f}x at {1 / ctrl_dt:.0f} Hz")
     bare = bench_bare_physics(profile)
     print(f"bare mj_step loop ({profile.n_substeps} steps/tick): {bare:.1f} us/tick -> tick / bare = {tick_us / bare:.2f}x")
+    floor = bench_physics_floor(profile, args.episodes, args.seed)
+    (dt1, (f1, same, n)), (dt2, (f2, _, _)) = floor.items()
+    print(f"physics alone, replayed from this run's recorded states (median per tick, no Python around it):\n"
+          f"  {1 / dt1:.0f} Hz ({round(ctrl_dt / dt1)} steps/tick): {f1:.1f} us = {f1 / 400 * 100:.0f} % of the 400 us target "
+          f"(the replay reproduces the run's next state bit for bit on {same}/{n} ticks; the rest follow a reset)\n"
+          f"  {1 / dt2:.0f} Hz ({round(ctrl_dt / dt2)} steps/tick) from the same states: {f2:.1f} us")
+    print(f"  everything but physics in the loop (median tick - {1 / dt1:.0f} Hz floor): {res['tick_median_us'] - f1:.1f} us")
     cam = bench_camera(profile)
     print(f"camera render {profile.logging.camera_width}x{profile.logging.camera_height}: {cam:.0f} us/frame (at {profile.logging.camera_hz:g} Hz: {cam * profile.logging.camera_hz * ctrl_dt:.0f} us/tick amortised)")
     ort_us, torch_us = bench_policy()

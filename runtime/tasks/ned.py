@@ -77,6 +77,11 @@ PUT_START_HEIGHT = (0.045, 0.08)  # TCP height range for Put's initial held pose
 PUT_START_REGION = ((0.20, 0.31), (-0.06, 0.06))
 
 
+def _norm(x: np.ndarray) -> float:
+    """np.linalg.norm of a 1-D vector, computed as it does (sqrt of x . x, in x's dtype), without its overhead."""
+    return float(np.sqrt(x.dot(x)))
+
+
 def build_observation(state: RobotState, tcp_pos: np.ndarray, tcp_gravity_angle: float) -> np.ndarray:
     obs = np.empty(OBS_DIM, dtype=np.float32)
     obs[0:3] = state.objects["block"]  # 3
@@ -100,7 +105,7 @@ def split_observation(obs: np.ndarray) -> dict[str, np.ndarray]:
 def is_held(obs: np.ndarray) -> bool:
     o = split_observation(obs)
     g = float(o["gripper"][0])
-    return GRIP_MIN <= g <= GRIP_MAX and float(np.linalg.norm(o["block_pos"] - o["tcp_pos"])) < HOLD_RADIUS
+    return GRIP_MIN <= g <= GRIP_MAX and _norm(o["block_pos"] - o["tcp_pos"]) < HOLD_RADIUS
 
 
 def grab_success(obs: np.ndarray) -> bool:
@@ -110,14 +115,14 @@ def grab_success(obs: np.ndarray) -> bool:
 
 def put_success(obs: np.ndarray) -> bool:
     o = split_observation(obs)
-    d_xy = float(np.linalg.norm(o["block_pos"][:2] - o["place_pos"][:2]))
+    d_xy = _norm(o["block_pos"][:2] - o["place_pos"][:2])
     on_table = float(o["block_pos"][2]) < BLOCK_HALF + 0.004
     return d_xy < PLACE_RADIUS and on_table and float(o["gripper"][0]) > 0.015
 
 
 def grab_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
     o = split_observation(obs)
-    d = float(np.linalg.norm(o["tcp_pos"] - o["block_pos"]))
+    d = _norm(o["tcp_pos"] - o["block_pos"])
     lift = max(0.0, float(o["block_pos"][2]) - BLOCK_HALF)
     r = -d + (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * min(lift, LIFT_CAP) if is_held(obs) else 0.0)
     return r + (SUCCESS_BONUS if success else 0.0)
@@ -126,7 +131,7 @@ def grab_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
 def put_dropped(obs: np.ndarray) -> bool:
     """The block was let go (or fell) away from the placement point: Put has failed."""
     o = split_observation(obs)
-    d_xy = float(np.linalg.norm(o["block_pos"][:2] - o["place_pos"][:2]))
+    d_xy = _norm(o["block_pos"][:2] - o["place_pos"][:2])
     on_table = float(o["block_pos"][2]) < BLOCK_HALF + 0.004
     return on_table and not is_held(obs) and d_xy > 2 * PLACE_RADIUS
 
@@ -135,7 +140,7 @@ def put_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
     o = split_observation(obs)
     goal = o["place_pos"].copy()
     goal[2] = BLOCK_HALF
-    d = float(np.linalg.norm(o["block_pos"] - goal))
+    d = _norm(o["block_pos"] - goal)
     return -d + (SUCCESS_BONUS if success else 0.0) + (FAIL_PENALTY if failed else 0.0)
 
 
@@ -162,8 +167,8 @@ def describe_observation(obs: np.ndarray, task: str | None = None) -> str:
     o = split_observation(obs)
     b, p, t = o["block_pos"], o["place_pos"], o["tcp_pos"]
     cm = lambda v: f"({v[0] * 100:.1f}, {v[1] * 100:.1f}, {v[2] * 100:.1f}) cm"  # noqa: E731
-    d_block = float(np.linalg.norm(t - b)) * 100
-    d_place = float(np.linalg.norm(b[:2] - p[:2])) * 100
+    d_block = _norm(t - b) * 100
+    d_place = _norm(b[:2] - p[:2]) * 100
     g = float(o["gripper"][0])
     grip = "open" if g > 0.015 else ("closed on the block" if is_held(obs) else "closed")
     tilt = np.degrees(float(o["tcp_gravity_angle"][0]))
