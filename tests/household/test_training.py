@@ -108,6 +108,15 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
     assert len(ratio_rows) == 2 and ratio_rows[1].startswith("setup_table,")
     assert (tmp_path / "res" / "ratio" / "ratio.png").stat().st_size > 0
     assert "TDQN (2x budget)" in (tmp_path / "res" / "ratio" / "ratio.md").read_text()
+    # another seed set: its own run folders and its own output folder; the seeds-0.. outputs are untouched
+    fig3_md = (fig / "fig3.md").read_text()
+    p6 = _cli("fig3", *common, "--seed-start", "3", cwd=tmp_path)
+    assert p6.returncode == 0, p6.stderr[-3000:]
+    assert "4 runs: 0 complete, 4 to do" in p6.stdout
+    assert json.loads((tmp_path / "res" / "runs" / "sim-noisy" / "setup_table" / "vias" / "seed3" / "result.json")
+                      .read_text())["seed"] == 3
+    assert (tmp_path / "res" / "fig3_seeds3-3" / "fig3.md").stat().st_size > 0
+    assert (fig / "fig3.md").read_text() == fig3_md
 
 
 def test_step_ratio_measured_bound_and_missing():

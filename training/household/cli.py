@@ -34,6 +34,8 @@ class ExperimentArgs:
     """output root: runs/, critic_cache.sqlite and one folder per experiment"""
     seeds: int = 5
     """seeds per (task, agent); the paper used 10"""
+    seed_start: int = 0
+    """first seed (e.g. --seed-start 10 --seeds 10: a fresh set 10-19; outputs go to <experiment>_seeds10-19)"""
     workers: int = 1
     """training processes in parallel (one torch thread each)"""
     critic: str = "sim-noisy"
@@ -54,7 +56,7 @@ class ExperimentArgs:
                 overrides[k] = ast.literal_eval(v)
             except (ValueError, SyntaxError):
                 overrides[k] = v
-        return Grid(out=self.out, tasks=tuple(self.tasks), seeds=self.seeds, critic=self.critic,
+        return Grid(out=self.out, tasks=tuple(self.tasks), seeds=self.seeds, seed_start=self.seed_start, critic=self.critic,
                     workers=self.workers, steps_scale=self.steps_scale, overrides=overrides, force=self.force)
 
 

@@ -46,6 +46,8 @@ class Grid:
     out: str = "results/household"
     tasks: tuple[str, ...] = TASKS
     seeds: int = 5
+    seed_start: int = 0
+    """first seed: the runs use seeds seed_start .. seed_start + seeds - 1"""
     critic: str = "sim-noisy"
     workers: int = 1
     steps_scale: float = 1.0
@@ -53,6 +55,19 @@ class Grid:
     overrides: dict = field(default_factory=dict)
     """extra Args fields for every run (e.g. {"eval_episodes": 2})"""
     force: bool = False
+
+    @property
+    def seed_list(self) -> range:
+        return range(self.seed_start, self.seed_start + self.seeds)
+
+    def folder(self, name: str) -> Path:
+        """An experiment's output folder; one run on other seeds than 0.. gets its own (fig3_seeds10-19)."""
+        tag = "" if self.seed_start == 0 else f"_seeds{self.seed_start}-{self.seed_start + self.seeds - 1}"
+        return Path(self.out) / f"{name}{tag}"
+
+    @property
+    def seeds_text(self) -> str:
+        return f"{self.seeds} seeds" + ("" if self.seed_start == 0 else f" ({self.seed_start}-{self.seed_start + self.seeds - 1})")
 
 
 def critic_dirname(spec: str) -> str:
@@ -254,17 +269,17 @@ def critic_note(spec: str) -> str:
 
 
 def curve_experiment(name: str, grid: Grid, agents: Sequence[str], baseline: str | None, title: str) -> dict:
-    jobs = [(grid.critic, task, agent, seed) for task in grid.tasks for agent in agents for seed in range(grid.seeds)]
+    jobs = [(grid.critic, task, agent, seed) for task in grid.tasks for agent in agents for seed in grid.seed_list]
     t0 = time.perf_counter()
     results = run_grid(grid, jobs)
     wall = time.perf_counter() - t0
     table = curves_table(results, key=lambda r: AGENT_LABELS[r["agent"]])
-    out = Path(grid.out) / name
+    out = grid.folder(name)
     out.mkdir(parents=True, exist_ok=True)
     labels = [AGENT_LABELS[a] for a in agents]
     note = critic_note(grid.critic)
     write_curves_csv(out / f"{name}.csv", table)
-    plot_curves(out / f"{name}.png", table, labels, f"{title}: mean ± std over {grid.seeds} seeds", note)
+    plot_curves(out / f"{name}.png", table, labels, f"{title}: mean ± std over {grid.seeds_text}", note)
     md = curves_markdown(table, labels, AGENT_LABELS.get(baseline) if baseline else None, note)
     run_s = sum(r["wall_s"] for r in results)
     md += (f"\nWall time of this invocation: {wall:.0f} s with {grid.workers} worker(s) "
@@ -293,25 +308,25 @@ def ratio_experiment(grid: Grid, mult: float = 3.0, all_tasks: bool = False) -> 
     ``<out>/ratio/runs``; the VIAS runs are Fig 3's (trained here if missing). Tasks on which VIAS's mean
     curve never reaches 0.9 admit no ratio: TDQN is not run there (unless ``all_tasks``) and the row says so.
     """
-    vias_jobs = [(grid.critic, task, "vias", s) for task in grid.tasks for s in range(grid.seeds)]
+    vias_jobs = [(grid.critic, task, "vias", s) for task in grid.tasks for s in grid.seed_list]
     long_grid = replace(grid, out=str(Path(grid.out) / "ratio"), steps_scale=grid.steps_scale * mult)
     t0 = time.perf_counter()
     vias_res = run_grid(grid, vias_jobs)
     vias_table = curves_table(vias_res, key=lambda r: "VIAS")
     # a ratio needs VIAS to reach 0.9; where its mean curve never does, TDQN's long runs are skipped
     reached = [t for t in grid.tasks if all_tasks or vias_table[(t, "VIAS")]["mean_curve_steps_to_0.9"] is not None]
-    tdqn_jobs = [(grid.critic, task, "tdqn", s) for task in reached for s in range(grid.seeds)]
+    tdqn_jobs = [(grid.critic, task, "tdqn", s) for task in reached for s in grid.seed_list]
     tdqn_res = run_grid(long_grid, tdqn_jobs) if tdqn_jobs else []
     wall = time.perf_counter() - t0
     tdqn_label = f"TDQN ({mult:g}x budget)"
     table = {**vias_table, **curves_table(tdqn_res, key=lambda r: tdqn_label)}
-    out = Path(grid.out) / "ratio"
+    out = grid.folder("ratio")
     out.mkdir(parents=True, exist_ok=True)
     note = critic_note(grid.critic)
     labels = ["VIAS", tdqn_label]
     write_curves_csv(out / "ratio_curves.csv", table)
     plot_curves(out / "ratio.png", table, labels,
-                f"Steps to 0.9: VIAS vs TDQN with {mult:g}x the budget, mean ± std over {grid.seeds} seeds", note)
+                f"Steps to 0.9: VIAS vs TDQN with {mult:g}x the budget, mean ± std over {grid.seeds_text}", note)
     rows = []
     for task in grid.tasks:
         v, b = table[(task, "VIAS")], table.get((task, tdqn_label))  # b is None: TDQN not run (VIAS never reached 0.9)
@@ -353,13 +368,13 @@ def table2_critics(include_real: bool = True) -> list[str]:
 
 def table2(grid: Grid, critics: Sequence[str] | None = None) -> dict:
     critics = list(critics or table2_critics())
-    jobs = [(c, task, "vias", seed) for c in critics for task in grid.tasks for seed in range(grid.seeds)]
+    jobs = [(c, task, "vias", seed) for c in critics for task in grid.tasks for seed in grid.seed_list]
     t0 = time.perf_counter()
     results = run_grid(grid, jobs)
     by = {}
     for (c, task, _, _), r in zip(jobs, results):
         by.setdefault((task, c), []).append(r.get("final_success_100", r["final_success"]))
-    out = Path(grid.out) / "table2"
+    out = grid.folder("table2")
     out.mkdir(parents=True, exist_ok=True)
     with (out / "table2.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
@@ -368,7 +383,7 @@ def table2(grid: Grid, critics: Sequence[str] | None = None) -> dict:
             w.writerow([task, c, c.startswith("sim"), f"{np.mean(v):.4f}", f"{np.std(v):.4f}", len(v)])
     head = " | ".join(f"`{c}`" + (" (SIMULATED)" if c.startswith("sim") else "") for c in critics)
     lines = ["Final success rate of VIAS (greedy, 100 evaluation episodes at the end of training), mean ± std over "
-             f"{grid.seeds} seeds. Every `sim-*` column is a SIMULATED critic (planner values from privileged "
+             f"{grid.seeds_text}. Every `sim-*` column is a SIMULATED critic (planner values from privileged "
              "state plus noise of increasing strength: clean < noisy < poor), not an LLM."
              + ("" if any(not c.startswith("sim") for c in critics) else
                 " No LLM API key was present, so no real-LLM column was run."), "",
@@ -449,7 +464,7 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
         # VIAS-trained policies, one per available seed
         vstats = {"success": [], "steps": [], "oscillation": 0}
         n_models = 0
-        for seed in range(grid.seeds):
+        for seed in grid.seed_list:
             path = run_dir(grid, grid.critic, task, "vias", seed) / "model.pt"
             if not path.exists():
                 continue
@@ -470,7 +485,7 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
                 vstats["oscillation"] += (not term) and _loops(history)
         if n_models:
             rows.append(_policy_row(task, f"VIAS-trained TDQN ({n_models} seeds)", vstats))
-    out = Path(grid.out) / "llm_policy"
+    out = grid.folder("llm_policy")
     out.mkdir(parents=True, exist_ok=True)
     with (out / "llm_policy.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
