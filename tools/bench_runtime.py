@@ -76,7 +76,7 @@ def bench_bare_physics(profile, ticks: int = 2000) -> float:
     return (time.perf_counter() - t0) / ticks * 1e6
 
 
-def bench_physics_floor(profile, episodes: int, seed: int) -> dict[float, float]:
+def bench_physics_floor(profile, episodes: int, seed: int, variants: bool = False) -> dict:
     """What physics alone costs on the run's own states: the twin's ``write`` (the set-point ramp and
     its mj_step calls, nothing else) replayed from the full physics state recorded before every
     write of the same run, one after another with no Python loop around them. Returned per physics
@@ -120,8 +120,66 @@ def bench_physics_floor(profile, episodes: int, seed: int) -> dict[float, float]
                 mujoco.mj_getState(twin.model, twin.data, after, spec)
                 same += bool(np.array_equal(after, recorded[i + 1][0]))
         out[sim_dt] = (median_us(times), same, len(recorded) - 1)
+    twin.model.opt.timestep = profile.rates.sim_dt
+    if variants:
+        out["variants"] = physics_variants(twin, recorded, original)
     twin.disconnect()
     return out
+
+
+def physics_variants(twin, recorded, write) -> dict[str, float]:
+    """The same replay under other MuJoCo settings (each a change to a copy of the model; the states
+    are the shipped model's, so this measures cost, not the behaviour a variant would have)."""
+    import copy
+
+    import mujoco
+
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    o = mujoco
+
+    def opt(**kw):
+        def f(m):
+            for k, v in kw.items():
+                setattr(m.opt, k, v)
+        return f
+
+    def condim3(m):
+        m.geom_condim[:] = np.minimum(m.geom_condim, 3)
+
+    def no_contacts(m):
+        m.opt.disableflags |= o.mjtDisableBit.mjDSBL_CONTACT
+
+    changes = {
+        "as shipped (Newton, 100 iterations, pyramidal cones)": None,
+        "Newton, 5 iterations / 5 line-search": opt(iterations=5, ls_iterations=5),
+        "CG solver": opt(solver=o.mjtSolver.mjSOL_CG),
+        "PGS solver": opt(solver=o.mjtSolver.mjSOL_PGS),
+        "elliptic cones": opt(cone=o.mjtCone.mjCONE_ELLIPTIC),
+        "sparse Jacobians": opt(jacobian=o.mjtJacobian.mjJAC_SPARSE),
+        "Euler integrator": opt(integrator=o.mjtIntegrator.mjINT_EULER),
+        "condim 3 everywhere (no torsional friction)": condim3,
+        "contacts off (not a twin; for scale)": no_contacts,
+    }
+    base_model = twin.model
+    models = {}
+    for name, f in changes.items():
+        m = copy.copy(base_model)
+        if f:
+            f(m)
+        models[name] = m
+    best = {name: np.full(len(recorded), np.inf) for name in changes}
+    for _ in range(3):  # interleaved rounds, per tick the fastest kept: drift hits every variant alike
+        for name, m in models.items():
+            twin.model, twin.data = m, mujoco.MjData(m)
+            for i, (s, last, cmd, dt) in enumerate(recorded):
+                mujoco.mj_setState(m, twin.data, s, spec)
+                twin._last_cmd = last
+                t0 = time.perf_counter()
+                write(twin, 0.0, dt, cmd)
+                best[name][i] = min(best[name][i], time.perf_counter() - t0)
+    twin.model = base_model
+    twin.data = mujoco.MjData(base_model)
+    return {name: median_us(t) for name, t in best.items()}
 
 
 def bench_camera(profile, frames: int = 30) -> float:
@@ -205,6 +263,7 @@ def main() -> None:
     ap.add_argument("--profile", default="ned_sim")
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--physics-variants", action="store_true", help="also replay the physics under other solver/contact settings")
     args = ap.parse_args()
 
     from vias.runtime.config import load_profile
@@ -228,13 +287,19 @@ def main() -> None:
     print(f"tick (wall time / ticks, whole loop): {tick_us:.1f} us  -> real-time factor {ctrl_dt * 1e6 / tick_us:.1f}x at {1 / ctrl_dt:.0f} Hz")
     bare = bench_bare_physics(profile)
     print(f"bare mj_step loop ({profile.n_substeps} steps/tick): {bare:.1f} us/tick -> tick / bare = {tick_us / bare:.2f}x")
-    floor = bench_physics_floor(profile, args.episodes, args.seed)
+    floor = bench_physics_floor(profile, args.episodes, args.seed, variants=args.physics_variants)
+    variants = floor.pop("variants", None)
     (dt1, (f1, same, n)), (dt2, (f2, _, _)) = floor.items()
     print(f"physics alone, replayed from this run's recorded states (median per tick, no Python around it):\n"
           f"  {1 / dt1:.0f} Hz ({round(ctrl_dt / dt1)} steps/tick): {f1:.1f} us = {f1 / 400 * 100:.0f} % of the 400 us target "
           f"(the replay reproduces the run's next state bit for bit on {same}/{n} ticks; the rest follow a reset)\n"
           f"  {1 / dt2:.0f} Hz ({round(ctrl_dt / dt2)} steps/tick) from the same states: {f2:.1f} us")
     print(f"  everything but physics in the loop (median tick - {1 / dt1:.0f} Hz floor): {res['tick_median_us'] - f1:.1f} us")
+    if variants:
+        ref = next(iter(variants.values()))
+        print("  the same replay under other MuJoCo settings (median per tick of the best of 3 interleaved rounds):")
+        for name, us in variants.items():
+            print(f"    {name:<52} {us:7.1f} us  {us / ref:5.2f}x")
     cam = bench_camera(profile)
     print(f"camera render {profile.logging.camera_width}x{profile.logging.camera_height}: {cam:.0f} us/frame (at {profile.logging.camera_hz:g} Hz: {cam * profile.logging.camera_hz * ctrl_dt:.0f} us/tick amortised)")
     ort_us, torch_us = bench_policy()
