@@ -106,19 +106,9 @@ def bench_physics_floor(profile, episodes: int, seed: int, variants: bool = Fals
     twin.connect()
     twin.activate(0)
     out: dict = {}
-    after = np.empty_like(recorded[0][0])
     for sim_dt in (profile.rates.sim_dt, 2 * profile.rates.sim_dt):
         twin.model.opt.timestep = sim_dt
-        times, same = [], 0
-        for i, (s, last, cmd, dt) in enumerate(recorded):
-            mujoco.mj_setState(twin.model, twin.data, s, spec)
-            twin._last_cmd = last
-            t0 = time.perf_counter()
-            original(twin, 0.0, dt, cmd)
-            times.append(time.perf_counter() - t0)
-            if i + 1 < len(recorded):  # the same physics as the run: the next recorded state, bit for bit
-                mujoco.mj_getState(twin.model, twin.data, after, spec)
-                same += bool(np.array_equal(after, recorded[i + 1][0]))
+        times, same = _replay(twin, recorded, original, check_next=True)
         out[sim_dt] = (median_us(times), same, len(recorded) - 1)
     twin.model.opt.timestep = profile.rates.sim_dt
     if variants:
@@ -127,15 +117,34 @@ def bench_physics_floor(profile, episodes: int, seed: int, variants: bool = Fals
     return out
 
 
+def _replay(twin, recorded, write, check_next: bool = False) -> tuple[np.ndarray, int]:
+    """Time ``write`` from each recorded state on the twin's current model and data: [s] per tick,
+    and (``check_next``) on how many ticks the result is the next recorded state, bit for bit."""
+    import mujoco
+
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    m, d = twin.model, twin.data
+    times = np.empty(len(recorded))
+    after = np.empty_like(recorded[0][0])
+    same = 0
+    for i, (s, last, cmd, dt) in enumerate(recorded):
+        mujoco.mj_setState(m, d, s, spec)
+        twin._last_cmd = last
+        t0 = time.perf_counter()
+        write(twin, 0.0, dt, cmd)
+        times[i] = time.perf_counter() - t0
+        if check_next and i + 1 < len(recorded):
+            mujoco.mj_getState(m, d, after, spec)
+            same += bool(np.array_equal(after, recorded[i + 1][0]))
+    return times, same
+
+
 def physics_variants(twin, recorded, write) -> dict[str, float]:
     """The same replay under other MuJoCo settings (each a change to a copy of the model; the states
     are the shipped model's, so this measures cost, not the behaviour a variant would have)."""
     import copy
 
     import mujoco
-
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    o = mujoco
 
     def opt(**kw):
         def f(m):
@@ -147,20 +156,20 @@ def physics_variants(twin, recorded, write) -> dict[str, float]:
         m.geom_condim[:] = np.minimum(m.geom_condim, 3)
 
     def no_contacts(m):
-        m.opt.disableflags |= o.mjtDisableBit.mjDSBL_CONTACT
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
 
     changes = {
         "as shipped (Newton, 100 iterations, pyramidal cones)": None,
         "Newton, 5 iterations / 5 line-search": opt(iterations=5, ls_iterations=5),
-        "CG solver": opt(solver=o.mjtSolver.mjSOL_CG),
-        "PGS solver": opt(solver=o.mjtSolver.mjSOL_PGS),
-        "elliptic cones": opt(cone=o.mjtCone.mjCONE_ELLIPTIC),
-        "sparse Jacobians": opt(jacobian=o.mjtJacobian.mjJAC_SPARSE),
-        "Euler integrator": opt(integrator=o.mjtIntegrator.mjINT_EULER),
+        "CG solver": opt(solver=mujoco.mjtSolver.mjSOL_CG),
+        "PGS solver": opt(solver=mujoco.mjtSolver.mjSOL_PGS),
+        "elliptic cones": opt(cone=mujoco.mjtCone.mjCONE_ELLIPTIC),
+        "sparse Jacobians": opt(jacobian=mujoco.mjtJacobian.mjJAC_SPARSE),
+        "Euler integrator": opt(integrator=mujoco.mjtIntegrator.mjINT_EULER),
         "condim 3 everywhere (no torsional friction)": condim3,
         "contacts off (not a twin; for scale)": no_contacts,
     }
-    base_model = twin.model
+    base_model, base_data = twin.model, twin.data
     models = {}
     for name, f in changes.items():
         m = copy.copy(base_model)
@@ -171,14 +180,8 @@ def physics_variants(twin, recorded, write) -> dict[str, float]:
     for _ in range(3):  # interleaved rounds, per tick the fastest kept: drift hits every variant alike
         for name, m in models.items():
             twin.model, twin.data = m, mujoco.MjData(m)
-            for i, (s, last, cmd, dt) in enumerate(recorded):
-                mujoco.mj_setState(m, twin.data, s, spec)
-                twin._last_cmd = last
-                t0 = time.perf_counter()
-                write(twin, 0.0, dt, cmd)
-                best[name][i] = min(best[name][i], time.perf_counter() - t0)
-    twin.model = base_model
-    twin.data = mujoco.MjData(base_model)
+            best[name] = np.minimum(best[name], _replay(twin, recorded, write)[0])
+    twin.model, twin.data = base_model, base_data
     return {name: median_us(t) for name, t in best.items()}
 
 

@@ -55,8 +55,6 @@ class MujocoTwin(Backend):
         self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self.profile.robot.tcp_frame)
         self.arm_range = m.jnt_range[[jid(n) for n in ARM_JOINTS]].copy()
         self.finger_range = m.jnt_range[jid(FINGER_JOINTS[0])].copy()
-        self._arm_lo, self._arm_hi = self.arm_range[:, 0].copy(), self.arm_range[:, 1].copy()
-        self._finger_lo, self._finger_hi = float(self.finger_range[0]), float(self.finger_range[1])
         self._last_cmd: JointCommand | None = None
 
     def _activate(self, seed: int | None) -> None:
@@ -152,8 +150,8 @@ class MujocoTwin(Backend):
 
     def _write(self, t: float, dt: float, command: JointCommand) -> JointCommand:
         m, d = self.model, self.data
-        q_new = np.minimum(np.maximum(command.joint_pos, self._arm_lo), self._arm_hi)
-        g_new = min(max(float(command.gripper), self._finger_lo), self._finger_hi)
+        q_new = np.minimum(np.maximum(command.joint_pos, self.arm_range[:, 0]), self.arm_range[:, 1])  # np.clip, minus its call overhead
+        g_new = float(min(max(float(command.gripper), self.finger_range[0]), self.finger_range[1]))
         q_old, g_old = self._last_cmd.joint_pos, self._last_cmd.gripper
         n = max(1, int(round(dt / m.opt.timestep)))
         # the reference ramps in REF_SEGMENTS pieces (100 Hz at 25 Hz control over 500 Hz physics),
