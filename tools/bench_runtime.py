@@ -88,13 +88,16 @@ def bench_physics_floor(profile, episodes: int, seed: int, variants: bool = Fals
 
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     recorded: list[tuple[np.ndarray, object, object, float]] = []
+    ncon: list[int] = []
     original = MujocoTwin._write
 
     def recording_write(self, t, dt, command):  # records, then writes as usual (this run is not timed)
         s = np.empty(mujoco.mj_stateSize(self.model, spec))
         mujoco.mj_getState(self.model, self.data, s, spec)
         recorded.append((s, self._last_cmd, command, dt))
-        return original(self, t, dt, command)
+        applied = original(self, t, dt, command)
+        ncon.append(self.data.ncon)
+        return applied
 
     prof = dataclasses.replace(profile, logging=dataclasses.replace(profile.logging, enabled=False))
     MujocoTwin._write = recording_write
@@ -108,8 +111,14 @@ def bench_physics_floor(profile, episodes: int, seed: int, variants: bool = Fals
     out: dict = {}
     for sim_dt in (profile.rates.sim_dt, 2 * profile.rates.sim_dt):
         twin.model.opt.timestep = sim_dt
+        mujoco.mj_resetData(twin.model, twin.data)  # zeroes MuJoCo's timers
         times, same = _replay(twin, recorded, original, check_next=True)
         out[sim_dt] = (median_us(times), same, len(recorded) - 1)
+        if sim_dt == profile.rates.sim_dt:  # where a step's time goes, by MuJoCo's own timers
+            tm = lambda k: twin.data.timer[k].duration  # noqa: E731
+            T = mujoco.mjtTimer
+            out["contacts"] = (float(np.median(ncon)), int(max(ncon)),
+                               (tm(T.mjTIMER_POS_COLLISION) + tm(T.mjTIMER_CONSTRAINT)) / tm(T.mjTIMER_STEP))
     twin.model.opt.timestep = profile.rates.sim_dt
     if variants:
         out["variants"] = physics_variants(twin, recorded, original)
@@ -292,11 +301,14 @@ def main() -> None:
     print(f"bare mj_step loop ({profile.n_substeps} steps/tick): {bare:.1f} us/tick -> tick / bare = {tick_us / bare:.2f}x")
     floor = bench_physics_floor(profile, args.episodes, args.seed, variants=args.physics_variants)
     variants = floor.pop("variants", None)
+    ncon_med, ncon_max, contact_share = floor.pop("contacts")
     (dt1, (f1, same, n)), (dt2, (f2, _, _)) = floor.items()
     print(f"physics alone, replayed from this run's recorded states (median per tick, no Python around it):\n"
           f"  {1 / dt1:.0f} Hz ({round(ctrl_dt / dt1)} steps/tick): {f1:.1f} us = {f1 / 400 * 100:.0f} % of the 400 us target "
           f"(the replay reproduces the run's next state bit for bit on {same}/{n} ticks; the rest follow a reset)\n"
           f"  {1 / dt2:.0f} Hz ({round(ctrl_dt / dt2)} steps/tick) from the same states: {f2:.1f} us")
+    print(f"  contacts after a tick: median {ncon_med:.0f}, max {ncon_max}; collision + constraint solving "
+          f"{contact_share * 100:.0f} % of mj_step time (MuJoCo's timers)")
     print(f"  everything but physics in the loop (median tick - {1 / dt1:.0f} Hz floor): {res['tick_median_us'] - f1:.1f} us")
     if variants:
         ref = next(iter(variants.values()))
