@@ -122,3 +122,33 @@ def test_put_after_policy_grab_starts_where_the_shipped_grab_policy_ends():
     a.close(), b.close()
     with pytest.raises(PolicyError, match="task"):  # a Put file is not a Grab policy
         NedSkillEnv("put", put_start="after_policy_grab", grab_policy="models/policies/put_ppo.onnx")
+
+
+@pytest.mark.parametrize("task", ["grab", "put"])
+def test_sparse_reward_is_the_bonus_on_the_same_episode(task):
+    """reward="sparse" changes the reward and nothing else: same seed, same actions, same
+    observations; 0 on every tick but the success tick, which carries exactly SUCCESS_BONUS."""
+    dense, sparse = NedSkillEnv(task), NedSkillEnv(task, reward="sparse")
+    pol = scripted(task)
+    od, _ = dense.reset(seed=7)
+    os_, _ = sparse.reset(seed=7)
+    rewards = []
+    for _ in range(dense.max_ticks):
+        od, rd, td, _, info_d = dense.step(pol(od))
+        os_, rs, ts, _, info_s = sparse.step(pol(os_))
+        assert np.array_equal(od, os_) and td == ts
+        rewards.append(rs)
+        if td:
+            break
+    assert info_s["success"] and info_d["success"]
+    assert rewards[-1] == ned.SUCCESS_BONUS and all(r == 0.0 for r in rewards[:-1])
+    assert len(rewards) > 5
+    # a Put drop away from the point is the failure penalty
+    assert ned.sparse_reward(od, False, True) == ned.FAIL_PENALTY
+    dense.close()
+    sparse.close()
+
+
+def test_unknown_reward_kind_is_refused():
+    with pytest.raises(ValueError, match="reward must be one of 'dense', 'sparse'"):
+        NedSkillEnv("grab", reward="shaped")

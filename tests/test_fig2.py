@@ -48,3 +48,15 @@ def test_a_completed_run_with_other_settings_is_not_reused(tmp_path):
     other = subprocess.run([*base, "--gae-lambda", "0.9"], capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
     out = other.stdout + other.stderr
     assert "was made with other settings" in out and "skipped (done)" not in out
+
+
+def test_reward_options_enter_the_settings_only_off_their_defaults():
+    """Runs made before --reward/--norm-reward existed stay reusable; a sparse run is never mistaken for one."""
+    from vias.training.fig2 import Args, run_settings
+
+    dense = run_settings("put", "vias", 0, Args())
+    assert "reward" not in dense and "norm_reward" not in dense and "f_scale" not in dense
+    sparse = run_settings("put", "vias", 0, Args(reward="sparse", norm_reward=False, f_map="fixed", f_scale=10.0))
+    assert sparse["reward"] == "sparse" and sparse["norm_reward"] is False
+    assert sparse["f_map"] == "fixed" and sparse["f_scale"] == 10.0
+    assert run_settings("put", "ppo", 0, Args(reward="sparse", norm_reward=False))["reward"] == "sparse"  # both agents

@@ -210,3 +210,19 @@ def test_calibrated_f_map_trains_deterministically_and_records_itself(tmp_path):
 
     meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}
     assert "f_map=calibrated" in meta["vias.shaping"]
+
+
+def test_fixed_f_map_scales_f_by_f_scale_on_raw_sparse_returns(tmp_path):
+    """--reward sparse --no-norm-reward --f-map fixed: f_hat is f * f_scale, on the raw return scale
+    (the affine map, fitted to returns that are all 0 before the first success, would give 0)."""
+    a = train_vias(tiny(tmp_path, "fx", reward="sparse", norm_reward=False, f_map="fixed", f_scale=10.0))
+    from pathlib import Path
+
+    hist = json.loads((Path(a["run_dir"]) / "critic_history.json").read_text())
+    assert hist and all(abs(h["mean_f_hat"] - 10.0 * h["mean_f"]) < 1e-9 for h in hist)
+    assert any(h["mean_f"] > 0 for h in hist)
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}
+    assert "f_map=fixed (f_scale 10)" in meta["vias.shaping"]
+    assert json.loads(meta["vias.args"])["reward"] == "sparse"

@@ -62,19 +62,32 @@ class Args:
     beta0: float = VArgs.beta0
     beta_decay_fraction: float = VArgs.beta_decay_fraction
     shape_gae: bool = VArgs.shape_gae
-    f_map: Literal["affine", "calibrated"] = VArgs.f_map
-    """affine | calibrated: how VIAS maps f onto the return scale"""
+    f_map: Literal["affine", "calibrated", "fixed"] = VArgs.f_map
+    """affine | calibrated | fixed: how VIAS maps f onto the return scale"""
+    f_scale: float = VArgs.f_scale
+    """--f-map fixed: the return f = 1 stands for [raw reward units]"""
+    reward: Literal["dense", "sparse"] = VArgs.reward
+    """the reward both agents learn from: the tasks' dense reward, or success bonus/failure penalty only"""
+    norm_reward: bool = VArgs.norm_reward
+    """VecNormalize reward scaling, for both agents"""
 
 
 def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
     """Everything that determines one run's result; a completed run is reused only if these match."""
     common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
                   n_envs=a.n_envs, gae_lambda=a.gae_lambda)
+    # options added later enter the settings only when not at their default, so earlier runs stay reusable
+    if a.reward != VArgs.reward:
+        common["reward"] = a.reward
+    if a.norm_reward != VArgs.norm_reward:
+        common["norm_reward"] = a.norm_reward
     if agent == "vias":
         common |= dict(critic=a.critic, critic_seed=seed, every_m=a.every_m, beta0=a.beta0, beta_decay_fraction=a.beta_decay_fraction,
                        shape_gae=a.shape_gae)
         if a.f_map != "affine":  # runs made before the option existed used the affine map
             common["f_map"] = a.f_map
+        if a.f_map == "fixed":
+            common["f_scale"] = a.f_scale
     return common
 
 
@@ -157,7 +170,8 @@ def aggregate(a: Args) -> str:
             else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
     lines.append(f"{a.seeds} seeds requested, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
-                 f"training, shape_gae {a.shape_gae}, f_map {a.f_map}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
+                 f"training, shape_gae {a.shape_gae}, f_map {a.f_map}{f' (f_scale {a.f_scale:g})' if a.f_map == 'fixed' else ''}; reward {a.reward}, "
+                 f"norm_reward {a.norm_reward}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
                  "seed-mean curve; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
     lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "
                  "| steps to half of PPO's gain | ratio there |")

@@ -62,6 +62,11 @@ class Args:
     first; "after_policy_grab" runs the Grab ONNX policy first (--grab-policy), as the runtime chains them"""
     grab_policy: str = ""
     """Put with after_policy_grab: the Grab ONNX file (default: the ned_sim profile's policy.grab)"""
+    reward: Literal["dense", "sparse"] = "dense"
+    """"dense": the task's shaped reward; "sparse": success bonus (and Put's drop penalty) only"""
+    norm_reward: bool = True
+    """VecNormalize reward scaling (off for sparse rewards: a return std of ~0 before the first success
+    makes the scale meaningless)"""
     eval_every: int = 10_000
     """evaluate the deterministic policy every N env steps (0: never)"""
     eval_episodes: int = 10
@@ -161,7 +166,7 @@ def put_start_text(args: Args) -> str:
 
 
 def env_options(args: Args) -> dict:
-    return {"put_start": args.put_start, "grab_policy": args.grab_policy or None}
+    return {"put_start": args.put_start, "grab_policy": args.grab_policy or None, "reward": args.reward}
 
 
 def make_env(args: Args):
@@ -206,7 +211,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     seed_everything(args.seed)
     run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_{algo_name}_seed{args.seed}")
     out = Path(args.out or REPO_ROOT / "models" / "policies" / f"{args.task}_{algo_name}.onnx")
-    venv = VecNormalize(make_env(args), norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=args.gamma)
+    venv = VecNormalize(make_env(args), norm_obs=True, norm_reward=args.norm_reward, clip_obs=10.0, gamma=args.gamma)
     model = build_ppo(args, venv, algo_cls, **algo_kwargs)
     curve = EvalCurve(args, run_dir / "curve.csv")
     t0 = time.perf_counter()

@@ -32,6 +32,10 @@ means of R in ten bins of f, fitted on the (f, R) pairs of the rollouts so far. 
 motivated it: on Grab the mean return is flat for f < 0.5 and steep above 0.6, so an affine map
 pulls V along a slope the returns do not have; a calibrated map shapes V only with what f
 actually predicts about R.
+``--f-map fixed``: ``f_hat = f * f_scale`` (divided by VecNormalize's return scale when rewards are
+normalised), with ``f_scale`` the return that f = 1 stands for. It is the map for the sparse reward
+(``--reward sparse``): until the first successes every return is 0, so the affine and calibrated
+maps, which are fitted to the returns, would map every f to 0 and shape nothing.
 
 ``beta`` decays linearly from ``beta0`` to ``beta_min`` over the first ``beta_decay_fraction`` of
 training (a ``Schedule`` in SB3's sense, fed ``progress_remaining``).
@@ -82,8 +86,10 @@ class Args(PPOArgs):
     beta_min: float = 0.0
     beta_decay_fraction: float = 0.8
     """beta falls linearly from beta0 to beta_min over this fraction of training"""
-    f_map: Literal["affine", "calibrated"] = "affine"
+    f_map: Literal["affine", "calibrated", "fixed"] = "affine"
     """how f in [0, 1] is mapped onto the return scale (see the module docstring)"""
+    f_scale: float = 10.0
+    """--f-map fixed: the return that f = 1 stands for, in raw reward units (default: the success bonus)"""
     shape_gae: bool = False
     """also use the shaped value estimate V' = (V + beta f_hat) / (1 + beta) of the states with
     feedback inside GAE (advantages recomputed, targets = A' + V'), not only as V's regression target"""
@@ -185,7 +191,7 @@ class AdaptiveShaping(BaseCallback):
             # the critic log keeps the prompt link (provenance), the learned V at query time and the
             # rollout's unshaped lambda-return target as the observed return
             self.log.write_result(step, res, learned_values=v.tolist(), observed_returns=R[pos].astype(float).tolist())
-            f_hat = self.calibration(f) if self.calibration is not None else self.lo + f * (self.hi - self.lo)
+            f_hat = self._f_hat(f)
             if beta > 0:
                 shaped = buf.values if self.args.shape_gae else R  # V inside GAE, or V's regression target
                 shaped[pos] = (shaped[pos] + beta * f_hat) / (1.0 + beta)
@@ -217,6 +223,15 @@ class AdaptiveShaping(BaseCallback):
             for k, val in row.items():
                 if k != "timesteps" and np.isfinite(val):
                     self.rr.log(f"critic/{k}", rr.Scalars(float(val)))
+
+    def _f_hat(self, f: np.ndarray) -> np.ndarray:
+        if self.calibration is not None:
+            return self.calibration(f)
+        if self.args.f_map == "fixed":
+            env = self.model.get_env()
+            scale = float(np.sqrt(env.ret_rms.var + env.epsilon)) if getattr(env, "norm_reward", False) else 1.0
+            return f * (self.args.f_scale / scale)
+        return self.lo + f * (self.hi - self.lo)
 
     def _on_training_end(self) -> None:
         self.log.close()
@@ -276,7 +291,7 @@ def train_vias(args: Args) -> dict:
         callbacks.insert(0, vi)
     meta = {"vias.critic": critic.backend_name, "vias.critic_simulated": str(critic.backend_name.startswith("simulated:")).lower(),
             "vias.shaping": f"AS on V: every_m={args.every_m}, beta0={args.beta0}, beta_min={args.beta_min}, decay_fraction={args.beta_decay_fraction}, "
-                            f"f_map={args.f_map}, shape_gae={args.shape_gae}; VI samples={args.vi_samples}"}
+                            f"f_map={args.f_map}{f' (f_scale {args.f_scale:g})' if args.f_map == 'fixed' else ''}, shape_gae={args.shape_gae}; VI samples={args.vi_samples}"}
     result = train(args, algo_name="vias_ppo", callbacks=callbacks, extra_metadata=meta)
     result["critic"] = critic.backend_name
     result["critic_stats"] = critic.stats()

@@ -36,11 +36,16 @@ class NedSkillEnv(gym.Env):
         render_mode: str | None = None,
         put_start: str = "synthetic",
         grab_policy: str | None = None,
+        reward: str = "dense",
     ) -> None:
         """``put_start`` (Put only): "synthetic" samples a held block directly (fast); "after_grab" starts
         each episode from the end of a scripted Grab episode; "after_policy_grab" from the end of an
         episode of the Grab ONNX policy ``grab_policy`` (default: the profile's ``policy.grab``), which is
-        exactly how the runtime chains Grab and Put."""
+        exactly how the runtime chains Grab and Put. ``reward``: "dense" (the task's shaped reward, as the
+        runtime logs it) or "sparse" (success bonus and failure penalty only), see :mod:`.ned`."""
+        if reward not in ned.REWARD_KINDS:
+            raise ValueError(f"reward must be one of {', '.join(map(repr, ned.REWARD_KINDS))}, got {reward!r}")
+        self.reward_kind = reward
         if put_start not in PUT_STARTS:
             raise ValueError(f"put_start must be one of {', '.join(map(repr, PUT_STARTS))}, got {put_start!r}")
         self.put_start = put_start
@@ -81,7 +86,8 @@ class NedSkillEnv(gym.Env):
         terminated = r.success or r.failed
         truncated = self._ticks >= self.max_ticks and not terminated
         info = {"success": r.success, "failed": r.failed, "faults": len(r.tick.faults)}
-        return r.obs, r.reward, terminated, truncated, info
+        reward = r.reward if self.reward_kind == "dense" else ned.sparse_reward(r.obs, r.success, r.failed)
+        return r.obs, reward, terminated, truncated, info
 
     def render(self):
         if self.render_mode == "rgb_array":

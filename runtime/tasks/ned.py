@@ -28,6 +28,9 @@ block for Grab; block to its resting pose on the placement point for Put). Grab 
 while the block is held that grows with the lift, bounded so that holding forever is worth less
 than succeeding. ``SUCCESS_BONUS`` comes on the success tick, which ends the episode.
 
+``reward="sparse"`` (a training option, :func:`sparse_reward`) keeps only the success bonus and the
+failure penalty: the setting in which critic feedback has the most to add (paper section III.B).
+
 Success predicates use only what ``RobotState`` carries (joint state, gripper, perceived object
 positions), so they are computed identically in sim and on hardware.
 """
@@ -142,6 +145,15 @@ def put_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
     goal[2] = BLOCK_HALF
     d = _norm(o["block_pos"] - goal)
     return -d + (SUCCESS_BONUS if success else 0.0) + (FAIL_PENALTY if failed else 0.0)
+
+
+def sparse_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
+    """The sparse alternative (training option ``reward="sparse"``): ``SUCCESS_BONUS`` on the success
+    tick, ``FAIL_PENALTY`` when Put fails, 0 on every other tick. The runtime logs the dense reward."""
+    return (SUCCESS_BONUS if success else 0.0) + (FAIL_PENALTY if failed else 0.0)
+
+
+REWARD_KINDS = ("dense", "sparse")
 
 
 def never(obs: np.ndarray) -> bool:
