@@ -78,6 +78,19 @@ def test_ned_sim_ppo_extends_ned_sim_with_only_the_policies_changed():
         assert getattr(ppo, part) == getattr(base, part), part
 
 
+def test_ned_sim_250hz_changes_only_the_physics_step_and_the_twin_uses_it():
+    from vias.runtime.backends import make_backend
+
+    base, fast = load_profile("ned_sim"), load_profile("ned_sim_250hz")
+    assert fast.rates.sim_dt == 0.004 and fast.rates.ctrl_dt == base.rates.ctrl_dt and fast.n_substeps == 10
+    for part in ("robot", "backend", "limits", "ik", "policy", "task", "logging"):
+        assert getattr(fast, part) == getattr(base, part), part
+    twin = make_backend(fast)
+    twin.connect()
+    assert twin.model.opt.timestep == 0.004
+    twin.disconnect()
+
+
 def test_extends_overrides_key_by_key_and_reports_errors_in_the_child(tmp_path):
     child = write(tmp_path, 'extends = "ned_sim"\n[task]\nepisodes = 2\n', "child.toml")
     p = load_profile(child)

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Runtime benchmark: per-tick cost split, real-time factor, and ratios, in one run.
 
-    .venv/bin/python tools/bench_runtime.py [--episodes 6] [--profile ned_sim] [--physics-variants] [--sim-dt 0.004]
+    .venv/bin/python tools/bench_runtime.py [--episodes 6] [--profile ned_sim] [--physics-variants]
 
 Prints
 - the median and mean cost per control tick of each stage (physics, IK, Ruckig, policy, safety,
@@ -276,17 +276,11 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--physics-variants", action="store_true", help="also replay the physics under other solver/contact settings")
-    ap.add_argument("--sim-dt", type=float, default=None, help="physics step [s] instead of the profile's (e.g. 0.004: 250 Hz)")
     args = ap.parse_args()
 
     from vias.runtime.config import load_profile
 
     profile = load_profile(args.profile)
-    if args.sim_dt is not None:
-        k = profile.rates.ctrl_dt / args.sim_dt
-        if args.sim_dt <= 0 or abs(k - round(k)) > 1e-9:
-            ap.error(f"--sim-dt must divide the profile's ctrl_dt ({profile.rates.ctrl_dt} s)")
-        profile = dataclasses.replace(profile, rates=dataclasses.replace(profile.rates, sim_dt=args.sim_dt))
     ctrl_dt = profile.rates.ctrl_dt
     print(f"# bench_runtime: profile {profile.name}, {1 / ctrl_dt:.0f} Hz control over {1 / profile.rates.sim_dt:.0f} Hz physics")
     res = bench_loop(profile, args.episodes, args.seed)
