@@ -213,7 +213,7 @@ def aggregate(a: Args) -> str:
                         for s in seeds]
                 lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | "
                              f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]} |")
-    fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)")
+    fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)" + (f", {a.reward} reward" if a.reward != "dense" else ""))
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
     with (out / "fig2.csv").open("w", newline="") as f:
