@@ -226,3 +226,18 @@ def test_fixed_f_map_scales_f_by_f_scale_on_raw_sparse_returns(tmp_path):
     meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}
     assert "f_map=fixed (f_scale 10)" in meta["vias.shaping"]
     assert json.loads(meta["vias.args"])["reward"] == "sparse"
+
+
+def test_fixed_f_map_divides_by_the_return_scale_when_rewards_are_normalised(tmp_path):
+    """With VecNormalize's reward scaling on, f_hat is in normalised return units: f * f_scale / sqrt(var + eps).
+    After the last rollout no env step happens, so the saved statistics are the ones its shaping used."""
+    import pickle
+    from pathlib import Path
+
+    a = train_vias(tiny(tmp_path, "fn", f_map="fixed", f_scale=10.0))
+    last = json.loads((Path(a["run_dir"]) / "critic_history.json").read_text())[-1]
+    with open(Path(a["run_dir"]) / "vecnormalize.pkl", "rb") as f:
+        stats = pickle.load(f)
+    scale = float(np.sqrt(stats.ret_rms.var + stats.epsilon))
+    assert scale != 1.0
+    assert abs(last["mean_f_hat"] - 10.0 * last["mean_f"] / scale) < 1e-6 * max(1.0, abs(last["mean_f_hat"]))
