@@ -1,6 +1,8 @@
 """VIAS for PPO: the Ned critic domain, the shaped value target, determinism with a critic."""
 
 import json
+import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,8 +218,6 @@ def test_fixed_f_map_scales_f_by_f_scale_on_raw_sparse_returns(tmp_path):
     """--reward sparse --no-norm-reward --f-map fixed: f_hat is f * f_scale, on the raw return scale
     (the affine map, fitted to returns that are all 0 before the first success, would give 0)."""
     a = train_vias(tiny(tmp_path, "fx", reward="sparse", norm_reward=False, f_map="fixed", f_scale=10.0))
-    from pathlib import Path
-
     hist = json.loads((Path(a["run_dir"]) / "critic_history.json").read_text())
     assert hist and all(abs(h["mean_f_hat"] - 10.0 * h["mean_f"]) < 1e-9 for h in hist)
     assert any(h["mean_f"] > 0 for h in hist)
@@ -231,9 +231,6 @@ def test_fixed_f_map_scales_f_by_f_scale_on_raw_sparse_returns(tmp_path):
 def test_fixed_f_map_divides_by_the_return_scale_when_rewards_are_normalised(tmp_path):
     """With VecNormalize's reward scaling on, f_hat is in normalised return units: f * f_scale / sqrt(var + eps).
     After the last rollout no env step happens, so the saved statistics are the ones its shaping used."""
-    import pickle
-    from pathlib import Path
-
     a = train_vias(tiny(tmp_path, "fn", f_map="fixed", f_scale=10.0))
     last = json.loads((Path(a["run_dir"]) / "critic_history.json").read_text())[-1]
     with open(Path(a["run_dir"]) / "vecnormalize.pkl", "rb") as f:

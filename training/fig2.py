@@ -34,6 +34,7 @@ import numpy as np
 import tyro
 
 from .vias_ppo import Args as VArgs
+from .vias_ppo import f_map_text
 
 
 @dataclass
@@ -170,7 +171,7 @@ def aggregate(a: Args) -> str:
             else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
     lines.append(f"{a.seeds} seeds requested, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
-                 f"training, shape_gae {a.shape_gae}, f_map {a.f_map}{f' (f_scale {a.f_scale:g})' if a.f_map == 'fixed' else ''}; reward {a.reward}, "
+                 f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}; reward {a.reward}, "
                  f"norm_reward {a.norm_reward}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
                  "seed-mean curve; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
     lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "

@@ -67,6 +67,7 @@ import torch
 import tyro
 from stable_baselines3.common.callbacks import BaseCallback
 
+from vias.runtime.tasks import ned
 from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_critic
 
 from .ned_domain import NedDomain
@@ -88,7 +89,7 @@ class Args(PPOArgs):
     """beta falls linearly from beta0 to beta_min over this fraction of training"""
     f_map: Literal["affine", "calibrated", "fixed"] = "affine"
     """how f in [0, 1] is mapped onto the return scale (see the module docstring)"""
-    f_scale: float = 10.0
+    f_scale: float = ned.SUCCESS_BONUS
     """--f-map fixed: the return that f = 1 stands for, in raw reward units (default: the success bonus)"""
     shape_gae: bool = False
     """also use the shaped value estimate V' = (V + beta f_hat) / (1 + beta) of the states with
@@ -101,6 +102,11 @@ class Args(PPOArgs):
     """critic cache (SQLite); default <run_dir>/critic.sqlite"""
     rerun: bool = True
     """write <run_dir>/critic.rrd with critic statistics over training"""
+
+
+def f_map_text(f_map: str, f_scale: float) -> str:
+    """The f map as run metadata and summaries name it: "fixed (f_scale 10)", else just the map."""
+    return f"{f_map} (f_scale {f_scale:g})" if f_map == "fixed" else f_map
 
 
 class FCalibration:
@@ -291,7 +297,7 @@ def train_vias(args: Args) -> dict:
         callbacks.insert(0, vi)
     meta = {"vias.critic": critic.backend_name, "vias.critic_simulated": str(critic.backend_name.startswith("simulated:")).lower(),
             "vias.shaping": f"AS on V: every_m={args.every_m}, beta0={args.beta0}, beta_min={args.beta_min}, decay_fraction={args.beta_decay_fraction}, "
-                            f"f_map={args.f_map}{f' (f_scale {args.f_scale:g})' if args.f_map == 'fixed' else ''}, shape_gae={args.shape_gae}; VI samples={args.vi_samples}"}
+                            f"f_map={f_map_text(args.f_map, args.f_scale)}, shape_gae={args.shape_gae}; VI samples={args.vi_samples}"}
     result = train(args, algo_name="vias_ppo", callbacks=callbacks, extra_metadata=meta)
     result["critic"] = critic.backend_name
     result["critic_stats"] = critic.stats()
