@@ -1,5 +1,6 @@
 """Fig 2 runner: the real CLI with tiny budgets; outputs written, reruns resume."""
 
+import json
 import subprocess
 import sys
 
@@ -60,3 +61,24 @@ def test_reward_options_enter_the_settings_only_off_their_defaults():
     assert sparse["reward"] == "sparse" and sparse["norm_reward"] is False
     assert sparse["f_map"] == "fixed" and sparse["f_scale"] == 10.0
     assert run_settings("put", "ppo", 0, Args(reward="sparse", norm_reward=False))["reward"] == "sparse"  # both agents
+
+
+def _fake_run(out, task, agent, success_rates, episodes=10):
+    d = out / f"{task}_{agent}_seed0"
+    d.mkdir(parents=True)
+    rows = ["timesteps,mean_return,success_rate,episodes"]
+    rows += [f"{(i + 1) * 1024},{10.0 * r:.1f},{r},{episodes}" for i, r in enumerate(success_rates)]
+    (d / "train_curve.csv").write_text("\n".join(rows) + "\n")
+    (d / "result.json").write_text(json.dumps({"eval_success_rate": success_rates[-1], "wall_seconds": 1.0}))
+
+
+def test_training_success_table_counts_successes_and_steps_to_each_level(tmp_path):
+    """Known curves in, known table rows out: PPO never succeeds, VIAS succeeds in every episode from
+    rollout 11 on, so its 10-point average reaches 0.5 at rollout 15 and 0.9 at rollout 19."""
+    from vias.training.fig2 import Args, aggregate
+
+    _fake_run(tmp_path, "put", "ppo", [0.0] * 20)
+    _fake_run(tmp_path, "put", "vias", [0.0] * 10 + [1.0] * 10)
+    md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path)))
+    assert "| put | ppo | 1 | 0 / 200 | 0.00 | never (> 20480) | never (> 20480) |" in md
+    assert f"| put | vias | 1 | 100 / 200 | 1.00 | {15 * 1024} | {19 * 1024} |" in md

@@ -135,6 +135,45 @@ def load_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["mean_return"]) for r in rows])
 
 
+def complete_seeds(out: Path, task: str, a: Args) -> list[int]:
+    """The seeds for which every agent's run of ``task`` completed (the comparison is paired)."""
+    return [s for s in range(a.seeds) if all((out / f"{task}_{ag}_seed{s}" / "result.json").exists() for ag in a.agents)]
+
+
+def load_success(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A ``train_curve.csv``'s steps, success rate and finished episodes per rollout."""
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    return (np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["success_rate"]) for r in rows]),
+            np.array([int(r["episodes"]) for r in rows]))
+
+
+SUCCESS_LEVELS = (0.5, 0.9)
+
+
+def success_lines(out: Path, task: str, agents: tuple[str, ...], seeds: list[int], k: int) -> list[str]:
+    """Rows of the training-success table: how many training episodes succeeded, and when the
+    ``k``-point smoothed seed-mean success rate first reached each of ``SUCCESS_LEVELS``. Unlike the
+    return-based columns this measure does not depend on PPO's own final return, so it still says
+    something when PPO never succeeds (e.g. with the sparse reward)."""
+    lines = []
+    for agent in agents:
+        per_seed = [load_success(out / f"{task}_{agent}_seed{s}" / "train_curve.csv") for s in seeds]
+        if not per_seed:
+            continue
+        n = min(len(c[0]) for c in per_seed)
+        steps = per_seed[0][0][:n]
+        rate = np.stack([c[1][:n] for c in per_seed]).mean(0)
+        won = sum(int(np.rint(c[1] * c[2]).sum()) for c in per_seed)
+        total = sum(int(c[2].sum()) for c in per_seed)
+        cells = []
+        for level in SUCCESS_LEVELS:
+            t = steps_to_reach(steps, rate, level, k)
+            cells.append(f"{t:.0f}" if np.isfinite(t) else f"never (> {int(steps[-1])})")
+        lines.append(f"| {task} | {agent} | {len(per_seed)} | {won:,} / {total:,} | {smooth(rate, k)[-1]:.2f} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def smooth(curve: np.ndarray, k: int) -> np.ndarray:
     """Trailing moving average (the first points average what exists so far)."""
     c = np.cumsum(np.insert(np.asarray(curve, float), 0, 0.0))
@@ -180,8 +219,7 @@ def aggregate(a: Args) -> str:
     for ti, task in enumerate(a.tasks):
         ax = axes[0, ti]
         curves = {}
-        # paired comparison: only seeds for which every agent's run of this task completed
-        seeds = [s for s in range(a.seeds) if all((out / f"{task}_{ag}_seed{s}" / "result.json").exists() for ag in a.agents)]
+        seeds = complete_seeds(out, task, a)
         for agent in a.agents:
             per_seed = [load_curve(out / f"{task}_{agent}_seed{s}" / curve_file(a)) for s in seeds]
             if not per_seed:
@@ -214,6 +252,15 @@ def aggregate(a: Args) -> str:
                         for s in seeds]
                 lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | "
                              f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]} |")
+    if a.curve == "train":
+        lines.append(f"\nTraining success: the fraction of the training episodes finished in each rollout that succeeded (the stochastic "
+                     f"policy), seed-mean, {a.smooth_points}-point trailing moving average; episodes summed over seeds.\n")
+        lines.append("| task | agent | seeds | successful / finished training episodes | final training success | "
+                     + " | ".join(f"steps to success {lv}" for lv in SUCCESS_LEVELS) + " |")
+        lines.append("|---|---|---|---|---|" + "---|" * len(SUCCESS_LEVELS))
+        for task in a.tasks:
+            seeds = complete_seeds(out, task, a)
+            lines += success_lines(out, task, a.agents, seeds, a.smooth_points)
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)" + (f", {a.reward} reward" if a.reward != "dense" else ""))
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
