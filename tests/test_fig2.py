@@ -63,8 +63,8 @@ def test_reward_options_enter_the_settings_only_off_their_defaults():
     assert run_settings("put", "ppo", 0, Args(reward="sparse", norm_reward=False))["reward"] == "sparse"  # both agents
 
 
-def _fake_run(out, task, agent, success_rates, episodes=10):
-    d = out / f"{task}_{agent}_seed0"
+def _fake_run(out, task, agent, success_rates, episodes=10, seed=0):
+    d = out / f"{task}_{agent}_seed{seed}"
     d.mkdir(parents=True)
     rows = ["timesteps,mean_return,success_rate,episodes"]
     rows += [f"{(i + 1) * 1024},{10.0 * r:.1f},{r},{episodes}" for i, r in enumerate(success_rates)]
@@ -82,3 +82,14 @@ def test_training_success_table_counts_successes_and_steps_to_each_level(tmp_pat
     md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path)))
     assert "| put | ppo | 1 | 0 / 200 | 0.00 | never (> 20480) | never (> 20480) |" in md
     assert f"| put | vias | 1 | 100 / 200 | 1.00 | {15 * 1024} | {19 * 1024} |" in md
+
+
+def test_seed_start_selects_the_seeds_aggregated(tmp_path):
+    from vias.training.fig2 import Args, aggregate
+
+    for agent in ("ppo", "vias"):
+        _fake_run(tmp_path, "put", agent, [0.0] * 20, seed=0)
+        _fake_run(tmp_path, "put", agent, [1.0] * 20, seed=1)
+    md = aggregate(Args(tasks=("put",), seeds=1, seed_start=1, out=str(tmp_path)))
+    assert "1 seeds requested (1..1)" in md
+    assert "| put | vias | 1 | 200 / 200 | 1.00 |" in md  # seed 1's runs, not seed 0's

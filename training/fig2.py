@@ -42,6 +42,8 @@ class Args:
     tasks: tuple[str, ...] = ("grab", "put")
     agents: tuple[str, ...] = ("ppo", "vias")
     seeds: int = 5
+    seed_start: int = 0
+    """first seed: runs use seeds seed_start .. seed_start + seeds - 1"""
     total_timesteps: int = 150_000
     curve: Literal["train", "eval"] = "train"
     """"train": mean reward of the training episodes finished in each rollout (every n_steps*n_envs
@@ -135,9 +137,13 @@ def load_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["mean_return"]) for r in rows])
 
 
+def seed_range(a: Args) -> range:
+    return range(a.seed_start, a.seed_start + a.seeds)
+
+
 def complete_seeds(out: Path, task: str, a: Args) -> list[int]:
     """The seeds for which every agent's run of ``task`` completed (the comparison is paired)."""
-    return [s for s in range(a.seeds) if all((out / f"{task}_{ag}_seed{s}" / "result.json").exists() for ag in a.agents)]
+    return [s for s in seed_range(a) if all((out / f"{task}_{ag}_seed{s}" / "result.json").exists() for ag in a.agents)]
 
 
 def load_success(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -208,7 +214,8 @@ def aggregate(a: Args) -> str:
     lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
     grid = ("mean accumulated reward of the training episodes finished in each rollout (every 1,024 steps)" if a.curve == "train"
             else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
-    lines.append(f"{a.seeds} seeds requested, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
+    seed_text = f"{a.seeds} seeds requested" + (f" ({a.seed_start}..{a.seed_start + a.seeds - 1})" if a.seed_start else "")
+    lines.append(f"{seed_text}, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
                  f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}; reward {a.reward}, "
                  f"norm_reward {a.norm_reward}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
@@ -283,7 +290,7 @@ def main() -> None:
         print(aggregate(a))
         return
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
-    jobs = [(t, ag, s) for s in range(a.seeds) for t in a.tasks for ag in a.agents]
+    jobs = [(t, ag, s) for s in seed_range(a) for t in a.tasks for ag in a.agents]
     t0 = time.perf_counter()
     from tqdm import tqdm
 
