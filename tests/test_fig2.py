@@ -22,12 +22,16 @@ def test_fig2_smoke_and_resume(tmp_path):
     train_rows = (tmp_path / "grab_ppo_seed0" / "train_curve.csv").read_text().splitlines()
     assert train_rows[0] == "timesteps,mean_return,success_rate,episodes" and train_rows[1].startswith("512,")
     assert int(train_rows[1].split(",")[-1]) == 4  # 100-tick episodes: 2 finished in each env
+    from matplotlib.image import imread
+
+    assert imread(tmp_path / "fig2.png").shape[0] == 2 * 4 * 120  # two rows of panels: return, training success
     # the deterministic-evaluation grid is still written, and --curve eval aggregates it instead
     ev = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--aggregate-only", "--curve", "eval", "--tasks", "grab", "--seeds", "1",
                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
     assert ev.returncode == 0, ev.stderr[-2000:]
     rows = (tmp_path / "fig2.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 3  # 2 agents x evaluations at 0, 256, 512
+    assert imread(tmp_path / "fig2.png").shape[0] == 4 * 120  # the evaluation grid has no success curve: one row
     again = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
     assert again.returncode == 0
     assert (again.stdout + again.stderr).count("skipped (done)") == 2  # resumed: nothing retrained

@@ -155,28 +155,36 @@ def load_success(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 SUCCESS_LEVELS = (0.5, 0.9)
+LABELS = {"ppo": "PPO", "vias": "VIAS (AS)"}
 
 
-def success_lines(out: Path, task: str, agents: tuple[str, ...], seeds: list[int], k: int) -> list[str]:
-    """Rows of the training-success table: how many training episodes succeeded, and when the
-    ``k``-point smoothed seed-mean success rate first reached each of ``SUCCESS_LEVELS``. Unlike the
-    return-based columns this measure does not depend on PPO's own final return, so it still says
-    something when PPO never succeeds (e.g. with the sparse reward)."""
-    lines = []
+def success_curves(out: Path, task: str, agents: tuple[str, ...], seeds: list[int]) -> dict:
+    """Per agent: steps, the per-seed training success rates [seeds, points], and the successful and
+    finished training episodes summed over seeds."""
+    curves = {}
     for agent in agents:
         per_seed = [load_success(out / f"{task}_{agent}_seed{s}" / "train_curve.csv") for s in seeds]
         if not per_seed:
             continue
         n = min(len(c[0]) for c in per_seed)
-        steps = per_seed[0][0][:n]
-        rate = np.stack([c[1][:n] for c in per_seed]).mean(0)
-        won = sum(int(np.rint(c[1] * c[2]).sum()) for c in per_seed)
-        total = sum(int(c[2].sum()) for c in per_seed)
+        curves[agent] = (per_seed[0][0][:n], np.stack([c[1][:n] for c in per_seed]),
+                         sum(int(np.rint(c[1] * c[2]).sum()) for c in per_seed), sum(int(c[2].sum()) for c in per_seed))
+    return curves
+
+
+def success_lines(curves: dict, task: str, k: int) -> list[str]:
+    """Rows of the training-success table: how many training episodes succeeded, and when the
+    ``k``-point smoothed seed-mean success rate first reached each of ``SUCCESS_LEVELS``. Unlike the
+    return-based columns this measure does not depend on PPO's own final return, so it still says
+    something when PPO never succeeds (e.g. with the sparse reward)."""
+    lines = []
+    for agent, (steps, rates, won, total) in curves.items():
+        rate = rates.mean(0)
         cells = []
         for level in SUCCESS_LEVELS:
             t = steps_to_reach(steps, rate, level, k)
             cells.append(f"{t:.0f}" if np.isfinite(t) else f"never (> {int(steps[-1])})")
-        lines.append(f"| {task} | {agent} | {len(per_seed)} | {won:,} / {total:,} | {smooth(rate, k)[-1]:.2f} | " + " | ".join(cells) + " |")
+        lines.append(f"| {task} | {agent} | {rates.shape[0]} | {won:,} / {total:,} | {smooth(rate, k)[-1]:.2f} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -210,7 +218,8 @@ def aggregate(a: Args) -> str:
 
     out = Path(a.out)
     rows, lines = [], []
-    fig, axes = plt.subplots(1, len(a.tasks), figsize=(5.5 * len(a.tasks), 4), squeeze=False)
+    n_rows = 2 if a.curve == "train" else 1  # the second row: training success rate
+    fig, axes = plt.subplots(n_rows, len(a.tasks), figsize=(5.5 * len(a.tasks), 4 * n_rows), squeeze=False)
     lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
     grid = ("mean accumulated reward of the training episodes finished in each rollout (every 1,024 steps)" if a.curve == "train"
             else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
@@ -238,8 +247,7 @@ def aggregate(a: Args) -> str:
             mean, std = ys.mean(0), ys.std(0)
             for k in range(n):
                 rows.append({"task": task, "agent": agent, "timesteps": int(steps[k]), "mean_return": mean[k], "std_return": std[k], "seeds": len(per_seed)})
-            label = {"ppo": "PPO", "vias": "VIAS (AS)"}.get(agent, agent)
-            ax.plot(steps, mean, label=f"{label} (n={len(per_seed)})")
+            ax.plot(steps, mean, label=f"{LABELS.get(agent, agent)} (n={len(per_seed)})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
         ax.set_title(task.capitalize())
         ax.set_xlabel("environment steps")
@@ -265,9 +273,18 @@ def aggregate(a: Args) -> str:
         lines.append("| task | agent | seeds | successful / finished training episodes | final training success | "
                      + " | ".join(f"steps to success {lv}" for lv in SUCCESS_LEVELS) + " |")
         lines.append("|---|---|---|---|---|" + "---|" * len(SUCCESS_LEVELS))
-        for task in a.tasks:
-            seeds = complete_seeds(out, task, a)
-            lines += success_lines(out, task, a.agents, seeds, a.smooth_points)
+        for ti, task in enumerate(a.tasks):
+            curves = success_curves(out, task, a.agents, complete_seeds(out, task, a))
+            lines += success_lines(curves, task, a.smooth_points)
+            ax = axes[1, ti]
+            for agent, (steps, rates, _, _) in curves.items():
+                ax.plot(steps, smooth(rates.mean(0), a.smooth_points), label=f"{LABELS.get(agent, agent)} (n={rates.shape[0]})")
+            ax.set_title(f"{task.capitalize()}: training success")
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel(f"success rate ({a.smooth_points}-point moving average)")
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+            ax.legend()
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)" + (f", {a.reward} reward" if a.reward != "dense" else ""))
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
