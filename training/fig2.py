@@ -7,8 +7,9 @@ Each (task, agent, seed) run trains in its own process and writes ``<out>/<task>
 runs, so the command is resumable. At the end the curves are aggregated into
 
 - ``fig2.csv``: mean and std over seeds of the mean accumulated episode reward at each grid point;
-- ``fig2.png``: the two panels with mean +- std bands;
-- ``fig2.md``: final returns, the steps VIAS needs to reach PPO's final mean return and their ratio.
+- ``fig2.png``: the two panels with mean +- std bands, and (train curve) a row of training-success panels;
+- ``fig2.md``: final returns, the steps VIAS needs to reach PPO's final mean return and their ratio,
+  and (train curve) a training-success table: successful episodes and the steps to success 0.5 and 0.9.
 
 Evaluation grid: the paper evaluated every 100 timesteps. By default (``--curve train``) a point
 is recorded at the end of every PPO rollout (n_steps x n_envs = 1,024 steps): the mean
