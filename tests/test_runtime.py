@@ -160,7 +160,10 @@ def test_sigint_flushes_and_closes_the_log(tiny_profile, tmp_path):
 
     rrd = tmp_path / "sigint.rrd"
     proc = subprocess.Popen([sys.executable, "-m", "vias.runtime.cli", "--profile", str(tiny_profile), "--realtime", "--episodes", "50",
-                             "--rrd", str(rrd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+                             "--rrd", str(rrd)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT,
+                            # as from a terminal: a suite started in the background of a non-interactive shell
+                            # inherits SIGINT ignored, and Python then never raises KeyboardInterrupt
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     first = proc.stderr.readline()  # the progress line printed when the loop starts
     assert "Ctrl-C stops and keeps the log" in first, first
     time.sleep(3.0)  # paced to real time: ~75 ticks
