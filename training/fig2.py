@@ -132,10 +132,16 @@ def curve_file(a: Args) -> str:
     return "train_curve.csv" if a.curve == "train" else "curve.csv"
 
 
-def load_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
+def read_columns(path: Path) -> dict[str, np.ndarray]:
+    """A curve file (``train_curve.csv`` or ``curve.csv``) as one float array per column."""
     with path.open() as f:
         rows = list(csv.DictReader(f))
-    return np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["mean_return"]) for r in rows])
+    return {name: np.array([float(r[name]) for r in rows]) for name in (rows[0] if rows else ())}
+
+
+def load_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    c = read_columns(path)
+    return c["timesteps"].astype(int), c["mean_return"]
 
 
 def seed_range(a: Args) -> range:
@@ -147,14 +153,6 @@ def complete_seeds(out: Path, task: str, a: Args) -> list[int]:
     return [s for s in seed_range(a) if all((out / f"{task}_{ag}_seed{s}" / "result.json").exists() for ag in a.agents)]
 
 
-def load_success(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A ``train_curve.csv``'s steps, success rate and finished episodes per rollout."""
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
-    return (np.array([int(r["timesteps"]) for r in rows]), np.array([float(r["success_rate"]) for r in rows]),
-            np.array([int(r["episodes"]) for r in rows]))
-
-
 SUCCESS_LEVELS = (0.5, 0.9)
 LABELS = {"ppo": "PPO", "vias": "VIAS (AS)"}
 
@@ -164,12 +162,13 @@ def success_curves(out: Path, task: str, agents: tuple[str, ...], seeds: list[in
     finished training episodes summed over seeds."""
     curves = {}
     for agent in agents:
-        per_seed = [load_success(out / f"{task}_{agent}_seed{s}" / "train_curve.csv") for s in seeds]
+        per_seed = [read_columns(out / f"{task}_{agent}_seed{s}" / "train_curve.csv") for s in seeds]
         if not per_seed:
             continue
-        n = min(len(c[0]) for c in per_seed)
-        curves[agent] = (per_seed[0][0][:n], np.stack([c[1][:n] for c in per_seed]),
-                         sum(int(np.rint(c[1] * c[2]).sum()) for c in per_seed), sum(int(c[2].sum()) for c in per_seed))
+        n = min(len(c["timesteps"]) for c in per_seed)
+        curves[agent] = (per_seed[0]["timesteps"][:n].astype(int), np.stack([c["success_rate"][:n] for c in per_seed]),
+                         sum(int(np.rint(c["success_rate"] * c["episodes"]).sum()) for c in per_seed),
+                         sum(int(c["episodes"].sum()) for c in per_seed))
     return curves
 
 
@@ -181,10 +180,7 @@ def success_lines(curves: dict, task: str, k: int) -> list[str]:
     lines = []
     for agent, (steps, rates, won, total) in curves.items():
         rate = rates.mean(0)
-        cells = []
-        for level in SUCCESS_LEVELS:
-            t = steps_to_reach(steps, rate, level, k)
-            cells.append(f"{t:.0f}" if np.isfinite(t) else f"never (> {int(steps[-1])})")
+        cells = [steps_cell(steps_to_reach(steps, rate, level, k), steps) for level in SUCCESS_LEVELS]
         lines.append(f"| {task} | {agent} | {rates.shape[0]} | {won:,} / {total:,} | {smooth(rate, k)[-1]:.2f} | " + " | ".join(cells) + " |")
     return lines
 
@@ -203,12 +199,16 @@ def steps_to_reach(steps: np.ndarray, curve: np.ndarray, level: float, k: int) -
     return float(steps[hit[0]]) if hit.size else float("nan")
 
 
+def steps_cell(t: float, steps: np.ndarray) -> str:
+    """A table cell for a step count from :func:`steps_to_reach`: the count, or "never (> last step)"."""
+    return f"{t:.0f}" if np.isfinite(t) else f"never (> {int(steps[-1])})"
+
+
 def _reach_cells(steps, mean, steps_p, mean_p, level: float, k: int, is_ppo: bool) -> tuple[str, str]:
     """Table cells for one level: the agent's steps to reach it ("never (> last)") and the ratio to PPO's."""
     t, t_ppo = steps_to_reach(steps, mean, level, k), steps_to_reach(steps_p, mean_p, level, k)
     ratio = t / t_ppo if not is_ppo and t_ppo > 0 else 1.0
-    return (f"{t:.0f}" if np.isfinite(t) else f"never (> {int(steps[-1])})",
-            f"{ratio:.2f}" if np.isfinite(ratio) else "-")
+    return steps_cell(t, steps), f"{ratio:.2f}" if np.isfinite(ratio) else "-"
 
 
 def aggregate(a: Args) -> str:
@@ -218,7 +218,7 @@ def aggregate(a: Args) -> str:
     import matplotlib.pyplot as plt
 
     out = Path(a.out)
-    rows, lines = [], []
+    rows, lines, success_rows = [], [], []
     n_rows = 2 if a.curve == "train" else 1  # the second row: training success rate
     fig, axes = plt.subplots(n_rows, len(a.tasks), figsize=(5.5 * len(a.tasks), 4 * n_rows), squeeze=False)
     lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
@@ -268,17 +268,11 @@ def aggregate(a: Args) -> str:
                         for s in seeds]
                 lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | "
                              f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]} |")
-    if a.curve == "train":
-        lines.append(f"\nTraining success: the fraction of the training episodes finished in each rollout that succeeded (the stochastic "
-                     f"policy), seed-mean, {a.smooth_points}-point trailing moving average; episodes summed over seeds.\n")
-        lines.append("| task | agent | seeds | successful / finished training episodes | final training success | "
-                     + " | ".join(f"steps to success {lv}" for lv in SUCCESS_LEVELS) + " |")
-        lines.append("|---|---|---|---|---|" + "---|" * len(SUCCESS_LEVELS))
-        for ti, task in enumerate(a.tasks):
-            curves = success_curves(out, task, a.agents, complete_seeds(out, task, a))
-            lines += success_lines(curves, task, a.smooth_points)
+        if a.curve == "train":
+            s_curves = success_curves(out, task, a.agents, seeds)
+            success_rows += success_lines(s_curves, task, a.smooth_points)
             ax = axes[1, ti]
-            for agent, (steps, rates, _, _) in curves.items():
+            for agent, (steps, rates, _, _) in s_curves.items():
                 ax.plot(steps, smooth(rates.mean(0), a.smooth_points), label=f"{LABELS.get(agent, agent)} (n={rates.shape[0]})")
             ax.set_title(f"{task.capitalize()}: training success")
             ax.set_xlabel("environment steps")
@@ -286,6 +280,13 @@ def aggregate(a: Args) -> str:
             ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
             ax.legend()
+    if a.curve == "train":
+        lines.append(f"\nTraining success: the fraction of the training episodes finished in each rollout that succeeded (the stochastic "
+                     f"policy), seed-mean, {a.smooth_points}-point trailing moving average; episodes summed over seeds.\n")
+        lines.append("| task | agent | seeds | successful / finished training episodes | final training success | "
+                     + " | ".join(f"steps to success {lv}" for lv in SUCCESS_LEVELS) + " |")
+        lines.append("|---|---|---|---|---|" + "---|" * len(SUCCESS_LEVELS))
+        lines += success_rows
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)" + (f", {a.reward} reward" if a.reward != "dense" else ""))
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
