@@ -179,6 +179,12 @@ def _build(cls: type, data: dict, prefix: str, src: str) -> Any:
     return cls(**kwargs)
 
 
+def parse_table(cls: type, data: dict, prefix: str, src: str) -> Any:
+    """Validate ``data`` into the dataclass ``cls`` with the profile's rules and one-line errors; for
+    tables a component declares itself, e.g. a backend's ``backend.options``."""
+    return _build(cls, data, prefix, src)
+
+
 def _semantic_checks(p: Profile, src: str) -> None:
     r = p.rates
     if r.ctrl_dt <= 0 or r.sim_dt <= 0:

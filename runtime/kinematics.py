@@ -36,6 +36,21 @@ def published_velocity_limits(mjcf_path: str | Path) -> np.ndarray:
     return v
 
 
+def joint_ranges(mjcf_path: str | Path, joints: tuple[str, ...] = ARM_JOINTS) -> np.ndarray:
+    """[len(joints), 2] position limits (lower, upper) of the named joints, read from the model file
+    (radians for hinges, metres for slides): what a hardware backend clips its set-points to."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(mjcf_path))
+    out = []
+    for name in joints:
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if j < 0:
+            raise ValueError(f"{mjcf_path}: no joint '{name}'")
+        out.append(m.jnt_range[j].copy())
+    return np.array(out)
+
+
 @dataclass(frozen=True)
 class IKResult:
     q: np.ndarray  # [6] best configuration found (within limits)

@@ -109,7 +109,7 @@ def test_interrupted_run_leaves_a_readable_log(tiny_profile, tmp_path):
             return real["grab"](obs)
 
     s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "i.rrd"), policies={"grab": CtrlC(), "put": real["put"]})
-    assert s.interrupted and s.ticks == 0 or s.interrupted
+    assert s.interrupted
     ticks, q = read_scalars(tmp_path / "i.rrd", "joints/position")
     assert len(ticks) == 17 and q.shape == (17, 6)  # everything before Ctrl-C, flushed at close
 

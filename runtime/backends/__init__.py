@@ -14,6 +14,7 @@ from .base import Backend, BackendError, Feature, JointCommand, RobotState
 _REGISTRY: dict[str, str] = {
     "mujoco": ".mujoco_twin:MujocoTwin",
     "mirror_mock": ".mirror_mock:MirrorMock",
+    "can": ".can_drives:CanDrives",  # python-can; imported only when a profile selects it
 }
 
 

@@ -1,0 +1,232 @@
+"""CAN-bus joint drives through python-can: the Ned arm's hardware backend.
+
+Speaks the frames of :mod:`.can_wire` (a CANopen-framed subset: NMT, SYNC, RPDO1/TPDO1, EMCY,
+heartbeat) as the bus master. The lifecycle maps onto the drives' NMT states::
+
+    connect     open the bus; NMT reset-communication; wait for every node's boot-up
+    activate    NMT start; wait for every node's OPERATIONAL heartbeat; read the state
+    read        TIME (the loop time) and SYNC, then one TPDO1 (position, velocity) from every node
+                within sync_timeout_ms
+    write       clip to the model's joint limits; one RPDO1 (target) per node; returns what was sent
+    deactivate  hold the measured position; NMT pre-operational, confirmed by every node's heartbeat
+    disconnect  shut the bus down
+
+A node that does not answer in time, or an EMCY from any drive, raises :class:`BackendError` with
+the node and the reason: the loop then records the error, flushes and closes the Rerun log and
+stops (a drive off the bus is not something to keep commanding through).
+
+``backend.options`` (typed, validated with the profile's own rules) choose the bus and the nodes.
+``drives = "simulated"`` starts :class:`.can_sim_drives.SimulatedDriveChain` on the same bus (the
+MuJoCo twin behind simulated drive nodes), and ``perception = "simulated"`` takes the object
+positions from its plant. With ``drives = "hardware"`` nothing is simulated here: the frames go to
+whatever answers on the bus, and objects come from ``perception = "static"`` positions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from ..config import ProfileError, parse_table
+from ..kinematics import ARM_JOINTS, joint_ranges
+from . import can_wire as w
+from .base import Backend, BackendError, JointCommand, RobotState
+
+DRIVES = ("hardware", "simulated")
+PERCEPTION = ("static", "simulated")
+SIM_SCENE_METHODS = ("set_scene", "settle", "set_place_point")
+
+
+@dataclass(frozen=True)
+class CanOptions:
+    interface: str = "virtual"  # python-can interface: "virtual" (in-process bus), "socketcan", "pcan", ...
+    channel: str = "vias-ned"  # bus channel, e.g. "can0" for socketcan
+    bitrate: int = 1_000_000  # [bit/s] (ignored by the virtual interface)
+    joint_nodes: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5, 6])  # node id of joint_1..joint_6
+    gripper_node: int = 7
+    sync_timeout_ms: float = 50.0  # every TPDO1 must arrive within this after SYNC
+    boot_timeout_ms: float = 1000.0  # boot-up / OPERATIONAL heartbeats must arrive within this
+    drives: str = "hardware"  # "hardware" | "simulated" (start the simulated drive chain on the bus)
+    perception: str = "static"  # "static" (the positions below) | "simulated" (the simulated chain's plant)
+    block: list[float] = field(default_factory=lambda: [0.25, 0.0, 0.0125])  # [m] static perception
+    place_point: list[float] = field(default_factory=lambda: [0.22, 0.15, 0.0005])
+
+
+def parse_options(profile) -> CanOptions:
+    src = profile.path or profile.name
+    o = parse_table(CanOptions, dict(profile.backend.options), "backend.options", src)
+    nodes = [*o.joint_nodes, o.gripper_node]
+    if len(o.joint_nodes) != len(ARM_JOINTS):
+        raise ProfileError(f"{src}: field 'backend.options.joint_nodes' must list {len(ARM_JOINTS)} node ids")
+    if len(set(nodes)) != len(nodes) or not all(1 <= n <= 127 for n in nodes):
+        raise ProfileError(f"{src}: field 'backend.options.joint_nodes'/'gripper_node' must be distinct node ids in 1..127")
+    if o.drives not in DRIVES:
+        raise ProfileError(f"{src}: field 'backend.options.drives' must be one of {', '.join(DRIVES)}, got {o.drives!r}")
+    if o.perception not in PERCEPTION:
+        raise ProfileError(f"{src}: field 'backend.options.perception' must be one of {', '.join(PERCEPTION)}, got {o.perception!r}")
+    if o.perception == "simulated" and o.drives != "simulated":
+        raise ProfileError(f"{src}: field 'backend.options.perception' = 'simulated' needs drives = 'simulated'")
+    if o.sync_timeout_ms <= 0 or o.boot_timeout_ms <= 0:
+        raise ProfileError(f"{src}: field 'backend.options.sync_timeout_ms'/'boot_timeout_ms' must be positive")
+    return o
+
+
+class CanDrives(Backend):
+    name = "can"
+    simulated = False  # the loop paces on the monotonic clock and counts deadline misses
+
+    def __init__(self, profile, *, silent_nodes: tuple[int, ...] = (), silent_from_sync: int = 0) -> None:
+        super().__init__(profile)
+        self.opts = parse_options(profile)  # bad options fail at construction, before any bus is opened
+        self._silent = (silent_nodes, silent_from_sync)  # fault injection for the simulated chain (tests)
+        self.bus: can.BusABC | None = None
+        self.peer = None
+        self._sync_counter = 0
+        self.frames_out = self.frames_in = 0
+
+    # -- naming ---------------------------------------------------------------------------------
+    @property
+    def where(self) -> str:
+        return f"{self.opts.interface}:{self.opts.channel}"
+
+    def _node_name(self, n: int) -> str:
+        o = self.opts
+        return ARM_JOINTS[o.joint_nodes.index(n)] if n in o.joint_nodes else "gripper"
+
+    # -- sim-only scene control, present only with the simulated drive chain --------------------
+    def __getattr__(self, name: str):
+        if name in SIM_SCENE_METHODS:
+            peer = self.__dict__.get("peer")
+            if peer is not None:
+                return getattr(peer, name)
+        raise AttributeError(f"{type(self).__name__!s} has no attribute {name!r}")
+
+    # -- bus helpers ----------------------------------------------------------------------------
+    def _send(self, arbitration_id: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        except can.CanError as e:
+            raise BackendError(f"CAN send on {self.where} failed: {e}") from None
+        self.frames_out += 1
+
+    def _drain(self) -> None:
+        """Discard what arrived since the last exchange, except that an EMCY still stops the run."""
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            self.frames_in += 1
+            self._raise_on_emcy(msg)
+
+    def _raise_on_emcy(self, msg: can.Message) -> None:
+        k, node = w.kind_of(msg.arbitration_id)
+        if k == "emcy" and node in self._all_nodes:
+            code, _ = w.decode_emcy(msg.data)
+            raise BackendError(f"CAN {self.where}: node {node} ({self._node_name(node)}) sent EMCY "
+                               f"0x{code:04X} ({w.EMCY_MEANING.get(code, 'unknown error')})")
+
+    def _collect(self, want: set[int], kind: str, timeout_s: float, what: str, accept=lambda data: True) -> dict[int, bytes]:
+        """Frames of ``kind`` from the nodes in ``want``, until all arrived or the timeout."""
+        got: dict[int, bytes] = {}
+        deadline = time.monotonic() + timeout_s
+        while len(got) < len(want):
+            left = deadline - time.monotonic()
+            msg = self.bus.recv(timeout=max(0.0, left)) if left > 0 else None
+            if msg is None:
+                missing = sorted(want - set(got))
+                names = ", ".join(f"{n} ({self._node_name(n)})" for n in missing)
+                raise BackendError(f"CAN {self.where}: no {what} from node(s) {names} within {timeout_s * 1e3:.0f} ms")
+            self.frames_in += 1
+            self._raise_on_emcy(msg)
+            k, node = w.kind_of(msg.arbitration_id)
+            if k == kind and node in want and accept(bytes(msg.data)):
+                got[node] = bytes(msg.data)
+        return got
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def _connect(self) -> None:
+        o = self.opts
+        self._all_nodes = [*o.joint_nodes, o.gripper_node]
+        kin = self.profile.resolve(self.profile.robot.kinematics)
+        self.arm_range = joint_ranges(kin)
+        self.finger_range = joint_ranges(kin, ("finger_left",))[0]
+        try:
+            self.bus = can.Bus(interface=o.interface, channel=o.channel, bitrate=o.bitrate, receive_own_messages=False)
+        except (can.CanError, OSError, ValueError, ImportError) as e:
+            raise BackendError(f"cannot open CAN bus {self.where}: {e}") from None
+        try:
+            if o.drives == "simulated":
+                from .can_sim_drives import SimulatedDriveChain
+
+                self.peer = SimulatedDriveChain(self.profile, interface=o.interface, channel=o.channel, joint_nodes=o.joint_nodes,
+                                                gripper_node=o.gripper_node, period=self.profile.rates.ctrl_dt,
+                                                silent_nodes=self._silent[0], silent_from_sync=self._silent[1])
+                self.peer.start()
+            self._drain()
+            self._send(*w.nmt(w.NMT_RESET_COMMUNICATION))
+            self._collect(set(self._all_nodes), "heartbeat", o.boot_timeout_ms / 1e3, "boot-up",
+                          accept=lambda d: len(d) == 1 and d[0] == w.STATE_BOOTUP)
+        except BaseException:
+            self._shutdown()
+            raise
+        self._last_cmd: JointCommand | None = None
+
+    def _activate(self, seed: int | None) -> None:
+        self._drain()
+        self._send(*w.nmt(w.NMT_START))
+        self._collect(set(self._all_nodes), "heartbeat", self.opts.boot_timeout_ms / 1e3, "OPERATIONAL heartbeat",
+                      accept=lambda d: len(d) == 1 and d[0] == w.STATE_OPERATIONAL)
+
+    def _deactivate(self) -> None:
+        try:
+            if self._last_cmd is not None:
+                s = self._read(0.0, self.profile.rates.ctrl_dt)
+                self._write(0.0, 0.0, JointCommand(s.joint_pos, s.gripper))  # hold where the arm is
+            self._send(*w.nmt(w.NMT_PRE_OPERATIONAL))
+            self._collect(set(self._all_nodes), "heartbeat", self.opts.boot_timeout_ms / 1e3, "PRE-OPERATIONAL heartbeat",
+                          accept=lambda d: len(d) == 1 and d[0] == w.STATE_PRE_OPERATIONAL)
+        except BackendError:
+            pass  # the bus is already the problem; disconnect still closes it
+
+    def _disconnect(self) -> None:
+        self._shutdown()
+
+    def _shutdown(self) -> None:
+        if self.peer is not None:
+            self.peer.close()
+            self.peer = None
+        if self.bus is not None:
+            self.bus.shutdown()
+            self.bus = None
+
+    # -- read / write -------------------------------------------------------------------------
+    def _objects(self) -> dict[str, np.ndarray]:
+        if self.opts.perception == "simulated":
+            return self.peer.objects()
+        return {"block": np.array(self.opts.block, float), "place_point": np.array(self.opts.place_point, float)}
+
+    def _read(self, t: float, dt: float) -> RobotState:
+        o = self.opts
+        self._drain()  # nothing from an earlier period may be taken for this one
+        self._sync_counter = w.next_sync_counter(self._sync_counter)
+        self._send(*w.time_of_day(max(0.0, t)))
+        self._send(*w.sync(self._sync_counter))
+        frames = self._collect(set(self._all_nodes), "tpdo1", o.sync_timeout_ms / 1e3, f"TPDO1 after SYNC {self._sync_counter}")
+        pos_vel = {n: w.decode_tpdo1(d) for n, d in frames.items()}
+        q = np.array([pos_vel[n][0] for n in o.joint_nodes])
+        qd = np.array([pos_vel[n][1] for n in o.joint_nodes])
+        state = RobotState(t=t, joint_pos=q, joint_vel=qd, gripper=pos_vel[o.gripper_node][0], objects=self._objects())
+        if self._last_cmd is None:
+            self._last_cmd = JointCommand(q.copy(), state.gripper)
+        return state
+
+    def _write(self, t: float, dt: float, command: JointCommand) -> JointCommand:
+        o = self.opts
+        q = np.minimum(np.maximum(np.asarray(command.joint_pos, float), self.arm_range[:, 0]), self.arm_range[:, 1])
+        g = float(min(max(float(command.gripper), self.finger_range[0]), self.finger_range[1]))
+        for i, n in enumerate(o.joint_nodes):
+            self._send(*w.rpdo1(n, float(q[i])))
+        self._send(*w.rpdo1(o.gripper_node, g))
+        applied = JointCommand(np.array([w.quantize(x) for x in q]), w.quantize(g))  # what the drives received
+        self._last_cmd = applied
+        return applied

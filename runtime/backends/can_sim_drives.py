@@ -1,0 +1,173 @@
+"""SIMULATED CAN joint drives: the peer that answers the CAN backend when no arm is on the bus.
+
+This is not hardware. It is a set of drive nodes (six joints and the gripper) served by one thread
+on a python-can bus, speaking the frames of :mod:`.can_wire` (NMT, SYNC, RPDO1/TPDO1, EMCY,
+heartbeat), with the MuJoCo twin as the plant behind them. It runs in lockstep with the master's
+loop time: on each SYNC the plant advances, in whole SYNC periods toward the latched targets, to
+the time of the master's last TIME frame (so a SYNC that only samples moves nothing), then every
+drive answers with its TPDO1.
+So a run through the bus is as deterministic as a run on the twin, while every set-point and every
+measurement crosses a real python-can bus as a frame (with the wire's micro-unit rounding).
+
+The sim-only scene methods (``set_scene``, ``settle``, ``set_place_point``, ``objects``) act on
+the plant directly, as an operator resetting a real cell would; drives on hardware have none.
+
+Fault injection for tests: ``silent_nodes`` stop answering SYNC from the ``silent_from_sync``-th
+SYNC on (a drive dropping off the bus mid-run; 0 = from the start).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import can
+import numpy as np
+
+from . import can_wire as w
+from .base import JointCommand
+from .mujoco_twin import MujocoTwin
+
+
+class SimulatedDriveChain:
+    def __init__(
+        self,
+        profile,
+        *,
+        interface: str,
+        channel: str,
+        joint_nodes: list[int],
+        gripper_node: int,
+        period: float,
+        silent_nodes: tuple[int, ...] = (),
+        silent_from_sync: int = 0,
+    ) -> None:
+        self.plant = MujocoTwin(profile)
+        self.plant.connect()
+        self.plant.activate(None)
+        self.joint_nodes = list(joint_nodes)
+        self.gripper_node = gripper_node
+        self.nodes = [*self.joint_nodes, gripper_node]
+        self.period = period
+        self.silent = set(silent_nodes)
+        self.silent_from_sync = silent_from_sync
+        self.syncs = 0
+        self.state = {n: w.STATE_PRE_OPERATIONAL for n in self.nodes}
+        lo, hi = self.plant.arm_range[:, 0], self.plant.arm_range[:, 1]
+        self.range = {n: (lo[i], hi[i]) for i, n in enumerate(self.joint_nodes)}
+        self.range[gripper_node] = tuple(self.plant.finger_range)
+        self.t = 0.0  # the plant's time [s]
+        self.master_t = 0.0  # the master's loop time, from its TIME frames
+        self.frames_in = self.frames_out = 0
+        self._lock = threading.RLock()
+        self._latch_measured()
+        self._stop = threading.Event()
+        self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+        self._thread = threading.Thread(target=self._serve, name="sim-can-drives", daemon=True)
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Power on: every node announces itself with a boot-up heartbeat, then serves the bus."""
+        self._thread.start()
+        for n in self.nodes:
+            self._send(*w.heartbeat(n, w.STATE_BOOTUP))
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        self.bus.shutdown()
+        self.plant.disconnect()
+
+    # -- sim-only scene control (the plant, not the drives) -------------------------------------
+    def set_scene(self, *args, **kwargs) -> None:
+        with self._lock:
+            self.plant.set_scene(*args, **kwargs)
+            self._latch(self.plant._last_cmd)
+
+    def settle(self, seconds: float) -> None:
+        with self._lock:
+            self.plant.settle(seconds)
+
+    def set_place_point(self, place_pos: np.ndarray) -> None:
+        with self._lock:
+            self.plant.set_place_point(place_pos)
+
+    def objects(self) -> dict[str, np.ndarray]:
+        """Privileged object positions from the plant: the stand-in for a perception module."""
+        with self._lock:
+            return self.plant.read(self.t, self.period).objects
+
+    # -- the drives -----------------------------------------------------------------------------
+    def _latch(self, cmd: JointCommand) -> None:
+        self.target = {n: float(cmd.joint_pos[i]) for i, n in enumerate(self.joint_nodes)}
+        self.target[self.gripper_node] = float(cmd.gripper)
+
+    def _latch_measured(self) -> None:
+        self._latch(self.plant._measured_command())
+
+    def _send(self, arbitration_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        self.frames_out += 1
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            self.frames_in += 1
+            with self._lock:
+                self._handle(msg)
+
+    def _handle(self, msg: can.Message) -> None:
+        kind, node = w.kind_of(msg.arbitration_id)
+        if kind == "nmt":
+            command, target = msg.data[0], msg.data[1]
+            for n in self.nodes:
+                if target in (0, n):
+                    self._nmt(n, command)
+        elif kind == "rpdo1" and node in self.state:
+            if self.state[node] != w.STATE_OPERATIONAL:
+                return  # PDOs are only processed in OPERATIONAL (CiA 301)
+            target, _ = w.decode_rpdo1(msg.data)
+            lo, hi = self.range[node]
+            if not lo - 1e-6 <= target <= hi + 1e-6:
+                self._send(*w.emcy(node, w.EMCY_TARGET_OUT_OF_RANGE))
+                return  # the drive keeps its previous target
+            self.target[node] = target
+        elif kind == "time":
+            self.master_t = w.decode_time(msg.data)
+        elif kind == "sync":
+            if all(self.state[n] == w.STATE_OPERATIONAL for n in self.nodes):
+                self._on_sync()
+
+    def _nmt(self, n: int, command: int) -> None:
+        if command == w.NMT_START:
+            self.state[n] = w.STATE_OPERATIONAL
+        elif command == w.NMT_STOP:
+            self.state[n] = w.STATE_STOPPED
+        elif command == w.NMT_PRE_OPERATIONAL:
+            self.state[n] = w.STATE_PRE_OPERATIONAL
+        elif command in (w.NMT_RESET_NODE, w.NMT_RESET_COMMUNICATION):
+            self.state[n] = w.STATE_PRE_OPERATIONAL
+            self._send(*w.heartbeat(n, w.STATE_BOOTUP))
+            return
+        else:
+            return
+        self._send(*w.heartbeat(n, self.state[n]))
+
+    def _on_sync(self) -> None:
+        q = np.array([self.target[n] for n in self.joint_nodes])
+        cmd = JointCommand(q, self.target[self.gripper_node])
+        for _ in range(max(0, int(round((self.master_t - self.t) / self.period)))):
+            self.plant.write(self.t, self.period, cmd)
+            self.t += self.period
+        p = self.plant
+        s = p.read(self.t, self.period)
+        g_vel = float(p.data.qvel[p.finger_vadr].mean())
+        self.syncs += 1
+        silent = self.silent if self.syncs > self.silent_from_sync else set()
+        for i, n in enumerate(self.joint_nodes):
+            if n not in silent:
+                self._send(*w.tpdo1(n, float(s.joint_pos[i]), float(s.joint_vel[i])))
+        if self.gripper_node not in silent:
+            self._send(*w.tpdo1(self.gripper_node, s.gripper, g_vel))

@@ -1,0 +1,236 @@
+"""The CAN-bus joint-drive backend over a real python-can bus (the in-process ``virtual`` interface),
+answered by the simulated drive chain (MuJoCo plant), plus wire-format and fault tests."""
+
+import dataclasses
+import itertools
+import subprocess
+import sys
+
+import can
+import numpy as np
+import pytest
+
+from vias.runtime.backends import BackendError, JointCommand, make_backend
+from vias.runtime.backends import can_wire as w
+from vias.runtime.backends.can_drives import CanDrives
+from vias.runtime.config import REPO_ROOT, ProfileError, load_profile
+from vias.runtime.recorder import read_scalars
+
+_channels = itertools.count()
+
+
+def can_profile(**options):
+    """ned_can_sim on a channel of its own (virtual buses are shared by name within a process)."""
+    prof = load_profile("ned_can_sim")
+    opts = {**prof.backend.options, "channel": f"vias-test-{next(_channels)}", **options}
+    return dataclasses.replace(prof, backend=dataclasses.replace(prof.backend, options=opts))
+
+
+@pytest.fixture
+def drives():
+    b = make_backend(can_profile())
+    b.connect()
+    b.activate(0)
+    yield b
+    b.disconnect()
+
+
+def sniffer(backend):
+    return can.Bus(interface="virtual", channel=backend.opts.channel, receive_own_messages=False)
+
+
+def drain(bus):
+    frames = []
+    while (m := bus.recv(timeout=0.2)) is not None:
+        frames.append(m)
+    return frames
+
+
+# -- the wire ---------------------------------------------------------------------------------
+def test_wire_frames_round_trip_and_reject_what_does_not_fit():
+    i, d = w.rpdo1(3, -1.2345678)
+    assert i == 0x203 and len(d) == 6
+    t, cw = w.decode_rpdo1(d)
+    assert abs(t + 1.2345678) <= 0.5e-6 and cw == w.CONTROLWORD_ENABLE_OPERATION
+    i, d = w.tpdo1(7, 0.0125, -0.5)
+    assert i == 0x187 and w.decode_tpdo1(d) == (0.0125, -0.5)
+    i, d = w.time_of_day(86_400.0 + 4.64)
+    assert i == w.TIME_ID and w.decode_time(d) == pytest.approx(86_404.64)
+    assert w.decode_emcy(w.emcy(2, w.EMCY_TARGET_OUT_OF_RANGE)[1])[0] == 0x6320
+    assert [w.kind_of(x) for x in (0x000, 0x080, 0x082, 0x100, 0x185, 0x206, 0x701)] == [
+        ("nmt", 0), ("sync", 0), ("emcy", 2), ("time", 0), ("tpdo1", 5), ("rpdo1", 6), ("heartbeat", 1)]
+    assert [w.next_sync_counter(c) for c in (0, 1, 239, 240)] == [1, 2, 240, 1]
+    with pytest.raises(w.WireError, match="does not fit"):
+        w.to_wire(3000.0)
+    with pytest.raises(w.WireError, match="8 bytes"):
+        w.decode_tpdo1(b"\x00" * 6)
+
+
+# -- lifecycle and the frames on the bus --------------------------------------------------------
+def test_lifecycle_boot_up_operational_and_clipped_quantised_write():
+    b = make_backend(can_profile())
+    assert b.simulated is False and not b.is_connected
+    assert b.observation_features["joint_pos"].shape == (6,)  # readable before connect
+    b.connect()
+    assert b.peer.state == {n: w.STATE_PRE_OPERATIONAL for n in range(1, 8)}  # reset-communication -> boot-up
+    b.activate(0)
+    assert set(b.peer.state.values()) == {w.STATE_OPERATIONAL}
+    s = b.read(0.0, 0.04)
+    assert s.joint_pos.shape == (6,) and np.all(np.isfinite(s.joint_pos))
+    applied = b.write(0.0, 0.04, JointCommand(np.array([10.0, -10.0, 0.1234567891, 0.0, 0.0, 0.0]), 0.5))
+    lo, hi = b.arm_range[:, 0], b.arm_range[:, 1]
+    assert applied.joint_pos[0] == pytest.approx(hi[0], abs=1e-6) and applied.joint_pos[1] == pytest.approx(lo[1], abs=1e-6)
+    assert applied.joint_pos[2] == 0.123457  # what the drive received: micro-radians
+    assert applied.gripper == 0.02
+    peer = b.peer
+    b.disconnect()
+    assert not b.is_connected and b.peer is None and not peer._thread.is_alive()
+    assert set(peer.state.values()) == {w.STATE_PRE_OPERATIONAL}  # deactivate -> NMT pre-operational
+
+
+def test_one_tick_is_rpdos_then_time_sync_then_a_tpdo_from_every_node(drives):
+    bus = sniffer(drives)
+    try:
+        q = drives.read(0.0, 0.04).joint_pos + 0.01
+        drain(bus)
+        applied = drives.write(0.0, 0.04, JointCommand(q, 0.015))
+        s = drives.read(0.04, 0.04)
+        frames = drain(bus)
+    finally:
+        bus.shutdown()
+    kinds = [w.kind_of(m.arbitration_id) for m in frames]
+    assert kinds[:7] == [("rpdo1", n) for n in range(1, 8)]
+    assert kinds[7:9] == [("time", 0), ("sync", 0)]
+    assert sorted(kinds[9:]) == [("tpdo1", n) for n in range(1, 8)]
+    targets = [w.decode_rpdo1(m.data)[0] for m in frames[:7]]
+    np.testing.assert_array_equal(targets, [*applied.joint_pos, applied.gripper])
+    assert w.decode_time(frames[7].data) == pytest.approx(0.04)
+    by_node = {w.kind_of(m.arbitration_id)[1]: w.decode_tpdo1(m.data) for m in frames[9:]}
+    np.testing.assert_array_equal([by_node[n][0] for n in range(1, 7)], s.joint_pos)  # the state is what crossed the bus
+
+
+def test_a_sample_at_the_same_loop_time_moves_nothing(drives):
+    q = drives.read(0.0, 0.04).joint_pos
+    drives.write(0.0, 0.04, JointCommand(q + 0.05, 0.02))
+    a = drives.read(0.04, 0.04)
+    b = drives.read(0.04, 0.04)  # e.g. the cell starting a task: sampled again, no time passed
+    c = drives.read(0.08, 0.04)
+    np.testing.assert_array_equal(a.joint_pos, b.joint_pos)
+    assert np.max(np.abs(c.joint_pos - b.joint_pos)) > 1e-4  # one period later it has moved on
+
+
+def test_the_bus_path_matches_the_twin_open_loop():
+    """The same scene and command sequence, once on the twin and once through the bus to the
+    simulated drives (whose plant is the twin): only the wire's micro-unit rounding differs."""
+    prof = can_profile()
+    twin = make_backend(dataclasses.replace(prof, backend=dataclasses.replace(prof.backend, type="mujoco", options={})))
+    bus = make_backend(prof)
+    q0 = np.array([0.0, -0.35, -0.55, 0.0, -0.65, 0.0])
+    for b in (twin, bus):
+        b.connect()
+        b.activate(0)
+        b.set_scene(q0, 0.02, np.array([0.25, 0.0, 0.0125]), np.array([0.22, 0.15, 0.0005]))
+    try:
+        err = 0.0
+        for k in range(50):  # 2 s of a slow joint-space chirp and a gripper close
+            q = q0 + 0.3 * np.sin(0.5 * k * 0.04 * np.arange(1, 7))
+            g = 0.02 if k < 25 else 0.0
+            for b in (twin, bus):
+                b.write(k * 0.04, 0.04, JointCommand(q, g))
+            st, sb = twin.read((k + 1) * 0.04, 0.04), bus.read((k + 1) * 0.04, 0.04)
+            err = max(err, float(np.max(np.abs(st.joint_pos - sb.joint_pos))))
+            assert abs(st.gripper - sb.gripper) <= 1e-6
+        # the commands are rounded to <= 0.5 urad and the measurements to <= 0.5 urad; measured 8.2e-7
+        assert err < 2e-6, err
+        assert err > 0.0  # and they are not the same object: the bus path did round
+    finally:
+        twin.disconnect()
+        bus.disconnect()
+
+
+# -- faults -----------------------------------------------------------------------------------
+def test_a_drive_that_does_not_answer_sync_is_named():
+    b = CanDrives(can_profile(sync_timeout_ms=30.0), silent_nodes=(3,))
+    b.connect()
+    b.activate(0)
+    try:
+        with pytest.raises(BackendError, match=r"no TPDO1 after SYNC 1 from node\(s\) 3 \(joint_3\) within 30 ms"):
+            b.read(0.0, 0.04)
+    finally:
+        b.disconnect()
+
+
+def test_an_emcy_from_a_drive_stops_with_its_meaning(drives):
+    bus = sniffer(drives)
+    try:
+        i, d = w.rpdo1(2, 9.0)  # beyond joint_2's range: a drive refuses it (the backend itself would have clipped)
+        bus.send(can.Message(arbitration_id=i, data=d, is_extended_id=False))
+        with pytest.raises(BackendError, match=r"node 2 \(joint_2\) sent EMCY 0x6320 \(target outside the drive's range\)"):
+            for k in range(3):  # the EMCY is there by the next read at the latest; never silently drained
+                drives.read(0.04 * k, 0.04)
+    finally:
+        bus.shutdown()
+
+
+def test_no_drives_on_the_bus_is_one_clear_line(tmp_path):
+    prof = tmp_path / "can_hw.toml"
+    prof.write_text('extends = "ned_can_sim"\n[backend.options]\ndrives = "hardware"\nperception = "static"\n'
+                    'channel = "vias-test-nobody"\nboot_timeout_ms = 100.0\n')
+    r = subprocess.run([sys.executable, "-m", "vias.runtime.cli", "--profile", str(prof), "--no-log"],
+                       capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1] == ("vias-runtime: error: CAN virtual:vias-test-nobody: no boot-up from node(s) 1 (joint_1), 2 (joint_2), "
+                         "3 (joint_3), 4 (joint_4), 5 (joint_5), 6 (joint_6), 7 (gripper) within 100 ms")
+
+
+@pytest.mark.parametrize(
+    "options, needle",
+    [
+        ({"bogus": 1}, "unknown field 'backend.options.bogus'"),
+        ({"drives": "maybe"}, "'backend.options.drives' must be one of hardware, simulated"),
+        ({"drives": "hardware", "perception": "simulated"}, "perception' = 'simulated' needs drives = 'simulated'"),
+        ({"joint_nodes": [1, 2, 3, 4, 5, 7]}, "must be distinct node ids"),
+        ({"sync_timeout_ms": "fast"}, "'backend.options.sync_timeout_ms' must be a number"),
+    ],
+)
+def test_bad_options_fail_before_any_bus_is_opened(options, needle):
+    with pytest.raises(ProfileError, match=needle.replace("(", r"\(").replace(")", r"\)")) as e:
+        make_backend(can_profile(**options))
+    assert "\n" not in str(e.value) and "ned_can_sim.toml" in str(e.value)
+
+
+# -- the runtime over the bus ---------------------------------------------------------------
+def _episode(tmp_path, name, profile=None, **run_kw):
+    from vias.runtime.loop import run
+
+    prof = profile or can_profile()
+    return run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / f"{name}.rrd"), **run_kw)
+
+
+def test_runtime_over_can_is_paced_deterministic_and_does_what_the_twin_does(tmp_path):
+    a = _episode(tmp_path, "a")
+    b = _episode(tmp_path, "b")
+    twin = _episode(tmp_path, "twin", load_profile("ned_sim"))
+    assert a.backend == "can" and a.backend_is_hw and a.ticks > 0
+    assert a.real_time_factor < 1.2  # paced to the monotonic clock, as on hardware (it cannot run faster)
+    assert isinstance(a.deadline_misses, int) and "deadline misses" in a.format()
+    for e in ("joints/position", "joints/command", "policy/action", "block/position"):
+        ta, va = read_scalars(tmp_path / "a.rrd", e)
+        tb, vb = read_scalars(tmp_path / "b.rrd", e)
+        np.testing.assert_array_equal(ta, tb)
+        np.testing.assert_array_equal(va, vb)  # lockstep drives: bit-identical through the bus
+    assert [(o.task, o.success, o.ticks) for o in a.outcomes] == [(o.task, o.success, o.ticks) for o in twin.outcomes]
+
+
+def test_a_drive_lost_mid_run_stops_the_loop_and_keeps_the_log(tmp_path, monkeypatch):
+    import vias.runtime.cell as cell_mod
+    from rerun.chunk import RrdReader
+
+    monkeypatch.setattr(cell_mod, "make_backend", lambda p: CanDrives(p, silent_nodes=(4,), silent_from_sync=20))
+    with pytest.raises(BackendError, match=r"node\(s\) 4 \(joint_4\)"):
+        _episode(tmp_path, "lost")
+    entities = {c.entity_path for c in RrdReader(str(tmp_path / "lost.rrd")).stream()}
+    assert "/events/error" in entities
+    ticks, q = read_scalars(tmp_path / "lost.rrd", "joints/position")
+    assert len(ticks) == 19 and np.all(np.isfinite(q))  # every tick before the loss, flushed at close
