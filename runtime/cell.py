@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 
 from .backends import make_backend
-from .backends.base import Backend, RobotState
+from .backends.base import Backend, BackendError, RobotState
 from .config import Profile
 from .controller import ArmController, Stopwatch, TickOutput
 from .kinematics import ArmKinematics
@@ -101,7 +101,7 @@ class NedCell:
         yaw = float(np.arctan2(init["block"][1], init["block"][0]))
         quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])  # block faces aligned with the fingers
         if not hasattr(self.backend, "set_scene"):
-            raise RuntimeError(f"backend '{self.backend.name}' cannot be reset to a task state")
+            raise BackendError(f"backend '{self.backend.name}' cannot reset the scene to a task state (a hardware cell has no software reset)")
         # a held block: fingers at the block's width, commanded closed, so they squeeze it
         self.backend.set_scene(init["joint_pos"], init["gripper"], init["block"], init["place"], quat,
                                gripper_command=0.0 if init["held"] else None)

@@ -234,3 +234,24 @@ def test_a_drive_lost_mid_run_stops_the_loop_and_keeps_the_log(tmp_path, monkeyp
     assert "/events/error" in entities
     ticks, q = read_scalars(tmp_path / "lost.rrd", "joints/position")
     assert len(ticks) == 19 and np.all(np.isfinite(q))  # every tick before the loss, flushed at close
+
+
+def test_real_drives_cannot_reset_the_scene_and_say_so(tmp_path):
+    """Drives already running on the bus (here the simulated chain, started on its own, as powered
+    drives would be) with drives = "hardware": the backend finds them, but a hardware cell has no
+    software scene reset, so the episode stops with one clear line instead of a traceback."""
+    from vias.runtime.backends.can_sim_drives import SimulatedDriveChain
+    from vias.runtime.loop import run
+
+    prof = can_profile(drives="hardware", perception="static")
+    chain = SimulatedDriveChain(prof, interface="virtual", channel=prof.backend.options["channel"],
+                                joint_nodes=[1, 2, 3, 4, 5, 6], gripper_node=7, period=0.04)
+    chain.start()
+    try:
+        b = make_backend(prof)
+        assert not hasattr(b, "set_scene")  # only the simulated chain offers a scene reset
+        with pytest.raises(BackendError, match="cannot reset the scene to a task state"):
+            run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "hw.rrd"))
+        assert chain.state == {n: w.STATE_PRE_OPERATIONAL for n in range(1, 8)}  # left disabled
+    finally:
+        chain.close()
