@@ -23,6 +23,7 @@ from .tasks import ned
 HOME_TCP = np.array([0.25, 0.0, 0.08])  # [m] Grab's start: above the block region, gripper down
 # Seed configuration for the home IK solve (elbow up, wrist down); refined once by IK at start-up.
 HOME_SEED = np.array([0.0, -0.35, -0.55, 0.0, -0.65, 0.0])
+HOME_TOL = 0.02  # [rad] homing is done when every joint is this close (Grab's sim starts vary by +-0.03)
 
 
 @dataclass
@@ -136,6 +137,23 @@ class NedCell:
         (px0, px1), (py0, py1) = ned.PLACE_REGION
         self.backend.set_place_point(np.array([rng.uniform(px0, px1), rng.uniform(py0, py1), 0.0005]))
         return self.begin("put")
+
+    def home(self, task: str, max_ticks: int):
+        """Move the arm to the home pose through the controller, gripper opening, objects left as
+        they are: how an episode starts on a cell that cannot be reset by software. Yields each
+        tick's :class:`StepResult`; stops at the home pose (every joint within ``HOME_TOL``, the
+        trajectory finished, the gripper open) or raises :class:`BackendError` after ``max_ticks``."""
+        self.task = task
+        self.state = self.backend.read(self.t, self.ctrl_dt)
+        self.ctrl.reset(self.state, self.ctrl.tick)
+        for _ in range(max_ticks):
+            res = self._advance(self.ctrl.move_tick(self.state, self.q_home, self.t))
+            yield res
+            err = float(np.max(np.abs(res.state.joint_pos - self.q_home)))
+            if err < HOME_TOL and res.tick.traj.duration == 0.0 and res.state.gripper > ned.GRIPPER_OPEN - 1e-3:
+                return
+        raise BackendError(f"homing: the arm is not at the home pose after {max_ticks} ticks "
+                           f"(largest joint error {err:.3f} rad, tolerance {HOME_TOL} rad)")
 
     def begin(self, task: str) -> np.ndarray:
         """Start ``task`` from whatever state the cell is in (e.g. Put right after Grab)."""

@@ -20,6 +20,7 @@ from typing import Any
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PROFILE_DIR = REPO_ROOT / "hw_profiles"
+TASK_STARTS = ("reset", "home")
 
 
 class ProfileError(ValueError):
@@ -81,6 +82,8 @@ class TaskConfig:
     max_ticks: int = 150  # per task episode
     seed: int = 0
     settle_ticks: int = 10  # between skills: hold the TCP and the gripper so the next skill starts at rest
+    start: str = "reset"  # episode start: "reset" (randomized scene, sim backends) | "home" (move the arm home, objects as they are)
+    home_ticks: int = 250  # "home": the most ticks homing may take before the run stops
 
 
 @dataclass(frozen=True)
@@ -204,6 +207,10 @@ def _semantic_checks(p: Profile, src: str) -> None:
         raise ProfileError(f"{src}: field 'limits.workspace_min' must be below limits.workspace_max")
     if not 0 < lim.joint_vel_scale <= 1:
         raise ProfileError(f"{src}: field 'limits.joint_vel_scale' must be in (0, 1]")
+    if p.task.start not in TASK_STARTS:
+        raise ProfileError(f"{src}: field 'task.start' must be one of {', '.join(TASK_STARTS)}, got {p.task.start!r}")
+    if p.task.home_ticks < 1:
+        raise ProfileError(f"{src}: field 'task.home_ticks' must be at least 1")
     for t in p.task.sequence:
         if t not in ("grab", "put"):
             raise ProfileError(f"{src}: field 'task.sequence' has unknown task {t!r} (known: grab, put)")

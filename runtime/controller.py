@@ -137,6 +137,30 @@ class ArmController:
     def hold(self) -> TrajectoryStep:
         return self.tg.step(self.tg.q)
 
+    def move_tick(self, state: RobotState, q_goal: np.ndarray, t: float) -> TickOutput:
+        """A tick toward a joint configuration with no policy (e.g. homing a hardware arm before an
+        episode): Ruckig toward ``q_goal`` within the limits, the set-point checked like any other,
+        the gripper rate-limited toward open."""
+        tick = self.tick
+        self.tick += 1
+        tcp_now = self.kin.tcp_position(state.joint_pos)
+        q_prev = self.tg.q.copy()
+        traj = self.tg.step(np.minimum(np.maximum(np.asarray(q_goal, float), self.kin.q_min), self.kin.q_max))
+        faults: list[FaultEvent] = []
+        if not traj.ok:
+            faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
+        kind, detail = check_setpoint(traj.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)
+        if kind is not None:
+            faults.append(self.faults.record(tick, t, kind, detail))
+            traj = self.hold()
+        self._gripper_toward(self.gripper_open)
+        return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
+
+    def _gripper_toward(self, goal: float) -> None:
+        """Rate-limited gripper set-point toward ``goal``."""
+        g_step = self.profile.limits.gripper_speed * self.ctrl_dt
+        self._gripper_cmd = float(self._gripper_cmd + min(max(goal - self._gripper_cmd, -g_step), g_step))
+
     def hold_tick(self, state: RobotState, t: float) -> TickOutput:
         """A tick with no policy action: come to rest at the current set-point, gripper as it is."""
         self.tick += 1
@@ -191,8 +215,6 @@ class ArmController:
             faults.append(self.faults.record(tick, t, kind, detail))
             traj = self.hold()
         # gripper: rate-limited toward open/closed
-        g_goal = self.gripper_closed if a[3] > 0 else self.gripper_open
-        g_step = self.profile.limits.gripper_speed * self.ctrl_dt
-        self._gripper_cmd = float(self._gripper_cmd + min(max(g_goal - self._gripper_cmd, -g_step), g_step))
+        self._gripper_toward(self.gripper_closed if a[3] > 0 else self.gripper_open)
         self.sw.lap("safety")
         return TickOutput(JointCommand(traj.q, self._gripper_cmd), target, tcp_now, ik, traj, faults, clamped)

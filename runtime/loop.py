@@ -24,6 +24,9 @@ from .recorder import RunRecorder
 from .tasks.ned import OBS_LAYOUT
 
 
+HOMING_ACTION = np.array([0.0, 0.0, 0.0, -1.0])  # logged as the action of a homing tick: no motion asked, gripper open
+
+
 @dataclass
 class TaskOutcome:
     episode: int
@@ -180,7 +183,22 @@ def run(
                         tick += 1
                         if pacer:
                             pacer.wait()
-                obs = cell.reset(task, rng) if ti == 0 else cell.begin(task)
+                if ti > 0:
+                    obs = cell.begin(task)
+                elif profile.task.start == "home":
+                    if recorder:
+                        recorder.log_event(tick, cell.t, "task", f"episode {ep}: homing the arm", level="INFO")
+                    for res in cell.home(task, profile.task.home_ticks):
+                        if recorder:
+                            recorder.log_tick(tick, cell.t, res.obs, HOMING_ACTION, res, -1)
+                            for ev in res.tick.faults:
+                                recorder.log_event(ev.tick, ev.t, ev.kind, ev.detail)
+                        tick += 1
+                        if pacer:
+                            pacer.wait()
+                    obs = cell.begin(task)
+                else:
+                    obs = cell.reset(task, rng)
                 if recorder:
                     recorder.log_event(tick, cell.t, "task", f"episode {ep}: start {task}", level="INFO")
                 success, k = False, 0

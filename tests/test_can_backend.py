@@ -255,3 +255,64 @@ def test_real_drives_cannot_reset_the_scene_and_say_so(tmp_path):
         assert chain.state == {n: w.STATE_PRE_OPERATIONAL for n in range(1, 8)}  # left disabled
     finally:
         chain.close()
+
+
+def _homing_profile(prof, **task):
+    return dataclasses.replace(prof, task=dataclasses.replace(prof.task, start="home", sequence=["grab"], **task))
+
+
+def test_homing_start_on_the_twin_moves_home_then_the_policy_grabs(tmp_path):
+    """task.start = "home": no scene reset; the arm is driven home through the controller (from the
+    model's zero pose here) and Grab runs from there on the block where it lies."""
+    from vias.runtime.cell import HOME_TOL, NedCell
+    from vias.runtime.loop import run
+
+    prof = _homing_profile(load_profile("ned_sim"))
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "home.rrd"))
+    q_home = NedCell(prof).q_home
+    _, q = read_scalars(tmp_path / "home.rrd", "joints/position")
+    grab_ticks = s.outcomes[0].ticks
+    homing = len(q) - grab_ticks
+    # one tick after the zero pose (gravity sag and the jerk-limited start: a few mrad), far from home
+    assert np.max(np.abs(q[0])) < 0.01 and np.max(np.abs(q[0] - q_home)) > 0.3
+    assert np.max(np.abs(q[homing - 1] - q_home)) < HOME_TOL  # and Grab began at home
+    assert s.outcomes[0].success and not s.faults
+
+
+def test_homing_over_the_bus_with_static_perception(tmp_path):
+    """drives = "hardware" (the simulated chain started on its own stands in for powered drives),
+    perception static, start = "home": the run homes and executes Grab through the bus. The static
+    perception never sees the block rise, so Grab cannot succeed: that needs a perception module."""
+    from vias.runtime.backends.can_sim_drives import SimulatedDriveChain
+    from vias.runtime.loop import run
+
+    prof = _homing_profile(can_profile(drives="hardware", perception="static"), max_ticks=15)
+    chain = SimulatedDriveChain(prof, interface="virtual", channel=prof.backend.options["channel"],
+                                joint_nodes=[1, 2, 3, 4, 5, 6], gripper_node=7, period=0.04)
+    chain.start()
+    try:
+        s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "hw_home.rrd"))
+        q_plant = chain.plant.data.qpos[chain.plant.arm_qadr].copy()
+    finally:
+        chain.close()
+    assert s.backend_is_hw and not s.outcomes[0].success and s.outcomes[0].ticks == 15
+    _, block = read_scalars(tmp_path / "hw_home.rrd", "block/position")
+    np.testing.assert_array_equal(block, np.tile([0.25, 0.0, 0.0125], (len(block), 1)))  # the static positions
+    _, q = read_scalars(tmp_path / "hw_home.rrd", "joints/position")
+    np.testing.assert_allclose(q[-1], q_plant, atol=1e-6)  # what was logged is the plant behind the bus, to the wire's rounding
+    assert np.max(np.abs(q_plant)) > 0.3  # which moved home from its zero pose
+
+
+def test_homing_that_cannot_arrive_stops_with_a_clear_error(tmp_path):
+    from vias.runtime.loop import run
+
+    prof = _homing_profile(load_profile("ned_sim"), home_ticks=3)
+    with pytest.raises(BackendError, match=r"homing: the arm is not at the home pose after 3 ticks"):
+        run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "nohome.rrd"))
+
+
+def test_task_start_is_validated(tmp_path):
+    p = tmp_path / "bad_start.toml"
+    p.write_text('extends = "ned_sim"\n[task]\nstart = "teleport"\n')
+    with pytest.raises(ProfileError, match=r"field 'task.start' must be one of reset, home, got 'teleport'"):
+        load_profile(str(p))
