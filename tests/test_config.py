@@ -22,7 +22,7 @@ def test_ned_sim_loads_by_name_and_by_path():
     assert a.n_substeps == 20
     assert a.backend.type == "mujoco"
     assert a.task.sequence == ["grab", "put"]
-    assert a == b or (a.robot == b.robot and a.limits == b.limits)
+    assert a == b
 
 
 @pytest.mark.parametrize(

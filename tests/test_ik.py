@@ -61,5 +61,8 @@ def test_fast_tcp_rotation_equals_the_reference_construction():
         R = c.tcp_rotation_for(p)
         np.testing.assert_allclose(R, tcp_down_rotation(float(np.arctan2(p[1], p[0])), c.approach_axis, c.heading_axis), atol=1e-12)
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        # independently of both constructions: approach axis straight down, heading radial at yaw
+        np.testing.assert_allclose(R @ c.approach_axis, [0.0, 0.0, -1.0], atol=1e-12)
+        np.testing.assert_allclose(R @ c.heading_axis, [np.cos(yaw), np.sin(yaw), 0.0], atol=1e-12)
         assert np.linalg.det(R) == pytest.approx(1.0)
         np.testing.assert_allclose(R @ c.approach_axis, [0, 0, -1], atol=1e-12)  # gripper points down

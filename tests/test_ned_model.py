@@ -401,14 +401,18 @@ def test_workspace_camera_renders(mj):
     mujoco.mj_resetData(model, data)
     data.qpos[qadr(model, ARM)] = HOME
     mujoco.mj_forward(model, data)
-    try:
-        renderer = mujoco.Renderer(model, height=240, width=320)
-    except Exception as exc:  # noqa: BLE001 - any GL/EGL initialisation failure
-        pytest.skip(f"OpenGL context could not be created (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {exc}")
+    # set-up installs the GL libraries for headless rendering, so a failure to create the context is a failure
+    renderer = mujoco.Renderer(model, height=240, width=320)
     try:
         renderer.update_scene(data, camera="workspace_cam")
-        img = renderer.render()
+        img = renderer.render().copy()
+        data.qpos[qadr(model, ARM)] = HOME + np.array([0.8, 0.0, 0.0, 0.0, 0.0, 0.0])  # swing the arm about its base
+        mujoco.mj_forward(model, data)
+        renderer.update_scene(data, camera="workspace_cam")
+        moved = renderer.render().copy()
     finally:
         renderer.close()
     assert img.shape == (240, 320, 3)
-    assert img.std() > 5
+    assert img.std() > 5  # not a blank frame
+    changed = np.any(np.abs(img.astype(int) - moved.astype(int)) > 30, axis=2)
+    assert 0.005 < changed.mean() < 0.5  # the camera sees the arm move (6.9 % of the pixels), not the whole scene

@@ -70,7 +70,7 @@ def test_metadata_records_command_seed_steps_and_success(two_runs):
         assert key in meta, key
     assert meta["vias.task"] == "grab" and meta["vias.seed"] == "0" and meta["vias.total_timesteps"] == "256"
     assert json.loads(meta["vias.obs_layout"]) == [list(x) for x in OBS_LAYOUT]
-    assert 0.0 <= float(meta["vias.eval_success_rate"]) <= 1.0
+    assert float(meta["vias.eval_success_rate"]) == pytest.approx(a["eval_success_rate"], abs=5e-4)  # written as %.3f
 
 
 def test_policy_validation_refuses_mismatches(two_runs, tmp_path):

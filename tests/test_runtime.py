@@ -13,7 +13,6 @@ from vias.runtime.config import PROFILE_DIR, REPO_ROOT, load_profile
 from vias.runtime.loop import load_policies, run
 from vias.runtime.recorder import read_scalars
 
-SHIPPED = all(load_profile(name).resolve(getattr(load_profile(name).policy, t)).exists() for name in ("ned_sim", "ned_sim_ppo") for t in ("grab", "put"))
 
 
 def cli(*args, timeout=600):
@@ -84,7 +83,7 @@ def test_nan_policy_is_held_logged_and_the_loop_survives(tiny_profile, tmp_path)
             return np.full(4, np.nan, np.float32) if calls["n"] % 3 == 0 else real["grab"](obs)
 
     s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "n.rrd"), policies={"grab": Flaky(), "put": real["put"]})
-    assert s.faults.get("nan_action", 0) >= 5
+    assert s.faults.get("nan_action", 0) == calls["n"] // 3 >= 10  # every third Grab action, each one a fault
     assert s.ticks >= 30
     from rerun.chunk import RrdReader
 
@@ -189,7 +188,6 @@ def test_pacer_counts_deadline_misses():
     assert p.misses >= 1 and len(p.lateness) == 5 and max(p.lateness) > 0.02
 
 
-@pytest.mark.skipif(not SHIPPED, reason="shipped policies not trained yet")
 def test_cli_ned_sim_with_shipped_policies_is_deterministic(tmp_path):
     outs = []
     for name in ("a", "b"):
@@ -210,7 +208,6 @@ def test_cli_ned_sim_with_shipped_policies_is_deterministic(tmp_path):
         np.testing.assert_array_equal(va, vb)
 
 
-@pytest.mark.skipif(not SHIPPED, reason="shipped policies not trained yet")
 def test_cli_ned_sim_ppo_runs_the_plain_ppo_policies(tmp_path):
     r = cli("--profile", "ned_sim_ppo", "--seed", "0", "--episodes", "1", "--rrd", str(tmp_path / "p.rrd"))
     assert r.returncode == 0, r.stderr

@@ -70,4 +70,5 @@ def test_setpoint_checks():
     kind, _ = check_setpoint(np.full(6, np.nan), q, 0.04, lo, hi, v)
     assert kind == "trajectory"
     a, kind, _ = validate_action(np.array([3.0, -3.0, 0.2, 0.0]), 4)
+    assert kind is None
     np.testing.assert_array_equal(a, [1.0, -1.0, 0.2, 0.0])

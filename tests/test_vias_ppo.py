@@ -163,7 +163,9 @@ def test_shape_gae_recomputes_advantages_from_the_shaped_value(tmp_path):
     assert hist["beta"] == pytest.approx(1.0)
     # the stored values are the shaped ones: (V + f_hat) / 2 with f_hat in the return range seen
     raw = np.stack([p[2] for p in cb.pending])  # V at query time, one row per step
-    assert raw.shape == v.shape and not np.allclose(raw, v)
+    f = np.stack([p[1].values for p in cb.pending]).astype(np.float64)
+    assert raw.shape == v.shape == f.shape
+    np.testing.assert_allclose(v, (raw + cb.lo + f * (cb.hi - cb.lo)) / 2.0, atol=1e-6)
     adv, last = np.zeros_like(v), 0.0
     for t in reversed(range(T)):  # GAE exactly as SB3 defines it, over the shaped values
         nonterm = 1.0 - (seen["dones"] if t == T - 1 else seen["starts"][t + 1])
@@ -173,6 +175,49 @@ def test_shape_gae_recomputes_advantages_from_the_shaped_value(tmp_path):
         adv[t] = last
     np.testing.assert_allclose(seen["adv"], adv, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(seen["ret"], adv + v, rtol=1e-5, atol=1e-5)
+
+
+def test_shaping_sets_the_value_targets_of_the_queried_steps_and_no_others(tmp_path):
+    """The default form: R' = (R + beta f_hat) / (1 + beta) at every queried step, f_hat = lo + f (hi - lo)
+    (the affine map onto the rollout's return range); the targets of the other steps are untouched."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vias.training import vias_ppo
+    from vias.training.ppo_ned import train as ppo_train
+
+    seen = {}
+
+    class Probe(BaseCallback):
+        def __init__(self, key):
+            super().__init__()
+            self.key = key
+
+        def _on_step(self):
+            return True
+
+        def _on_rollout_end(self):
+            if self.key not in seen:
+                seen[self.key] = self.model.rollout_buffer.returns.copy()
+                if self.key == "after":
+                    seen["pending"] = [(pos, res.values.astype(np.float64).copy()) for pos, res, _, _ in cb.pending]
+                    seen["progress"] = self.model._current_progress_remaining
+
+    args = Args(task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
+                progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-noisy", every_m=3, beta0=2.0, rerun=False)
+    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
+    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
+    ppo_train(args, algo_name="vias_ppo", callbacks=[Probe("before"), cb, Probe("after")])
+    before, after = seen["before"], seen["after"]
+    beta = linear_beta(args)(seen["progress"])
+    assert beta > 1.0
+    lo, hi = np.percentile(before, 5), np.percentile(before, 95)  # the first rollout: no running average yet
+    assert cb.history[0]["beta"] == pytest.approx(beta)
+    queried = np.zeros(before.shape[0], bool)
+    for pos, f in seen["pending"]:
+        np.testing.assert_allclose(after[pos], (before[pos] + beta * (lo + f * (hi - lo))) / (1 + beta), rtol=1e-6, atol=1e-6)
+        queried[pos] = True
+    assert queried.sum() == 128 // 3  # steps 3, 6, ..., 126 of the first rollout
+    np.testing.assert_array_equal(after[~queried], before[~queried])
 
 
 def test_f_calibration_is_monotone_and_recovers_a_nonlinear_mean_return():

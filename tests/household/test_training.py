@@ -30,7 +30,8 @@ def test_same_seed_same_weights_different_seed_different():
     for k in sa:
         assert torch.equal(sa[k], sb[k]), k
     assert any(not torch.equal(sa[k], sc[k]) for k in sa)
-    assert a["curve"] == b["curve"] or [r["success_rate"] for r in a["curve"]] == [r["success_rate"] for r in b["curve"]]
+    strip = lambda curve: [{k: v for k, v in r.items() if k != "wall_s"} for r in curve]  # noqa: E731 - wall time is not deterministic
+    assert len(a["curve"]) > 0 and strip(a["curve"]) == strip(b["curve"])
 
 
 @pytest.mark.parametrize("agent", AGENTS)
@@ -83,6 +84,7 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
     again = json.loads((vias_run / "result.json").read_text())
     assert again["critic_stats"]["backend_calls"] == 0
     assert again["critic_stats"]["cache_hits"] == again["critic_stats"]["queries"] > 0
+    assert len(again["curve"]) == len(first["curve"]) > 0
     assert again["curve"] == [dict(r, wall_s=s["wall_s"]) for r, s in zip(first["curve"], again["curve"])]
     # LLM-as-policy on the same grid: simulated choosers and the VIAS run's policy, same episodes
     p4 = _cli("llm-policy", "--out", str(tmp_path / "res"), "--seeds", "1", "--tasks", "setup_table",

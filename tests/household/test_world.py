@@ -211,7 +211,7 @@ def test_env_mask_matches_world_and_obs_in_space(task):
         assert np.array_equal(obs["tokens"], env.tokenizer.encode(env.render()))  # fast path == text path
         valid = np.flatnonzero(obs["action_mask"])
         obs, r, term, trunc, _ = env.step(int(valid[rng.integers(len(valid))]))
-        assert r >= 0 if env.subgoal_reward == 0 else True
+        assert env.subgoal_reward == 0 and r == (1.0 if term else 0.0)  # the sparse default: 1 on success only
         if term or trunc:
             obs, _ = env.reset()
 
