@@ -71,8 +71,14 @@ def test_lifecycle_boot_up_operational_and_clipped_quantised_write():
     b = make_backend(can_profile())
     assert b.simulated is False and not b.is_connected
     assert b.observation_features["joint_pos"].shape == (6,)  # readable before connect
-    b.connect()
-    assert b.peer.state == {n: w.STATE_PRE_OPERATIONAL for n in range(1, 8)}  # reset-communication -> boot-up
+    bus = sniffer(b)
+    try:
+        b.connect()
+        frames = [(m.arbitration_id, bytes(m.data)) for m in drain(bus)]
+    finally:
+        bus.shutdown()
+    reset = frames.index((w.NMT_ID, bytes([w.NMT_RESET_COMMUNICATION, 0])))  # after the power-on boot-ups
+    assert sorted(frames[reset + 1:]) == [(0x700 + n, b"\x00") for n in range(1, 8)]  # every node boots up again
     b.activate(0)
     assert set(b.peer.state.values()) == {w.STATE_OPERATIONAL}
     s = b.read(0.0, 0.04)
@@ -160,14 +166,42 @@ def test_a_drive_that_does_not_answer_sync_is_named():
         b.disconnect()
 
 
-def test_an_emcy_from_a_drive_stops_with_its_meaning(drives):
+def test_an_emcy_from_a_drive_stops_with_its_meaning_until_reactivated(drives):
     bus = sniffer(drives)
     try:
         i, d = w.rpdo1(2, 9.0)  # beyond joint_2's range: a drive refuses it (the backend itself would have clipped)
         bus.send(can.Message(arbitration_id=i, data=d, is_extended_id=False))
-        with pytest.raises(BackendError, match=r"node 2 \(joint_2\) sent EMCY 0x6320 \(target outside the drive's range\)"):
+        msg = r"node 2 \(joint_2\) sent EMCY 0x6320 \(target outside the drive's range\)"
+        with pytest.raises(BackendError, match=msg):
             for k in range(3):  # the EMCY is there by the next read at the latest; never silently drained
                 drives.read(0.04 * k, 0.04)
+        with pytest.raises(BackendError, match=msg):  # remembered: no command goes out to a faulted chain
+            drives.write(0.12, 0.04, JointCommand(np.zeros(6), 0.02))
+        with pytest.raises(BackendError, match=msg):
+            drives.read(0.12, 0.04)
+        drives.deactivate()
+        drives.activate(0)
+        assert drives.read(0.12, 0.04).joint_pos.shape == (6,)
+    finally:
+        bus.shutdown()
+
+
+def test_emcy_no_error_error_frames_and_bad_frames(drives):
+    bus = sniffer(drives)
+    try:
+        bus.send(can.Message(arbitration_id=0x082, data=w.emcy(2, w.EMCY_NO_ERROR)[1], is_extended_id=False))  # "fault cleared"
+        bus.send(can.Message(arbitration_id=0x084, is_error_frame=True, data=b"\x00" * 8, is_extended_id=False))  # a bus error, not node 4
+        bus.send(can.Message(arbitration_id=0x182, data=b"\x00", is_remote_frame=True, is_extended_id=False))
+        assert drives.read(0.0, 0.04).joint_pos.shape == (6,)  # none of those is a drive fault
+        bus.send(can.Message(arbitration_id=0x205, data=b"\x00\x00", is_extended_id=False))  # an RPDO1 of the wrong length
+        with pytest.raises(BackendError, match=r"node 5 \(joint_5\) sent EMCY 0x8210 \(PDO not processed: length error\)"):
+            for k in range(3):
+                drives.read(0.04 * k, 0.04)
+        assert drives.peer.errors == []  # the drive refused the frame and served on
+        bus.send(can.Message(arbitration_id=0x083, data=b"\x01\x02", is_extended_id=False))  # a 2-byte EMCY does not decode
+        drives._fault = None
+        with pytest.raises(BackendError, match=r"bad frame 0x083 from node 3 \(joint_3\): EMCY must carry 8 bytes"):
+            drives.read(0.04, 0.04)
     finally:
         bus.shutdown()
 
@@ -182,6 +216,13 @@ def test_no_drives_on_the_bus_is_one_clear_line(tmp_path):
     lines = r.stderr.strip().splitlines()
     assert lines[-1] == ("vias-runtime: error: CAN virtual:vias-test-nobody: no boot-up from node(s) 1 (joint_1), 2 (joint_2), "
                          "3 (joint_3), 4 (joint_4), 5 (joint_5), 6 (joint_6), 7 (gripper) within 100 ms")
+
+
+def test_the_can_backend_needs_a_whole_millisecond_period():
+    prof = can_profile()
+    prof = dataclasses.replace(prof, rates=dataclasses.replace(prof.rates, ctrl_dt=0.0405, sim_dt=0.0005))
+    with pytest.raises(ProfileError, match=r"'rates.ctrl_dt' must be a whole number of milliseconds"):
+        make_backend(prof)
 
 
 @pytest.mark.parametrize(
@@ -227,9 +268,15 @@ def test_a_drive_lost_mid_run_stops_the_loop_and_keeps_the_log(tmp_path, monkeyp
     import vias.runtime.cell as cell_mod
     from rerun.chunk import RrdReader
 
+    from vias.runtime.backends.can_sim_drives import SimulatedDriveChain
+
+    left_in = []
+    close = SimulatedDriveChain.close
+    monkeypatch.setattr(SimulatedDriveChain, "close", lambda self: (left_in.append(dict(self.state)), close(self)))
     monkeypatch.setattr(cell_mod, "make_backend", lambda p: CanDrives(p, silent_nodes=(4,), silent_from_sync=20))
     with pytest.raises(BackendError, match=r"node\(s\) 4 \(joint_4\)"):
         _episode(tmp_path, "lost")
+    assert left_in == [{n: w.STATE_PRE_OPERATIONAL for n in range(1, 8)}]  # the drives were taken out of OPERATIONAL
     entities = {c.entity_path for c in RrdReader(str(tmp_path / "lost.rrd")).stream()}
     assert "/events/error" in entities
     ticks, q = read_scalars(tmp_path / "lost.rrd", "joints/position")
@@ -286,6 +333,8 @@ def test_homing_over_the_bus_with_static_perception(tmp_path):
     from vias.runtime.backends.can_sim_drives import SimulatedDriveChain
     from vias.runtime.loop import run
 
+    from vias.runtime.cell import HOME_TOL, NedCell
+
     prof = _homing_profile(can_profile(drives="hardware", perception="static"), max_ticks=15)
     chain = SimulatedDriveChain(prof, interface="virtual", channel=prof.backend.options["channel"],
                                 joint_nodes=[1, 2, 3, 4, 5, 6], gripper_node=7, period=0.04)
@@ -293,9 +342,13 @@ def test_homing_over_the_bus_with_static_perception(tmp_path):
     try:
         s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "hw_home.rrd"))
         q_plant = chain.plant.data.qpos[chain.plant.arm_qadr].copy()
+        again = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "hw_home2.rrd"))  # the same drives, a new run from t = 0
     finally:
         chain.close()
     assert s.backend_is_hw and not s.outcomes[0].success and s.outcomes[0].ticks == 15
+    assert again.outcomes[0].ticks == 15 and again.ticks > 15  # it homed again (the drives follow the new run's time) and ran Grab
+    _, q = read_scalars(tmp_path / "hw_home.rrd", "joints/position")
+    assert np.max(np.abs(q[len(q) - 15 - 1] - NedCell(prof).q_home)) < HOME_TOL  # Grab began at home
     _, block = read_scalars(tmp_path / "hw_home.rrd", "block/position")
     np.testing.assert_array_equal(block, np.tile([0.25, 0.0, 0.0125], (len(block), 1)))  # the static positions
     _, q = read_scalars(tmp_path / "hw_home.rrd", "joints/position")

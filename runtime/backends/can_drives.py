@@ -8,12 +8,16 @@ heartbeat) as the bus master. The lifecycle maps onto the drives' NMT states::
     read        TIME (the loop time) and SYNC, then one TPDO1 (position, velocity) from every node
                 within sync_timeout_ms
     write       clip to the model's joint limits; one RPDO1 (target) per node; returns what was sent
-    deactivate  hold the measured position; NMT pre-operational, confirmed by every node's heartbeat
+    deactivate  NMT pre-operational, confirmed by every node's heartbeat (best effort): the drives
+                stop exchanging PDOs and keep their last target; their power stage is not
+                switched off (the CiA 402 state machine is not implemented, see can_wire)
     disconnect  shut the bus down
 
-A node that does not answer in time, or an EMCY from any drive, raises :class:`BackendError` with
-the node and the reason: the loop then records the error, flushes and closes the Rerun log and
-stops (a drive off the bus is not something to keep commanding through).
+A node that does not answer in time, an EMCY from any drive (other than 0x0000, "no error"), or a
+frame that does not decode raises :class:`BackendError` with the node and the reason: the loop then
+records the error, flushes and closes the Rerun log and stops (a drive off the bus is not something
+to keep commanding through). An EMCY is remembered: read and write keep raising it until the next
+activate. CAN error frames, remote frames and 29-bit frames are not drive traffic and are skipped.
 
 ``backend.options`` (typed, validated with the profile's own rules) choose the bus and the nodes.
 ``drives = "simulated"`` starts :class:`.can_sim_drives.SimulatedDriveChain` on the same bus (the
@@ -71,6 +75,9 @@ def parse_options(profile) -> CanOptions:
         raise ProfileError(f"{src}: field 'backend.options.perception' = 'simulated' needs drives = 'simulated'")
     if o.sync_timeout_ms <= 0 or o.boot_timeout_ms <= 0:
         raise ProfileError(f"{src}: field 'backend.options.sync_timeout_ms'/'boot_timeout_ms' must be positive")
+    ms = profile.rates.ctrl_dt * 1000.0
+    if abs(ms - round(ms)) > 1e-9 or round(ms) < 1:
+        raise ProfileError(f"{src}: field 'rates.ctrl_dt' must be a whole number of milliseconds for the CAN backend (TIME frames carry ms)")
     return o
 
 
@@ -85,6 +92,7 @@ class CanDrives(Backend):
         self.bus: can.BusABC | None = None
         self.peer = None
         self._sync_counter = 0
+        self._fault: str | None = None  # the last EMCY, raised again by read/write until the next activate
         self.frames_out = self.frames_in = 0
 
     # -- naming ---------------------------------------------------------------------------------
@@ -112,36 +120,62 @@ class CanDrives(Backend):
             raise BackendError(f"CAN send on {self.where} failed: {e}") from None
         self.frames_out += 1
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        """The next drive frame (error, remote and 29-bit frames skipped), or None at the timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+            except can.CanError as e:
+                raise BackendError(f"CAN receive on {self.where} failed: {e}") from None
+            if msg is None:
+                return None
+            self.frames_in += 1
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                continue
+            self._raise_on_emcy(msg)
+            return msg
+
     def _drain(self) -> None:
         """Discard what arrived since the last exchange, except that an EMCY still stops the run."""
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
-            self.frames_in += 1
-            self._raise_on_emcy(msg)
+        while self._recv(0.0) is not None:
+            pass
 
     def _raise_on_emcy(self, msg: can.Message) -> None:
         k, node = w.kind_of(msg.arbitration_id)
         if k == "emcy" and node in self._all_nodes:
-            code, _ = w.decode_emcy(msg.data)
-            raise BackendError(f"CAN {self.where}: node {node} ({self._node_name(node)}) sent EMCY "
-                               f"0x{code:04X} ({w.EMCY_MEANING.get(code, 'unknown error')})")
+            code, _ = self._decode(w.decode_emcy, msg, node)
+            if code == w.EMCY_NO_ERROR:
+                return  # a drive reporting that its fault cleared
+            self._fault = (f"CAN {self.where}: node {node} ({self._node_name(node)}) sent EMCY "
+                           f"0x{code:04X} ({w.EMCY_MEANING.get(code, 'unknown error')})")
+            raise BackendError(self._fault)
 
-    def _collect(self, want: set[int], kind: str, timeout_s: float, what: str, accept=lambda data: True) -> dict[int, bytes]:
+    def _decode(self, fn, msg: can.Message, node: int):
+        try:
+            return fn(msg.data)
+        except w.WireError as e:
+            raise BackendError(f"CAN {self.where}: bad frame 0x{msg.arbitration_id:03X} from node {node} "
+                               f"({self._node_name(node)}): {e}") from None
+
+    def _collect(self, want: set[int], kind: str, timeout_s: float, what: str, accept=lambda data: True) -> dict[int, can.Message]:
         """Frames of ``kind`` from the nodes in ``want``, until all arrived or the timeout."""
         got: dict[int, bytes] = {}
         deadline = time.monotonic() + timeout_s
         while len(got) < len(want):
-            left = deadline - time.monotonic()
-            msg = self.bus.recv(timeout=max(0.0, left)) if left > 0 else None
+            msg = self._recv(deadline - time.monotonic())
             if msg is None:
                 missing = sorted(want - set(got))
                 names = ", ".join(f"{n} ({self._node_name(n)})" for n in missing)
                 raise BackendError(f"CAN {self.where}: no {what} from node(s) {names} within {timeout_s * 1e3:.0f} ms")
-            self.frames_in += 1
-            self._raise_on_emcy(msg)
             k, node = w.kind_of(msg.arbitration_id)
             if k == kind and node in want and accept(bytes(msg.data)):
-                got[node] = bytes(msg.data)
+                got[node] = msg
         return got
+
+    def _check_fault(self) -> None:
+        if self._fault is not None:
+            raise BackendError(self._fault)
 
     # -- lifecycle ------------------------------------------------------------------------------
     def _connect(self) -> None:
@@ -172,16 +206,14 @@ class CanDrives(Backend):
         self._last_cmd: JointCommand | None = None
 
     def _activate(self, seed: int | None) -> None:
+        self._fault = None
         self._drain()
         self._send(*w.nmt(w.NMT_START))
         self._collect(set(self._all_nodes), "heartbeat", self.opts.boot_timeout_ms / 1e3, "OPERATIONAL heartbeat",
                       accept=lambda d: len(d) == 1 and d[0] == w.STATE_OPERATIONAL)
 
     def _deactivate(self) -> None:
-        try:
-            if self._last_cmd is not None:
-                s = self._read(0.0, self.profile.rates.ctrl_dt)
-                self._write(0.0, 0.0, JointCommand(s.joint_pos, s.gripper))  # hold where the arm is
+        try:  # best effort, also after a fault: the drives must leave OPERATIONAL whatever happened before
             self._send(*w.nmt(w.NMT_PRE_OPERATIONAL))
             self._collect(set(self._all_nodes), "heartbeat", self.opts.boot_timeout_ms / 1e3, "PRE-OPERATIONAL heartbeat",
                           accept=lambda d: len(d) == 1 and d[0] == w.STATE_PRE_OPERATIONAL)
@@ -192,12 +224,14 @@ class CanDrives(Backend):
         self._shutdown()
 
     def _shutdown(self) -> None:
-        if self.peer is not None:
-            self.peer.close()
+        try:
+            if self.peer is not None:
+                self.peer.close()
+        finally:
             self.peer = None
-        if self.bus is not None:
-            self.bus.shutdown()
-            self.bus = None
+            if self.bus is not None:
+                self.bus.shutdown()
+                self.bus = None
 
     # -- read / write -------------------------------------------------------------------------
     def _objects(self) -> dict[str, np.ndarray]:
@@ -207,12 +241,13 @@ class CanDrives(Backend):
 
     def _read(self, t: float, dt: float) -> RobotState:
         o = self.opts
+        self._check_fault()
         self._drain()  # nothing from an earlier period may be taken for this one
         self._sync_counter = w.next_sync_counter(self._sync_counter)
         self._send(*w.time_of_day(max(0.0, t)))
         self._send(*w.sync(self._sync_counter))
         frames = self._collect(set(self._all_nodes), "tpdo1", o.sync_timeout_ms / 1e3, f"TPDO1 after SYNC {self._sync_counter}")
-        pos_vel = {n: w.decode_tpdo1(d) for n, d in frames.items()}
+        pos_vel = {n: self._decode(w.decode_tpdo1, m, n) for n, m in frames.items()}
         q = np.array([pos_vel[n][0] for n in o.joint_nodes])
         qd = np.array([pos_vel[n][1] for n in o.joint_nodes])
         state = RobotState(t=t, joint_pos=q, joint_vel=qd, gripper=pos_vel[o.gripper_node][0], objects=self._objects())
@@ -222,6 +257,7 @@ class CanDrives(Backend):
 
     def _write(self, t: float, dt: float, command: JointCommand) -> JointCommand:
         o = self.opts
+        self._check_fault()
         q = np.minimum(np.maximum(np.asarray(command.joint_pos, float), self.arm_range[:, 0]), self.arm_range[:, 1])
         g = float(min(max(float(command.gripper), self.finger_range[0]), self.finger_range[1]))
         for i, n in enumerate(o.joint_nodes):

@@ -12,6 +12,11 @@ measurement crosses a real python-can bus as a frame (with the wire's micro-unit
 The sim-only scene methods (``set_scene``, ``settle``, ``set_place_point``, ``objects``) act on
 the plant directly, as an operator resetting a real cell would; drives on hardware have none.
 
+A frame a drive cannot decode is answered with EMCY 0x8210 (PDO length error) and the drive serves
+on; any other exception in the serving thread is kept in ``errors`` and answered with EMCY 0x1000
+from every node. The plant's time follows the master's TIME back when it goes back (a chain that outlives one run
+serves the next), and one SYNC catches up at most ``MAX_CATCH_UP`` periods.
+
 Fault injection for tests: ``silent_nodes`` stop answering SYNC from the ``silent_from_sync``-th
 SYNC on (a drive dropping off the bus mid-run; 0 = from the start).
 """
@@ -27,6 +32,8 @@ from . import can_wire as w
 from .base import JointCommand
 from .mujoco_twin import MujocoTwin
 
+MAX_CATCH_UP = 250  # periods one SYNC may advance the plant by (10 s at 25 Hz); a longer jump in the master's time re-aligns
+
 
 class SimulatedDriveChain:
     def __init__(
@@ -41,9 +48,14 @@ class SimulatedDriveChain:
         silent_nodes: tuple[int, ...] = (),
         silent_from_sync: int = 0,
     ) -> None:
-        self.plant = MujocoTwin(profile)
-        self.plant.connect()
-        self.plant.activate(None)
+        self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+        try:
+            self.plant = MujocoTwin(profile)
+            self.plant.connect()
+            self.plant.activate(None)
+        except BaseException:
+            self.bus.shutdown()
+            raise
         self.joint_nodes = list(joint_nodes)
         self.gripper_node = gripper_node
         self.nodes = [*self.joint_nodes, gripper_node]
@@ -57,11 +69,11 @@ class SimulatedDriveChain:
         self.range[gripper_node] = tuple(self.plant.finger_range)
         self.t = 0.0  # the plant's time [s]
         self.master_t = 0.0  # the master's loop time, from its TIME frames
+        self.errors: list[str] = []
         self.frames_in = self.frames_out = 0
         self._lock = threading.RLock()
         self._latch_measured()
         self._stop = threading.Event()
-        self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
         self._thread = threading.Thread(target=self._serve, name="sim-can-drives", daemon=True)
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -115,12 +127,25 @@ class SimulatedDriveChain:
             if msg is None:
                 continue
             self.frames_in += 1
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                continue
             with self._lock:
-                self._handle(msg)
+                try:
+                    self._handle(msg)
+                except w.WireError:
+                    _, node = w.kind_of(msg.arbitration_id)
+                    if node in self.state:
+                        self._send(*w.emcy(node, w.EMCY_PDO_LENGTH))
+                except Exception as e:  # keep serving; say so on the bus and keep the reason
+                    self.errors.append(f"{type(e).__name__}: {e}")
+                    for n in self.nodes:
+                        self._send(*w.emcy(n, w.EMCY_GENERIC))
 
     def _handle(self, msg: can.Message) -> None:
         kind, node = w.kind_of(msg.arbitration_id)
         if kind == "nmt":
+            if len(msg.data) != 2:
+                return  # not an NMT command; a CANopen node ignores it
             command, target = msg.data[0], msg.data[1]
             for n in self.nodes:
                 if target in (0, n):
@@ -136,6 +161,8 @@ class SimulatedDriveChain:
             self.target[node] = target
         elif kind == "time":
             self.master_t = w.decode_time(msg.data)
+            if self.master_t < self.t - 1e-9:  # the master's time went back (a new run): follow it, move nothing
+                self.t = self.master_t
         elif kind == "sync":
             if all(self.state[n] == w.STATE_OPERATIONAL for n in self.nodes):
                 self._on_sync()
@@ -158,7 +185,10 @@ class SimulatedDriveChain:
     def _on_sync(self) -> None:
         q = np.array([self.target[n] for n in self.joint_nodes])
         cmd = JointCommand(q, self.target[self.gripper_node])
-        for _ in range(max(0, int(round((self.master_t - self.t) / self.period)))):
+        steps = max(0, int(round((self.master_t - self.t) / self.period)))
+        if steps > MAX_CATCH_UP:  # the master's clock jumped: re-align rather than simulate the gap
+            self.t, steps = self.master_t - self.period, 1
+        for _ in range(steps):
             self.plant.write(self.t, self.period, cmd)
             self.t += self.period
         p = self.plant

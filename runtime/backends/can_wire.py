@@ -20,6 +20,11 @@ The master sends its loop time as a TIME frame before each SYNC. Real drives nee
 the simulated drives advance their plant to it (so a SYNC that only samples, at the same loop time,
 moves nothing). The mapping (which PDO carries what) is this project's fixed mapping, not read by SDO: the drives
 are configured to it, which is how a small fixed-topology arm is usually run.
+
+Not implemented (prerequisites for real drives, configured on them beforehand): SDO access; the
+CiA 402 power state machine (shutdown -> switch on -> enable operation, and a statusword in a
+TPDO; RPDO1 always carries controlword 0x000F) and the mode of operation (0x6060 = 8, CSP); the
+drives' PDO mapping, heartbeat on every NMT state change, and the SYNC counter (0x1019 = 240).
 """
 
 from __future__ import annotations
@@ -49,10 +54,18 @@ STATE_PRE_OPERATIONAL = 0x7F
 
 CONTROLWORD_ENABLE_OPERATION = 0x000F
 
-# EMCY error codes used by the drives (CiA 301 generic / CiA 402 ranges)
+# EMCY error codes (CiA 301 / CiA 402 ranges)
+EMCY_NO_ERROR = 0x0000  # "error reset or no error": a drive clearing a fault; not a fault itself
+EMCY_GENERIC = 0x1000
 EMCY_TARGET_OUT_OF_RANGE = 0x6320  # parameter error: the commanded position is outside the drive's range
+EMCY_PDO_LENGTH = 0x8210  # PDO not processed due to length error
 EMCY_FOLLOWING_ERROR = 0x8611  # CiA 402 following error
-EMCY_MEANING = {EMCY_TARGET_OUT_OF_RANGE: "target outside the drive's range", EMCY_FOLLOWING_ERROR: "following error"}
+EMCY_MEANING = {
+    EMCY_GENERIC: "generic error",
+    EMCY_TARGET_OUT_OF_RANGE: "target outside the drive's range",
+    EMCY_PDO_LENGTH: "PDO not processed: length error",
+    EMCY_FOLLOWING_ERROR: "following error",
+}
 
 SCALE = 1e6  # wire units per SI unit (micro-radians, micrometres)
 _I32 = (-(2**31), 2**31 - 1)
@@ -93,6 +106,8 @@ def time_of_day(t: float) -> tuple[int, bytes]:
     if ms_total < 0:
         raise WireError(f"TIME cannot carry a negative time {t}")
     days, ms = divmod(ms_total, 86_400_000)
+    if days > 0xFFFF:
+        raise WireError(f"TIME cannot carry {t} s (more than 65,535 days)")
     return TIME_ID, struct.pack("<IH", ms, days)
 
 
