@@ -185,13 +185,40 @@ def physics_variants(twin, recorded, write) -> dict[str, float]:
         if f:
             f(m)
         models[name] = m
-    best = {name: np.full(len(recorded), np.inf) for name in changes}
+    # cheaper contact geometry: the scene recompiled with primitives that make fewer contacts (the
+    # same joints, so the recorded states apply; the grasp itself would behave differently)
+    for name, edit in (("finger pads as capsules (r 2 mm)", _pads_as_capsules), ("table top as a plane", _table_as_plane),
+                       ("both of these", lambda g: (_pads_as_capsules(g), _table_as_plane(g)))):
+        spec = mujoco.MjSpec.from_file(str(twin.profile.resolve(twin.profile.robot.scene)))
+        edit({g.name: g for g in spec.geoms})
+        m = spec.compile()
+        m.opt.timestep = base_model.opt.timestep
+        assert m.nq == base_model.nq and m.nv == base_model.nv
+        models[name] = m
+    best = {name: np.full(len(recorded), np.inf) for name in models}
     for _ in range(3):  # interleaved rounds, per tick the fastest kept: drift hits every variant alike
         for name, m in models.items():
             twin.model, twin.data = m, mujoco.MjData(m)
             best[name] = np.minimum(best[name], _replay(twin, recorded, write)[0])
     twin.model, twin.data = base_model, base_data
     return {name: median_us(t) for name, t in best.items()}
+
+
+def _pads_as_capsules(geoms) -> None:
+    import mujoco
+
+    for n in ("finger_left_pad", "finger_right_pad"):
+        geoms[n].type = mujoco.mjtGeom.mjGEOM_CAPSULE
+        geoms[n].size = [0.002, 0.01, 0.0]
+
+
+def _table_as_plane(geoms) -> None:
+    import mujoco
+
+    t = geoms["table_top"]
+    t.type = mujoco.mjtGeom.mjGEOM_PLANE
+    t.size = [0.45, 0.4, 0.01]
+    t.pos = [0.0, 0.0, 0.0]  # the plane is the table's top surface
 
 
 def bench_camera(profile, frames: int = 30) -> float:
