@@ -147,14 +147,20 @@ class ArmController:
         q_prev = self.tg.q.copy()
         traj = self.tg.step(np.minimum(np.maximum(np.asarray(q_goal, float), self.kin.q_min), self.kin.q_max))
         faults: list[FaultEvent] = []
+        traj = self._checked(traj, q_prev, tick, t, faults)
+        self._gripper_toward(self.gripper_open)
+        return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
+
+    def _checked(self, traj: TrajectoryStep, q_prev: np.ndarray, tick: int, t: float, faults: list[FaultEvent]) -> TrajectoryStep:
+        """The safety check on a set-point about to be sent: a Ruckig refusal is recorded, and a
+        set-point outside the joint or velocity limits is recorded and replaced by a hold."""
         if not traj.ok:
             faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
         kind, detail = check_setpoint(traj.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)
         if kind is not None:
             faults.append(self.faults.record(tick, t, kind, detail))
-            traj = self.hold()
-        self._gripper_toward(self.gripper_open)
-        return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
+            return self.hold()
+        return traj
 
     def _gripper_toward(self, goal: float) -> None:
         """Rate-limited gripper set-point toward ``goal``."""
@@ -208,12 +214,7 @@ class ArmController:
             )
             traj = self.hold()
         self.sw.lap("ruckig")
-        if not traj.ok:
-            faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
-        kind, detail = check_setpoint(traj.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)
-        if kind is not None:
-            faults.append(self.faults.record(tick, t, kind, detail))
-            traj = self.hold()
+        traj = self._checked(traj, q_prev, tick, t, faults)
         # gripper: rate-limited toward open/closed
         self._gripper_toward(self.gripper_closed if a[3] > 0 else self.gripper_open)
         self.sw.lap("safety")
