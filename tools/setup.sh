@@ -29,7 +29,9 @@ log=.venv/setup.log
 pipi() { .venv/bin/python -m pip install "$@" >>"$log" 2>&1 || { tail -n 40 "$log"; echo "[setup] pip install $* failed; full log: $log" >&2; exit 1; }; }
 : >"$log"
 pipi --upgrade pip
-pipi torch==2.13.0
+# these machines' pip set-up serves torch 2.13.0 as the CPU wheel from local disk; elsewhere set
+# VIAS_TORCH_INDEX=https://download.pytorch.org/whl/cpu, or plain PyPI picks the multi-GB CUDA build
+pipi torch==2.13.0 ${VIAS_TORCH_INDEX:+--index-url "$VIAS_TORCH_INDEX"}
 pipi -e ".[dev]"
 .venv/bin/python -c "import torch, mujoco, pinocchio, ruckig, onnxruntime, rerun; assert torch.__version__.startswith('2.13.0')" 
 echo "$want" > "$stamp"
