@@ -52,6 +52,7 @@ class RunSummary:
     interrupted: bool = False
     error: str | None = None
     backend_is_hw: bool = False
+    link: str | None = None  # the hardware backend's one-line link summary
     policies: dict[str, str] = field(default_factory=dict)  # task -> provenance line (file, algorithm, critic, steps)
 
     @property
@@ -76,6 +77,8 @@ class RunSummary:
         lines.append(f"  faults          {faults}")
         if self.backend_is_hw:
             lines.append(f"  deadline misses {self.deadline_misses}, jitter p99 {self.jitter_ms_p99:.3f} ms")
+            if self.link:
+                lines.append(f"  link            {self.link}")
         if self.interrupted:
             lines.append("  interrupted     yes (Ctrl-C); the log was flushed and closed")
         if self.error:
@@ -150,7 +153,8 @@ def run(
     pace = hw or (profile.backend.realtime if realtime is None else realtime)
     summary = RunSummary(profile.name, cell.backend.name, seed, rrd_path=rrd_path if lg.enabled else None, backend_is_hw=hw,
                          policies={task: policy_provenance(pol) for task, pol in policies.items() if isinstance(pol, OnnxPolicy)})
-    recorder = RunRecorder(rrd_path, recording_id=f"{profile.name}-seed{seed}", flush_ticks=lg.flush_ticks, spawn=spawn) if lg.enabled else None
+    recorder = RunRecorder(rrd_path, recording_id=f"{profile.name}-seed{seed}", flush_ticks=lg.flush_ticks, spawn=spawn,
+                           diagnostics=cell.backend.diagnostics if hw else None) if lg.enabled else None
     if recorder and recorder.warning and progress:
         progress(recorder.warning)
     cam_every = max(1, int(round(1.0 / (lg.camera_hz * profile.rates.ctrl_dt)))) if lg.camera_hz > 0 else 0
@@ -246,6 +250,8 @@ def run(
         summary.wall_time = time.perf_counter() - wall0
         summary.sim_time = cell.t
         summary.faults = cell.ctrl.faults.counts()
+        if hw:
+            summary.link = cell.backend.link_summary()
         if pacer:
             summary.deadline_misses = pacer.misses
             summary.jitter_ms_p99 = float(np.percentile(pacer.lateness, 99) * 1e3) if pacer.lateness else 0.0

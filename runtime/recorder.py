@@ -24,8 +24,10 @@ from .tasks.ned import OBS_LAYOUT
 
 
 class RunRecorder:
-    def __init__(self, path: str | Path | None, *, recording_id: str, flush_ticks: int = 250, spawn: bool = False) -> None:
+    def __init__(self, path: str | Path | None, *, recording_id: str, flush_ticks: int = 250, spawn: bool = False,
+                 diagnostics=None) -> None:
         self.path = Path(path) if path else None
+        self.diagnostics = diagnostics  # () -> {name: value}: the backend's link figures, logged each tick
         self.rec = rr.RecordingStream("vias-runtime", recording_id=recording_id, send_properties=False)
         sinks = []
         if self.path is not None:
@@ -100,6 +102,9 @@ class RunRecorder:
         else:
             b["trajectory/setpoint_velocity"].append(np.zeros(6))
             b["trajectory/time_to_target"].append(np.array([0.0]))
+        if self.diagnostics is not None:
+            for k, v in self.diagnostics().items():
+                b[f"backend/{k}"].append(np.array([v]))
         if len(self._ticks) >= self.flush_ticks:
             self.flush()
 

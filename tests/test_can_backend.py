@@ -262,6 +262,15 @@ def test_runtime_over_can_is_paced_deterministic_and_does_what_the_twin_does(tmp
         np.testing.assert_array_equal(ta, tb)
         np.testing.assert_array_equal(va, vb)  # lockstep drives: bit-identical through the bus
     assert [(o.task, o.success, o.ticks) for o in a.outcomes] == [(o.task, o.success, o.ticks) for o in twin.outcomes]
+    # the link is logged tick by tick and summarised (wall-clock figures: logged, never compared)
+    ticks, rtt = read_scalars(tmp_path / "a.rrd", "backend/sync_round_trip_ms")
+    assert len(ticks) == a.ticks and np.all((rtt > 0) & (rtt < 50.0))  # every read answered within sync_timeout_ms
+    _, frames_out = read_scalars(tmp_path / "a.rrd", "backend/frames_out")
+    steps = np.diff(frames_out.ravel())
+    # per tick 7 RPDO1 + TIME + SYNC; where Put begins, one more TIME + SYNC samples the state
+    assert sorted(set(steps)) == [9.0, 11.0] and list(steps).count(11.0) == 1
+    assert a.link.startswith("CAN virtual:") and f"over {a.ticks + 2} reads" in a.link  # a read per tick, and one where each task begins and "link" in a.format()
+    assert twin.link is None
 
 
 def test_a_drive_lost_mid_run_stops_the_loop_and_keeps_the_log(tmp_path, monkeypatch):

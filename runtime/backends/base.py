@@ -130,6 +130,16 @@ class Backend(abc.ABC):
         if active and not self._active:
             raise BackendError(f"backend '{self.name}' is not active")
 
+    # -- link figures (hardware backends) --------------------------------------------------------
+    def diagnostics(self) -> dict[str, float]:
+        """Figures of the last read/write exchange (e.g. a bus round trip), logged each tick under
+        ``backend/``. Simulated backends have none."""
+        return {}
+
+    def link_summary(self) -> str | None:
+        """One line on the link over the whole run, for the run summary (hardware backends)."""
+        return None
+
     # -- to implement -------------------------------------------------------------------------
     @abc.abstractmethod
     def _connect(self) -> None: ...

@@ -93,6 +93,7 @@ class CanDrives(Backend):
         self.peer = None
         self._sync_counter = 0
         self._fault: str | None = None  # the last EMCY, raised again by read/write until the next activate
+        self._rtts: list[float] = []  # [s] SYNC sent -> the last node's TPDO1 received, one per read
         self.frames_out = self.frames_in = 0
 
     # -- naming ---------------------------------------------------------------------------------
@@ -233,6 +234,18 @@ class CanDrives(Backend):
                 self.bus.shutdown()
                 self.bus = None
 
+    # -- link figures -------------------------------------------------------------------------
+    def diagnostics(self) -> dict[str, float]:
+        return {"sync_round_trip_ms": self._rtts[-1] * 1e3 if self._rtts else float("nan"),
+                "frames_out": float(self.frames_out), "frames_in": float(self.frames_in)}
+
+    def link_summary(self) -> str | None:
+        if not self._rtts:
+            return None
+        r = np.array(self._rtts) * 1e3
+        return (f"CAN {self.where}: SYNC round trip median {np.median(r):.2f} ms, p99 {np.percentile(r, 99):.2f} ms, "
+                f"max {r.max():.2f} ms over {len(r)} reads; frames out {self.frames_out}, in {self.frames_in}")
+
     # -- read / write -------------------------------------------------------------------------
     def _objects(self) -> dict[str, np.ndarray]:
         if self.opts.perception == "simulated":
@@ -245,8 +258,10 @@ class CanDrives(Backend):
         self._drain()  # nothing from an earlier period may be taken for this one
         self._sync_counter = w.next_sync_counter(self._sync_counter)
         self._send(*w.time_of_day(max(0.0, t)))
+        t_sync = time.monotonic()
         self._send(*w.sync(self._sync_counter))
         frames = self._collect(set(self._all_nodes), "tpdo1", o.sync_timeout_ms / 1e3, f"TPDO1 after SYNC {self._sync_counter}")
+        self._rtts.append(time.monotonic() - t_sync)
         pos_vel = {n: self._decode(w.decode_tpdo1, m, n) for n, m in frames.items()}
         q = np.array([pos_vel[n][0] for n in o.joint_nodes])
         qd = np.array([pos_vel[n][1] for n in o.joint_nodes])
