@@ -276,3 +276,39 @@ def test_import_rejects_rows_that_are_not_valid_answers(tmp_path, capsys, field,
     assert re.search(match, err) and f"{dump}:2:" in err
     with CriticCache(tmp_path / "b.sqlite") as cache:
         assert cache.count() == 0  # all or nothing
+
+
+def test_opening_while_another_writer_holds_a_fresh_file_waits_for_it(tmp_path):
+    """The race behind a rare failure of the test above: one process writes to a file still in
+    rollback mode while another opens it. SQLite refuses the second one's switch to WAL at once
+    ("database is locked", no busy wait: it would deadlock); the cache must wait, not fail, and
+    must not call a locked file corrupt."""
+    import sqlite3
+    import threading
+    import time
+
+    path = tmp_path / "race.sqlite"
+    writer = sqlite3.connect(path, isolation_level=None)
+    writer.execute("CREATE TABLE t(x)")
+    writer.execute("BEGIN IMMEDIATE")  # a RESERVED lock, in rollback-journal mode
+    writer.execute("INSERT INTO t VALUES (1)")
+    result = {}
+
+    def open_cache():
+        t0 = time.monotonic()
+        try:
+            with CriticCache(path) as cache:
+                result["count"] = cache.count()
+        except Exception as exc:  # noqa: BLE001 - reported below
+            result["error"] = exc
+        result["waited"] = time.monotonic() - t0
+
+    th = threading.Thread(target=open_cache)
+    th.start()
+    time.sleep(0.5)
+    writer.execute("COMMIT")
+    th.join(timeout=40)
+    writer.close()
+    assert "error" not in result, result.get("error")
+    assert result["count"] == 0 and result["waited"] >= 0.4  # it waited for the writer, then opened
+    assert sqlite3.connect(path).execute("PRAGMA journal_mode").fetchone()[0] == "wal"

@@ -103,6 +103,9 @@ def check_row(row: CacheRow, where: str) -> None:
         raise CacheError(f"{where}: negative token count")
 
 
+LOCK_TIMEOUT_S = 30.0  # how long a cache waits for another process's lock
+
+
 class CriticCache:
     """One SQLite file (or ``None``: an in-memory cache for this process only)."""
 
@@ -114,20 +117,46 @@ class CriticCache:
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self._conn = sqlite3.connect(where, timeout=30.0, check_same_thread=False, isolation_level=None)
+            self._conn = sqlite3.connect(where, timeout=LOCK_TIMEOUT_S, check_same_thread=False, isolation_level=None)
             if self.path is not None:
-                self._conn.execute("PRAGMA journal_mode=WAL")
+                self._set_wal(where)
                 self._conn.execute("PRAGMA synchronous=NORMAL")
             check = self._conn.execute("PRAGMA quick_check").fetchone()
             if check is None or check[0] != "ok":
                 raise CacheError(f"critic cache {where} failed PRAGMA quick_check: {check}")
             self._conn.executescript(_SCHEMA)
             self._check_schema(where)
+        except sqlite3.OperationalError as exc:
+            if "locked" in str(exc) or "busy" in str(exc):
+                raise CacheError(f"critic cache {where} stayed locked by another process for {LOCK_TIMEOUT_S:.0f} s ({exc})") from exc
+            raise CacheError(
+                f"critic cache {where} is corrupt or not a SQLite database ({exc}); "
+                "move it aside or delete it to start a fresh cache"
+            ) from exc
         except sqlite3.DatabaseError as exc:
             raise CacheError(
                 f"critic cache {where} is corrupt or not a SQLite database ({exc}); "
                 "move it aside or delete it to start a fresh cache"
             ) from exc
+
+    def _set_wal(self, where: str) -> None:
+        """Switch a file cache to WAL. Another process writing to a file still in rollback mode (two
+        seeds of a sweep creating one cache) makes SQLite refuse the switch at once with "database is
+        locked", without waiting in its busy handler (it would deadlock), so retry until the lock
+        timeout; once one process has switched, the mode is the file's and the others just read it."""
+        deadline = time.monotonic() + LOCK_TIMEOUT_S
+        delay = 0.005
+        while True:
+            try:
+                self._conn.execute("PRAGMA journal_mode=WAL")
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) and "busy" not in str(exc):
+                    raise
+                if time.monotonic() > deadline:
+                    raise CacheError(f"critic cache {where} stayed locked by another process for {LOCK_TIMEOUT_S:.0f} s") from exc
+                time.sleep(delay)
+                delay = min(2 * delay, 0.25)
 
     def _check_schema(self, where: str) -> None:
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
