@@ -172,6 +172,19 @@ def run(
                      f"{' paced to real time' if pace else ''}; Ctrl-C stops and keeps the log")
         pacer = Pacer(profile.rates.ctrl_dt) if pace else None
         tick = 0
+
+        def policy_free_ticks(results, action: np.ndarray) -> None:
+            """Ticks the policy does not drive (hand-over holds, homing): logged with ``action``, paced."""
+            nonlocal tick
+            for res in results:
+                if recorder:
+                    recorder.log_tick(tick, cell.t, res.obs, action, res, -1)
+                    for ev in res.tick.faults:
+                        recorder.log_event(ev.tick, ev.t, ev.kind, ev.detail)
+                tick += 1
+                if pacer:
+                    pacer.wait()
+
         for ep in range(episodes):
             summary.episodes = ep + 1
             obs = None
@@ -180,26 +193,12 @@ def run(
                     # hand-over between skills: hold the TCP still with the gripper as it is, so the
                     # next skill starts from rest, as it did in its training episodes
                     hold = np.array([0.0, 0.0, 0.0, 1.0 if cell.ctrl.gripper_closing else -1.0])  # logged as the action
-                    for _ in range(profile.task.settle_ticks):
-                        res = cell.hold()
-                        if recorder:
-                            recorder.log_tick(tick, cell.t, res.obs, hold, res, -1)
-                        tick += 1
-                        if pacer:
-                            pacer.wait()
-                if ti > 0:
+                    policy_free_ticks((cell.hold() for _ in range(profile.task.settle_ticks)), hold)
                     obs = cell.begin(task)
                 elif profile.task.start == "home":
                     if recorder:
                         recorder.log_event(tick, cell.t, "task", f"episode {ep}: homing the arm", level="INFO")
-                    for res in cell.home(task, profile.task.home_ticks):
-                        if recorder:
-                            recorder.log_tick(tick, cell.t, res.obs, HOMING_ACTION, res, -1)
-                            for ev in res.tick.faults:
-                                recorder.log_event(ev.tick, ev.t, ev.kind, ev.detail)
-                        tick += 1
-                        if pacer:
-                            pacer.wait()
+                    policy_free_ticks(cell.home(task, profile.task.home_ticks), HOMING_ACTION)
                     obs = cell.begin(task)
                 else:
                     obs = cell.reset(task, rng)

@@ -132,7 +132,7 @@ class CanDrives(Backend):
             if msg is None:
                 return None
             self.frames_in += 1
-            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            if not w.is_drive_frame(msg):
                 continue
             self._raise_on_emcy(msg)
             return msg
@@ -159,9 +159,9 @@ class CanDrives(Backend):
             raise BackendError(f"CAN {self.where}: bad frame 0x{msg.arbitration_id:03X} from node {node} "
                                f"({self._node_name(node)}): {e}") from None
 
-    def _collect(self, want: set[int], kind: str, timeout_s: float, what: str, accept=lambda data: True) -> dict[int, can.Message]:
+    def _collect(self, want: frozenset[int], kind: str, timeout_s: float, what: str, accept=lambda data: True) -> dict[int, can.Message]:
         """Frames of ``kind`` from the nodes in ``want``, until all arrived or the timeout."""
-        got: dict[int, bytes] = {}
+        got: dict[int, can.Message] = {}
         deadline = time.monotonic() + timeout_s
         while len(got) < len(want):
             msg = self._recv(deadline - time.monotonic())
@@ -174,6 +174,12 @@ class CanDrives(Backend):
                 got[node] = msg
         return got
 
+    def _nmt_and_wait(self, command: int, state: int, what: str) -> None:
+        """Send an NMT command to all nodes and wait until every node's heartbeat reports ``state``."""
+        self._send(*w.nmt(command))
+        self._collect(self._all_nodes, "heartbeat", self.opts.boot_timeout_ms / 1e3, what,
+                      accept=lambda d: len(d) == 1 and d[0] == state)
+
     def _check_fault(self) -> None:
         if self._fault is not None:
             raise BackendError(self._fault)
@@ -181,10 +187,9 @@ class CanDrives(Backend):
     # -- lifecycle ------------------------------------------------------------------------------
     def _connect(self) -> None:
         o = self.opts
-        self._all_nodes = [*o.joint_nodes, o.gripper_node]
-        kin = self.profile.resolve(self.profile.robot.kinematics)
-        self.arm_range = joint_ranges(kin)
-        self.finger_range = joint_ranges(kin, ("finger_left",))[0]
+        self._all_nodes = frozenset((*o.joint_nodes, o.gripper_node))
+        ranges = joint_ranges(self.profile.resolve(self.profile.robot.kinematics), (*ARM_JOINTS, "finger_left"))
+        self.arm_range, self.finger_range = ranges[:-1], ranges[-1]
         try:
             self.bus = can.Bus(interface=o.interface, channel=o.channel, bitrate=o.bitrate, receive_own_messages=False)
         except (can.CanError, OSError, ValueError, ImportError) as e:
@@ -198,26 +203,19 @@ class CanDrives(Backend):
                                                 silent_nodes=self._silent[0], silent_from_sync=self._silent[1])
                 self.peer.start()
             self._drain()
-            self._send(*w.nmt(w.NMT_RESET_COMMUNICATION))
-            self._collect(set(self._all_nodes), "heartbeat", o.boot_timeout_ms / 1e3, "boot-up",
-                          accept=lambda d: len(d) == 1 and d[0] == w.STATE_BOOTUP)
+            self._nmt_and_wait(w.NMT_RESET_COMMUNICATION, w.STATE_BOOTUP, "boot-up")
         except BaseException:
             self._shutdown()
             raise
-        self._last_cmd: JointCommand | None = None
 
     def _activate(self, seed: int | None) -> None:
         self._fault = None
         self._drain()
-        self._send(*w.nmt(w.NMT_START))
-        self._collect(set(self._all_nodes), "heartbeat", self.opts.boot_timeout_ms / 1e3, "OPERATIONAL heartbeat",
-                      accept=lambda d: len(d) == 1 and d[0] == w.STATE_OPERATIONAL)
+        self._nmt_and_wait(w.NMT_START, w.STATE_OPERATIONAL, "OPERATIONAL heartbeat")
 
     def _deactivate(self) -> None:
         try:  # best effort, also after a fault: the drives must leave OPERATIONAL whatever happened before
-            self._send(*w.nmt(w.NMT_PRE_OPERATIONAL))
-            self._collect(set(self._all_nodes), "heartbeat", self.opts.boot_timeout_ms / 1e3, "PRE-OPERATIONAL heartbeat",
-                          accept=lambda d: len(d) == 1 and d[0] == w.STATE_PRE_OPERATIONAL)
+            self._nmt_and_wait(w.NMT_PRE_OPERATIONAL, w.STATE_PRE_OPERATIONAL, "PRE-OPERATIONAL heartbeat")
         except BackendError:
             pass  # the bus is already the problem; disconnect still closes it
 
@@ -260,15 +258,12 @@ class CanDrives(Backend):
         self._send(*w.time_of_day(max(0.0, t)))
         t_sync = time.monotonic()
         self._send(*w.sync(self._sync_counter))
-        frames = self._collect(set(self._all_nodes), "tpdo1", o.sync_timeout_ms / 1e3, f"TPDO1 after SYNC {self._sync_counter}")
+        frames = self._collect(self._all_nodes, "tpdo1", o.sync_timeout_ms / 1e3, f"TPDO1 after SYNC {self._sync_counter}")
         self._rtts.append(time.monotonic() - t_sync)
         pos_vel = {n: self._decode(w.decode_tpdo1, m, n) for n, m in frames.items()}
         q = np.array([pos_vel[n][0] for n in o.joint_nodes])
         qd = np.array([pos_vel[n][1] for n in o.joint_nodes])
-        state = RobotState(t=t, joint_pos=q, joint_vel=qd, gripper=pos_vel[o.gripper_node][0], objects=self._objects())
-        if self._last_cmd is None:
-            self._last_cmd = JointCommand(q.copy(), state.gripper)
-        return state
+        return RobotState(t=t, joint_pos=q, joint_vel=qd, gripper=pos_vel[o.gripper_node][0], objects=self._objects())
 
     def _write(self, t: float, dt: float, command: JointCommand) -> JointCommand:
         o = self.opts
@@ -278,6 +273,4 @@ class CanDrives(Backend):
         for i, n in enumerate(o.joint_nodes):
             self._send(*w.rpdo1(n, float(q[i])))
         self._send(*w.rpdo1(o.gripper_node, g))
-        applied = JointCommand(np.array([w.quantize(x) for x in q]), w.quantize(g))  # what the drives received
-        self._last_cmd = applied
-        return applied
+        return JointCommand(np.array([w.quantize(x) for x in q]), w.quantize(g))  # what the drives received

@@ -72,7 +72,7 @@ class SimulatedDriveChain:
         self.errors: list[str] = []
         self.frames_in = self.frames_out = 0
         self._lock = threading.RLock()
-        self._latch_measured()
+        self._latch(self.plant._measured_command())
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="sim-can-drives", daemon=True)
 
@@ -114,9 +114,6 @@ class SimulatedDriveChain:
         self.target = {n: float(cmd.joint_pos[i]) for i, n in enumerate(self.joint_nodes)}
         self.target[self.gripper_node] = float(cmd.gripper)
 
-    def _latch_measured(self) -> None:
-        self._latch(self.plant._measured_command())
-
     def _send(self, arbitration_id: int, data: bytes) -> None:
         self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
         self.frames_out += 1
@@ -127,7 +124,7 @@ class SimulatedDriveChain:
             if msg is None:
                 continue
             self.frames_in += 1
-            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            if not w.is_drive_frame(msg):
                 continue
             with self._lock:
                 try:

@@ -159,6 +159,12 @@ def decode_emcy(data: bytes) -> tuple[int, int]:
     return code, register
 
 
+def is_drive_frame(msg) -> bool:
+    """A python-can message that can be drive traffic: an 11-bit data frame (CAN error frames and
+    remote frames, and 29-bit ids, are something else)."""
+    return not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+
+
 def kind_of(arbitration_id: int) -> tuple[str, int]:
     """(frame name, node id) of an 11-bit id; node 0 for the broadcast services."""
     if arbitration_id == NMT_ID:

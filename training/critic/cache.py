@@ -106,6 +106,10 @@ def check_row(row: CacheRow, where: str) -> None:
 LOCK_TIMEOUT_S = 30.0  # how long a cache waits for another process's lock
 
 
+def _is_lock_error(exc: sqlite3.OperationalError) -> bool:
+    return "locked" in str(exc) or "busy" in str(exc)
+
+
 class CriticCache:
     """One SQLite file (or ``None``: an in-memory cache for this process only)."""
 
@@ -126,14 +130,9 @@ class CriticCache:
                 raise CacheError(f"critic cache {where} failed PRAGMA quick_check: {check}")
             self._conn.executescript(_SCHEMA)
             self._check_schema(where)
-        except sqlite3.OperationalError as exc:
-            if "locked" in str(exc) or "busy" in str(exc):
-                raise CacheError(f"critic cache {where} stayed locked by another process for {LOCK_TIMEOUT_S:.0f} s ({exc})") from exc
-            raise CacheError(
-                f"critic cache {where} is corrupt or not a SQLite database ({exc}); "
-                "move it aside or delete it to start a fresh cache"
-            ) from exc
         except sqlite3.DatabaseError as exc:
+            if isinstance(exc, sqlite3.OperationalError) and _is_lock_error(exc):
+                raise CacheError(f"critic cache {where} stayed locked by another process for {LOCK_TIMEOUT_S:.0f} s ({exc})") from exc
             raise CacheError(
                 f"critic cache {where} is corrupt or not a SQLite database ({exc}); "
                 "move it aside or delete it to start a fresh cache"
@@ -151,7 +150,7 @@ class CriticCache:
                 self._conn.execute("PRAGMA journal_mode=WAL")
                 return
             except sqlite3.OperationalError as exc:
-                if "locked" not in str(exc) and "busy" not in str(exc):
+                if not _is_lock_error(exc):
                     raise
                 if time.monotonic() > deadline:
                     raise CacheError(f"critic cache {where} stayed locked by another process for {LOCK_TIMEOUT_S:.0f} s") from exc
