@@ -269,7 +269,7 @@ def test_runtime_over_can_is_paced_deterministic_and_does_what_the_twin_does(tmp
     steps = np.diff(frames_out.ravel())
     # per tick 7 RPDO1 + TIME + SYNC; where Put begins, one more TIME + SYNC samples the state
     assert sorted(set(steps)) == [9.0, 11.0] and list(steps).count(11.0) == 1
-    assert a.link.startswith("CAN virtual:") and f"over {a.ticks + 2} reads" in a.link  # a read per tick, and one where each task begins and "link" in a.format()
+    assert a.link.startswith("CAN virtual:") and "SIMULATED drives (MuJoCo plant)" in a.link and f"over {a.ticks + 2} reads" in a.link  # a read per tick, and one where each task begins and "link" in a.format()
     assert twin.link is None
 
 
@@ -378,3 +378,11 @@ def test_task_start_is_validated(tmp_path):
     p.write_text('extends = "ned_sim"\n[task]\nstart = "teleport"\n')
     with pytest.raises(ProfileError, match=r"field 'task.start' must be one of reset, home, got 'teleport'"):
         load_profile(str(p))
+
+
+def test_a_missing_driver_library_is_one_clear_error(monkeypatch):
+    """Without the hw extra, selecting the CAN backend names the missing package instead of a traceback."""
+    monkeypatch.setitem(sys.modules, "can", None)  # import can -> ImportError
+    monkeypatch.delitem(sys.modules, "vias.runtime.backends.can_drives", raising=False)
+    with pytest.raises(BackendError, match=r"backend 'can' needs the Python module 'can', which is not installed"):
+        make_backend(load_profile("ned_can_sim"))

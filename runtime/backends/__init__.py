@@ -31,7 +31,12 @@ def backend_class(name: str) -> type[Backend]:
     if name not in _REGISTRY:
         raise BackendError(f"unknown backend type '{name}' (registered: {', '.join(available())})")
     mod_name, cls_name = _REGISTRY[name].split(":")
-    module = importlib.import_module(mod_name, package=__name__)
+    try:
+        module = importlib.import_module(mod_name, package=__name__)
+    except ImportError as e:  # a driver library this backend needs is not installed
+        missing = e.name or str(e)
+        raise BackendError(f"backend '{name}' needs the Python module '{missing}', which is not installed "
+                           f"(hardware drivers: pip install -e '.[hw]')") from None
     return getattr(module, cls_name)
 
 

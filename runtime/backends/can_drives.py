@@ -241,7 +241,8 @@ class CanDrives(Backend):
         if not self._rtts:
             return None
         r = np.array(self._rtts) * 1e3
-        return (f"CAN {self.where}: SYNC round trip median {np.median(r):.2f} ms, p99 {np.percentile(r, 99):.2f} ms, "
+        who = ", SIMULATED drives (MuJoCo plant)" if self.opts.drives == "simulated" else ""
+        return (f"CAN {self.where}{who}: SYNC round trip median {np.median(r):.2f} ms, p99 {np.percentile(r, 99):.2f} ms, "
                 f"max {r.max():.2f} ms over {len(r)} reads; frames out {self.frames_out}, in {self.frames_in}")
 
     # -- read / write -------------------------------------------------------------------------
