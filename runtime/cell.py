@@ -179,9 +179,6 @@ class NedCell:
         self.t += self.ctrl_dt
         self.state = self.backend.read(self.t, self.ctrl_dt)
         obs = self.observe(self.state)
-        task = ned.TASKS[self.task]
-        success = bool(task.success(obs))
-        failed = not success and bool(task.failure(obs))
-        reward = float(task.reward(obs, success, failed))
+        success, failed, reward = ned.TASKS[self.task].evaluate(obs)
         self.sw.lap("task")
         return StepResult(obs, reward, success, failed, self.state, out)

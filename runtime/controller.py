@@ -85,6 +85,8 @@ class ArmController:
         self.approach_axis, self.heading_axis = self._tcp_axes()
         a, h = self.approach_axis, self.heading_axis
         self._local_T = np.column_stack([a, h, np.cross(a, h)]).T  # TCP-frame axes, constant
+        self._approach_index = int(np.flatnonzero(a)[0])
+        self._approach_sign = float(a[self._approach_index])
         self.gripper_open = 0.02
         self.gripper_closed = 0.0
         self.tick = 0
@@ -126,7 +128,8 @@ class ArmController:
         return self.gravity_angle_of(self.kin.fk(q).rotation)
 
     def gravity_angle_of(self, oRtcp: np.ndarray) -> float:
-        c = min(max(-float((oRtcp @ self.approach_axis)[2]), -1.0), 1.0)
+        # (oRtcp @ approach_axis)[2], with the approach axis a signed unit axis: one entry of oRtcp
+        c = min(max(-self._approach_sign * float(oRtcp[2, self._approach_index]), -1.0), 1.0)
         return float(np.arccos(c))
 
     @property
@@ -144,7 +147,7 @@ class ArmController:
         tick = self.tick
         self.tick += 1
         tcp_now = self.kin.tcp_position(state.joint_pos)
-        q_prev = self.tg.q.copy()
+        q_prev = self.tg.q
         traj = self.tg.step(np.minimum(np.maximum(np.asarray(q_goal, float), self.kin.q_min), self.kin.q_max))
         faults: list[FaultEvent] = []
         traj = self._checked(traj, q_prev, tick, t, faults)
@@ -191,9 +194,9 @@ class ArmController:
             return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
 
         target, clamped = clamp_workspace(tcp_now + a[:3] * self.profile.limits.ee_step, self.ws_min, self.ws_max)
-        oMdes = pin.SE3(self.tcp_rotation_for(target), target)
-        ik = self.kin.solve(
-            oMdes,
+        ik = self.kin.solve_rp(
+            self.tcp_rotation_for(target),
+            target,
             state.joint_pos,
             max_iters=ik_cfg.max_iters,
             eps_pos=ik_cfg.eps_pos,
@@ -203,7 +206,7 @@ class ArmController:
             rot_weight=ik_cfg.rot_weight,
         )
         self.sw.lap("ik")
-        q_prev = self.tg.q.copy()  # the set-point sent last tick
+        q_prev = self.tg.q  # the set-point sent last tick (replaced, never written in place, by the generator)
         if ik.success:
             traj = self.tg.step(ik.q)
         else:

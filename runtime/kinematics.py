@@ -75,8 +75,9 @@ class ArmKinematics:
         self.q_min = self.model.lowerPositionLimit.copy()
         self.q_max = self.model.upperPositionLimit.copy()
         self.v_max = published_velocity_limits(mjcf_path)
-        self._pose_q: np.ndarray | None = None
+        self._pose_q: bytes | None = None
         self._pose: tuple[np.ndarray, np.ndarray] | None = None
+        self._weight_cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def fk(self, q: np.ndarray) -> pin.SE3:
         """oMtcp: the TCP pose in the base (world) frame."""
@@ -91,11 +92,13 @@ class ArmKinematics:
 
         The control loop asks for the pose of the same measured configuration several times a tick
         (observation, action target); the last answer is kept and returned for an identical ``q``."""
-        if self._pose_q is not None and np.array_equal(q, self._pose_q):
+        q = np.asarray(q, dtype=float)
+        key = q.tobytes()  # the exact bits: a cheaper test than np.array_equal on the hot path
+        if key == self._pose_q:
             return self._pose[0].copy(), self._pose[1].copy()
         pin.forwardKinematics(self.model, self.data, q)
         oMtcp = pin.updateFramePlacement(self.model, self.data, self.tcp_id)
-        self._pose_q = np.array(q, dtype=float)
+        self._pose_q = key
         self._pose = (oMtcp.translation.copy(), oMtcp.rotation.copy())
         return self._pose[0].copy(), self._pose[1].copy()
 
@@ -111,19 +114,35 @@ class ArmKinematics:
         step: float = 1.0,
         rot_weight: float = 0.5,
     ) -> IKResult:
+        """IK toward the pose ``oMdes`` (see :meth:`solve_rp`)."""
+        return self.solve_rp(oMdes.rotation, oMdes.translation, q0, max_iters=max_iters, eps_pos=eps_pos, eps_rot=eps_rot,
+                             damping=damping, step=step, rot_weight=rot_weight)
+
+    def solve_rp(
+        self,
+        R_des: np.ndarray,
+        p_des: np.ndarray,
+        q0: np.ndarray,
+        *,
+        max_iters: int = 60,
+        eps_pos: float = 1e-4,
+        eps_rot: float = 1e-3,
+        damping: float = 1e-4,
+        step: float = 1.0,
+        rot_weight: float = 0.5,
+    ) -> IKResult:
+        """IK toward the TCP rotation ``R_des`` [3, 3] and position ``p_des`` [3] (base frame), from
+        ``q0``. The control loop's hot path: it calls this directly, without building an SE3."""
         model, data, fid = self.model, self.data, self.tcp_id
         q_min, q_max = self.q_min, self.q_max
         # np.minimum(np.maximum()) is np.clip for these arrays, without its per-call overhead (the
         # hot path: several clips per tick); likewise sqrt(x . x) is what np.linalg.norm computes
         q = np.minimum(np.maximum(np.asarray(q0, float), q_min), q_max)
-        w = np.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
-        w_col = w[:, None]
-        best = (np.inf, q.copy(), np.inf, np.inf)
+        w, w_col, eye6 = self._weights(rot_weight, damping)
+        best = (np.inf, q, np.inf, np.inf)
         pos_err = rot_err = np.inf
         it = 0
-        eye6 = damping * np.eye(6)
         err = np.empty(6)
-        R_des, p_des = oMdes.rotation, oMdes.translation
         for it in range(1, max_iters + 1):
             # one pass computes joint placements and Jacobians; the frame is updated from them
             pin.computeJointJacobians(model, data, q)
@@ -133,19 +152,50 @@ class ArmKinematics:
             dr = pin.log3(R_des @ oMtcp.rotation.T)
             pos_err, rot_err = math.sqrt(dp.dot(dp)), math.sqrt(dr.dot(dr))
             if pos_err < eps_pos and rot_err < eps_rot:
-                return IKResult(q.copy(), True, pos_err, rot_err, it)
+                return IKResult(q, True, pos_err, rot_err, it)
             score = pos_err + 0.05 * rot_err
             if score < best[0]:
-                best = (score, q.copy(), pos_err, rot_err)
+                best = (score, q, pos_err, rot_err)  # q is never modified in place: no copy needed
             J = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
             err[:3] = dp
             err[3:] = dr
             err *= w
             Jw = J * w_col
-            dq = Jw.T @ np.linalg.solve(Jw @ Jw.T + eye6, err)
+            dq = Jw.T @ _solve(Jw @ Jw.T + eye6, err)
             q = np.minimum(np.maximum(q + step * dq, q_min), q_max)
         _, q_best, pos_err, rot_err = best
         return IKResult(q_best, False, pos_err, rot_err, it)
+
+    def _weights(self, rot_weight: float, damping: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(task weights [6], the same as a column [6, 1], damping * I [6, 6]), kept per setting."""
+        key = (rot_weight, damping)
+        got = self._weight_cache.get(key)
+        if got is None:
+            w = np.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
+            got = self._weight_cache[key] = (w, w[:, None].copy(), damping * np.eye(6))
+            for a in got:
+                a.setflags(write=False)
+        return got
+
+
+def _solve_public(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.linalg.solve(a, b)
+
+
+try:
+    # np.linalg.solve for a square matrix and a vector is this LAPACK gufunc (dgesv) wrapped in
+    # input checks and an errstate context that cost ~4x the 6x6 solve itself. The damped matrix
+    # J J^T + damping I is symmetric positive definite, so the singular-matrix check it skips cannot
+    # trigger. Same routine, same bits (tested against np.linalg.solve); the public function is the
+    # fallback if a NumPy release moves it.
+    from numpy.linalg import _umath_linalg
+
+    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return _umath_linalg.solve1(a, b, signature="dd->d")
+
+    _solve(np.eye(2), np.ones(2))
+except Exception:  # pragma: no cover - depends on the NumPy build
+    _solve = _solve_public
 
 
 def tcp_down_rotation(yaw: float, approach_axis: np.ndarray, heading_axis: np.ndarray) -> np.ndarray:

@@ -91,7 +91,20 @@ class OnnxPolicy:
             raise PolicyError(f"{self.path}: obs_layout sums to {sum(k for _, k in self.obs_layout)}, not obs_dim {self.obs_dim}")
         if expect is not None:
             self.check(expect)
+        out = next(o for o in outputs if o.name == "actions")
+        if out.type != "tensor(float)":
+            raise PolicyError(f"{self.path}: output 'actions' must be float32, got {out.type}")
+        if len(out.shape) != 2 or (isinstance(out.shape[1], int) and out.shape[1] != self.action_dim):
+            raise PolicyError(f"{self.path}: output 'actions' shape {out.shape} does not match action_dim {self.action_dim}")
+        # the hot path runs through an I/O binding to two fixed buffers: no per-call input dict,
+        # name lookup or output allocation (the same graph and kernels as session.run)
         self._buf = np.zeros((1, self.obs_dim), dtype=np.float32)
+        self._out = np.zeros((1, self.action_dim), dtype=np.float32)
+        self._binding = None
+        if isinstance(out.shape[1], int):  # a symbolic width is run unbound: its result is checked per call downstream
+            self._binding = self.session.io_binding()
+            self._binding.bind_cpu_input("obs", self._buf)
+            self._binding.bind_output("actions", "cpu", 0, np.float32, list(self._out.shape), self._out.ctypes.data)
 
     def check(self, expect: PolicySpec) -> None:
         if self.task != expect.task:
@@ -105,4 +118,7 @@ class OnnxPolicy:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         self._buf[0] = obs
-        return self.session.run(["actions"], {"obs": self._buf})[0][0]
+        if self._binding is None:
+            return self.session.run(["actions"], {"obs": self._buf})[0][0]
+        self.session.run_with_iobinding(self._binding)
+        return self._out[0].copy()

@@ -20,7 +20,44 @@ import numpy as np
 import rerun as rr
 
 from .cell import StepResult
-from .tasks.ned import OBS_LAYOUT
+from .controller import ACTION_DIM
+from .tasks.ned import OBS_DIM, OBS_LAYOUT
+
+
+# The per-tick scalar streams and their widths: one row of a preallocated buffer per tick, sent as
+# one column per stream at each flush (filling rows costs less than collecting small arrays and
+# stacking them at the flush).
+TICK_STREAMS: tuple[tuple[str, int], ...] = (
+    ("joints/position", 6),
+    ("joints/velocity", 6),
+    ("joints/command", 6),
+    ("gripper/opening", 1),
+    ("gripper/command", 1),
+    ("tcp/position", 3),
+    ("tcp/target", 3),
+    ("policy/observation", OBS_DIM),
+    ("policy/action", ACTION_DIM),
+    ("policy/reward", 1),
+    ("task/index", 1),
+    ("block/position", 3),
+    ("ik/residual_mm", 1),
+    ("ik/iterations", 1),
+    ("trajectory/setpoint_velocity", 6),
+    ("trajectory/time_to_target", 1),
+)
+
+
+def _columns() -> dict[str, slice]:
+    out, i = {}, 0
+    for name, w in TICK_STREAMS:
+        out[name] = slice(i, i + w)
+        i += w
+    return out
+
+
+_COLS = _columns()  # where each stream's columns are in a row
+_OFF = {name: (sl.start if sl.stop - sl.start == 1 else sl) for name, sl in _COLS.items()}  # the same, an index for width 1
+TICK_WIDTH = sum(w for _, w in TICK_STREAMS)
 
 
 class RunRecorder:
@@ -55,7 +92,8 @@ class RunRecorder:
         self.flush_ticks = flush_ticks
         self._ticks: list[int] = []
         self._times: list[float] = []
-        self._buf: dict[str, list[np.ndarray]] = defaultdict(list)
+        self._rows: np.ndarray | None = None  # [flush_ticks, TICK_WIDTH]: this flush's rows of the TICK_STREAMS
+        self._buf: dict[str, list[np.ndarray]] = defaultdict(list)  # the backend's diagnostics (their names vary)
         self._closed = False
 
     # -- static context -------------------------------------------------------------------------
@@ -74,38 +112,44 @@ class RunRecorder:
     # -- per tick (buffered) --------------------------------------------------------------------
     def log_tick(self, tick: int, t: float, obs: np.ndarray, action: np.ndarray, res: StepResult, task_index: int) -> None:
         out = res.tick
-        b = self._buf
+        n = len(self._ticks)
+        if n == 0 and self._rows is None:
+            self._rows = np.empty((self.flush_ticks, TICK_WIDTH))
         self._ticks.append(tick)
         self._times.append(t)
-        b["joints/position"].append(res.state.joint_pos)
-        b["joints/velocity"].append(res.state.joint_vel)
-        b["joints/command"].append(out.command.joint_pos)
-        b["gripper/opening"].append(np.array([res.state.gripper]))
-        b["gripper/command"].append(np.array([out.command.gripper]))
-        b["tcp/position"].append(out.tcp_now)
-        b["tcp/target"].append(out.tcp_target)
-        b["policy/observation"].append(obs.astype(np.float64))
+        row = self._rows[n]
+        o = _OFF
+        row[o["joints/position"]] = res.state.joint_pos
+        row[o["joints/velocity"]] = res.state.joint_vel
+        row[o["joints/command"]] = out.command.joint_pos
+        row[o["gripper/opening"]] = res.state.gripper
+        row[o["gripper/command"]] = out.command.gripper
+        row[o["tcp/position"]] = out.tcp_now
+        row[o["tcp/target"]] = out.tcp_target
+        row[o["policy/observation"]] = obs
         a = np.asarray(action, np.float64)
-        b["policy/action"].append(a if np.isfinite(a).all() else np.nan_to_num(a, nan=np.nan))  # +-inf -> finite, NaN kept
-        b["policy/reward"].append(np.array([res.reward]))
-        b["task/index"].append(np.array([float(task_index)]))
-        b["block/position"].append(res.state.objects["block"])
+        # a wrong-shaped action (a fault the safety layer held on) is logged as NaN; +-inf as the
+        # largest finite values, NaN kept
+        row[o["policy/action"]] = (a if np.isfinite(a).all() else np.nan_to_num(a, nan=np.nan)) if a.shape == (ACTION_DIM,) else np.nan
+        row[o["policy/reward"]] = res.reward
+        row[o["task/index"]] = task_index
+        row[o["block/position"]] = res.state.objects["block"]
         if out.ik is not None:
-            b["ik/residual_mm"].append(np.array([out.ik.pos_err * 1e3]))
-            b["ik/iterations"].append(np.array([float(out.ik.iters)]))
+            row[o["ik/residual_mm"]] = out.ik.pos_err * 1e3
+            row[o["ik/iterations"]] = out.ik.iters
         else:
-            b["ik/residual_mm"].append(np.array([np.nan]))
-            b["ik/iterations"].append(np.array([0.0]))
+            row[o["ik/residual_mm"]] = np.nan
+            row[o["ik/iterations"]] = 0.0
         if out.traj is not None:
-            b["trajectory/setpoint_velocity"].append(out.traj.qd)
-            b["trajectory/time_to_target"].append(np.array([out.traj.duration]))
+            row[o["trajectory/setpoint_velocity"]] = out.traj.qd
+            row[o["trajectory/time_to_target"]] = out.traj.duration
         else:
-            b["trajectory/setpoint_velocity"].append(np.zeros(6))
-            b["trajectory/time_to_target"].append(np.array([0.0]))
+            row[o["trajectory/setpoint_velocity"]] = 0.0
+            row[o["trajectory/time_to_target"]] = 0.0
         if self.diagnostics is not None:
             for k, v in self.diagnostics().items():
-                b[f"backend/{k}"].append(np.array([v]))
-        if len(self._ticks) >= self.flush_ticks:
+                self._buf[f"backend/{k}"].append(np.array([v]))
+        if n + 1 >= self.flush_ticks:
             self.flush()
 
     # -- immediate -------------------------------------------------------------------------------
@@ -136,7 +180,10 @@ class RunRecorder:
     def flush(self) -> None:
         if not self._ticks:
             return
+        n = len(self._ticks)
         idx = [rr.TimeColumn("tick", sequence=np.asarray(self._ticks)), rr.TimeColumn("sim_time", duration=np.asarray(self._times))]
+        for name, sl in _COLS.items():
+            self.rec.send_columns(name, indexes=idx, columns=rr.Scalars.columns(scalars=self._rows[:n, sl]))
         for name, rows in self._buf.items():
             self.rec.send_columns(name, indexes=idx, columns=rr.Scalars.columns(scalars=np.vstack(rows)))
         self._ticks.clear()

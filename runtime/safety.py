@@ -6,6 +6,7 @@ set to the current set-point, so the arm comes to a jerk-limited stop) plus a :c
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,26 +41,27 @@ def validate_action(action: np.ndarray, dim: int) -> tuple[np.ndarray | None, st
     a = np.asarray(action, dtype=np.float64)
     if a.shape != (dim,):
         return None, "bad_action_shape", f"expected shape ({dim},), got {a.shape}"
-    if not np.all(np.isfinite(a)):
+    vals = a.tolist()  # a handful of floats: Python's min/max/isfinite cost less than NumPy's calls
+    if not all(map(math.isfinite, vals)):
         return None, "nan_action", f"non-finite action {np.array2string(a, precision=3)}"
-    return np.minimum(np.maximum(a, -1.0), 1.0), None, ""  # np.clip, minus its call overhead
+    return np.array([min(max(v, -1.0), 1.0) for v in vals]), None, ""
 
 
 def check_setpoint(
     q: np.ndarray, q_prev: np.ndarray, dt: float, q_min: np.ndarray, q_max: np.ndarray, v_max: np.ndarray
 ) -> tuple[str | None, str]:
     """Joint and velocity limits on a set-point about to be sent. Tolerances cover float round-off only."""
-    if not np.all(np.isfinite(q)):
+    if not np.isfinite(q).all():
         return "trajectory", "non-finite set-point"
     tol = 1e-9
-    bad = np.flatnonzero((q < q_min - tol) | (q > q_max + tol))
-    if bad.size:
-        j = int(bad[0])
+    out = (q < q_min - tol) | (q > q_max + tol)
+    if out.any():  # the index is looked up only for the message (hot path: any() is the cheap test)
+        j = int(np.flatnonzero(out)[0])
         return "joint_limit", f"joint_{j + 1} set-point {q[j]:.4f} outside [{q_min[j]:.4f}, {q_max[j]:.4f}]"
     v = np.abs(q - q_prev) / dt
-    bad = np.flatnonzero(v > v_max * (1 + 1e-6) + 1e-9)
-    if bad.size:
-        j = int(bad[0])
+    fast = v > v_max * (1 + 1e-6) + 1e-9
+    if fast.any():
+        j = int(np.flatnonzero(fast)[0])
         return "velocity_limit", f"joint_{j + 1} {v[j]:.3f} rad/s above {v_max[j]:.3f}"
     return None, ""
 

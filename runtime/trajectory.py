@@ -69,11 +69,15 @@ class JointTrajectoryGenerator:
         # fail ("error in step 2"); snap them to exact zero
         self.inp.current_velocity = _snap(self.inp.current_velocity)
         self.inp.current_acceleration = _snap(self.inp.current_acceleration)
-        self.q = np.array(self.out.new_position)
-        self.qd = np.array(self.out.new_velocity)
-        self.qdd = np.array(self.out.new_acceleration)
-        remaining = max(0.0, self.out.trajectory.duration - self.out.time)
-        return TrajectoryStep(self.q.copy(), self.qd.copy(), self.qdd.copy(), remaining, True, bool(self.out.new_calculation))
+        out = self.out
+        self.q = np.array(out.new_position)
+        self.qd = np.array(out.new_velocity)
+        self.qdd = np.array(out.new_acceleration)
+        remaining = max(0.0, out.trajectory.duration - out.time)
+        # the step shares the fresh arrays (they are replaced, never written in place, next tick);
+        # the set-point is read-only so that no consumer can alter the generator's state through it
+        self.q.flags.writeable = False
+        return TrajectoryStep(self.q, self.qd, self.qdd, remaining, True, bool(out.new_calculation))
 
     def sample(self, n_points: int) -> np.ndarray:
         """[n_points, 6] positions along the current trajectory, from now to its end (for logging)."""

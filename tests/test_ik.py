@@ -66,3 +66,41 @@ def test_fast_tcp_rotation_equals_the_reference_construction():
         np.testing.assert_allclose(R @ c.heading_axis, [np.cos(yaw), np.sin(yaw), 0.0], atol=1e-12)
         assert np.linalg.det(R) == pytest.approx(1.0)
         np.testing.assert_allclose(R @ c.approach_axis, [0, 0, -1], atol=1e-12)  # gripper points down
+
+
+def test_hot_path_linear_solve_is_numpy_solve_bit_for_bit():
+    """IK's 6x6 solve skips np.linalg.solve's wrapper; the answers must be the same bits."""
+    from vias.runtime.kinematics import _solve
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        J = rng.normal(size=(6, 6)) * rng.uniform(0.01, 1.0)
+        A = J @ J.T + 1e-4 * np.eye(6)
+        b = rng.normal(size=6)
+        np.testing.assert_array_equal(_solve(A, b), np.linalg.solve(A, b))
+
+
+def test_gravity_angle_is_the_angle_between_approach_axis_and_gravity():
+    """The hot path reads one entry of the rotation; check it against the full vector formula."""
+    cell = NedCell(load_profile("ned_sim"))
+    c, k = cell.ctrl, cell.kin
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        R = k.fk(rng.uniform(k.q_min * 0.8, k.q_max * 0.8)).rotation
+        v = R @ c.approach_axis
+        assert c.gravity_angle_of(R) == float(np.arccos(np.clip(-v[2], -1.0, 1.0)))
+
+
+def test_ik_result_and_pose_cache_do_not_alias_caller_arrays():
+    k = kin()
+    q0 = np.array([0.1, -0.3, -0.5, 0.0, -0.6, 0.0])
+    p, R = k.tcp_pose(q0)
+    p[:] = 0.0  # the caller's copy: the cache must still answer the true pose
+    np.testing.assert_array_equal(k.tcp_pose(q0)[0], k.fk(q0).translation)
+    q1 = q0.copy()
+    q1[0] += 1e-3  # another configuration (by one bit would do): not served from the cache
+    assert not np.array_equal(k.tcp_pose(q1)[0], k.tcp_pose(q0)[0])
+    target = k.fk(q1)
+    res = k.solve(target, q0)
+    assert res.success and res.q is not q0
+    np.testing.assert_array_equal(q0, [0.1, -0.3, -0.5, 0.0, -0.6, 0.0])  # the warm start is not modified

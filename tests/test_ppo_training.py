@@ -94,3 +94,24 @@ def test_policy_validation_refuses_mismatches(two_runs, tmp_path):
     onnx.save(stripped, tmp_path / "nometa.onnx")
     with pytest.raises(PolicyError, match="missing metadata"):
         OnnxPolicy(tmp_path / "nometa.onnx")
+    wrong = onnx.load(a["onnx"])
+    next(m for m in wrong.metadata_props if m.key == "vias.action_dim").value = "3"  # the graph's output is 4 wide
+    onnx.save(wrong, tmp_path / "wrong_width.onnx")
+    with pytest.raises(PolicyError, match=r"output 'actions' shape \['batch', 4\] does not match action_dim 3"):
+        OnnxPolicy(tmp_path / "wrong_width.onnx")
+
+
+def test_bound_policy_call_is_session_run_bit_for_bit(two_runs):
+    """The runtime calls the policy through an I/O binding to fixed buffers; it must give exactly what
+    session.run gives, and each call's answer must be its own array (not the reused buffer)."""
+    _, a, _ = two_runs
+    pol = OnnxPolicy(a["onnx"])
+    assert pol._binding is not None  # the exported files have a fixed action width: the bound path is the one run
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(20, 23)).astype(np.float32)
+    answers = [pol(o) for o in obs]
+    for o, got in zip(obs, answers):
+        want = pol.session.run(["actions"], {"obs": o[None]})[0][0]
+        assert got.dtype == np.float32 and got.shape == (4,)
+        np.testing.assert_array_equal(got, want)
+    assert not np.array_equal(answers[0], answers[1])  # earlier answers were not overwritten by later calls

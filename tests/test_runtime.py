@@ -92,6 +92,46 @@ def test_nan_policy_is_held_logged_and_the_loop_survives(tiny_profile, tmp_path)
     assert np.all(np.isfinite(q))
 
 
+def test_wrong_shaped_action_is_held_and_logged_as_nan(tiny_profile, tmp_path):
+    """A policy answering 3 numbers instead of 4: each such tick is a held fault, and the log keeps
+    one 4-wide action row per tick (NaN where the action had the wrong shape)."""
+    prof = load_profile(str(tiny_profile))
+    real = load_policies(prof)
+    calls = {"n": 0}
+
+    class Short:
+        task = "grab"
+
+        def __call__(self, obs):
+            calls["n"] += 1
+            a = real["grab"](obs)
+            return a[:3] if calls["n"] % 4 == 0 else a
+
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "w.rrd"), policies={"grab": Short(), "put": real["put"]})
+    assert s.faults.get("bad_action_shape", 0) == calls["n"] // 4 >= 5
+    ticks, a = read_scalars(tmp_path / "w.rrd", "policy/action")
+    assert a.shape == (s.ticks, 4)
+    grab_ticks = a[: calls["n"]]  # the first episode's Grab ticks, in call order
+    short = np.arange(1, calls["n"] + 1) % 4 == 0
+    assert np.isnan(grab_ticks[short]).all() and np.isfinite(grab_ticks[~short]).all()
+
+
+def test_rrd_digest_tool_finds_identical_and_different_runs(tiny_profile, tmp_path):
+    prof = load_profile(str(tiny_profile))
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        run(prof, seed=seed, episodes=1, rrd_path=str(tmp_path / f"{name}.rrd"))
+    tool = [sys.executable, str(REPO_ROOT / "tools" / "rrd_digest.py")]
+    same = subprocess.run([*tool, tmp_path / "a.rrd", tmp_path / "b.rrd"], capture_output=True, text=True, timeout=120)
+    assert same.returncode == 0, same.stdout + same.stderr
+    assert re.search(r"(\d+) of \1 scalar streams bit-identical$", same.stdout.strip())
+    other = subprocess.run([*tool, tmp_path / "a.rrd", tmp_path / "c.rrd"], capture_output=True, text=True, timeout=120)
+    assert other.returncode == 1 and "block/position" in other.stdout and "differ" in other.stdout
+    one = subprocess.run([*tool, tmp_path / "a.rrd"], capture_output=True, text=True, timeout=120)
+    assert one.returncode == 0 and re.search(r"(?m)^joints/position\s+\d+ rows\s+[0-9a-f]{16}$", one.stdout)
+    some = subprocess.run([*tool, tmp_path / "a.rrd", "--ignore", "joints/"], capture_output=True, text=True, timeout=120)
+    assert some.returncode == 0 and "joints/" not in some.stdout and "tcp/position" in some.stdout
+
+
 def test_interrupted_run_leaves_a_readable_log(tiny_profile, tmp_path):
     prof = load_profile(str(tiny_profile))
     prof = dataclasses.replace(prof, logging=dataclasses.replace(prof.logging, flush_ticks=1000))

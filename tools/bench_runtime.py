@@ -2,6 +2,7 @@
 """Runtime benchmark: per-tick cost split, real-time factor, and ratios, in one run.
 
     .venv/bin/python tools/bench_runtime.py [--episodes 6] [--profile ned_sim] [--physics-variants]
+                                            [--loop-only] [--json FIGURES.json]
 
 Prints
 - the median and mean cost per control tick of each stage (physics, IK, Ruckig, policy, safety,
@@ -9,6 +10,7 @@ Prints
   render cost separately;
 - the real-time factor at the profile's ctrl_dt;
 - the tick cost against a bare ``mj_step`` loop doing the same physics (n_substeps per tick);
+- a step of the Gymnasium training environment (the same controller and task code, no logging);
 - physics alone on the run's own states (the twin's write replayed from recorded full physics
   states, checked to reproduce the run bit for bit), at the profile's rate and at half of it: the
   floor under the median tick that no change outside the physics can remove;
@@ -17,6 +19,10 @@ Prints
 
 Targets (issue 2): median tick <= 0.4 ms with logging (>= 100x real time at 25 Hz); IK <= 150 us
 median and >= 99 % convergence; policy inference <= 0.4x torch eager.
+
+``--loop-only`` stops after the loop, bare-physics and env figures; ``--json`` also writes the
+figures to a file. ``tools/bench_compare.py`` uses both to time two revisions in interleaved
+rounds, because this machine's speed drifts too much for figures taken at different times.
 """
 
 from __future__ import annotations
@@ -221,6 +227,26 @@ def _table_as_plane(geoms) -> None:
     t.pos = [0.0, 0.0, 0.0]  # the plane is the table's top surface
 
 
+def bench_env(profile, steps: int = 1500, seed: int = 0) -> float:
+    """[us] per step of the Gymnasium Grab environment (the training side of the same code path:
+    controller, IK, Ruckig, physics, task; no logging, no policy), seeded random actions, resets
+    included."""
+    from vias.runtime.tasks.env import NedSkillEnv
+
+    env = NedSkillEnv(task="grab", profile=profile)
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-1.0, 1.0, size=(steps, 4)).astype(np.float32)
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    for a in actions:
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    dt = (time.perf_counter() - t0) / steps * 1e6
+    env.close()
+    return dt
+
+
 def bench_camera(profile, frames: int = 30) -> float:
     from vias.runtime.backends import make_backend
 
@@ -303,7 +329,11 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--physics-variants", action="store_true", help="also replay the physics under other solver/contact settings")
+    ap.add_argument("--loop-only", action="store_true",
+                    help="only the control loop, the bare mj_step loop and the training env (what tools/bench_compare.py times)")
+    ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     args = ap.parse_args()
+    figures: dict[str, float] = {}
 
     from vias.runtime.config import load_profile
 
@@ -326,6 +356,14 @@ def main() -> None:
     print(f"tick (wall time / ticks, whole loop): {tick_us:.1f} us  -> real-time factor {ctrl_dt * 1e6 / tick_us:.1f}x at {1 / ctrl_dt:.0f} Hz")
     bare = bench_bare_physics(profile)
     print(f"bare mj_step loop ({profile.n_substeps} steps/tick): {bare:.1f} us/tick -> tick / bare = {tick_us / bare:.2f}x")
+    env_us = bench_env(profile)
+    print(f"training env (Gymnasium Grab, random actions, no logging): {env_us:.1f} us/step = {1e6 / env_us:.0f} steps/s; "
+          f"env step / bare = {env_us / bare:.2f}x")
+    figures.update(tick_median_us=res["tick_median_us"], tick_wall_us=tick_us, bare_us=bare, env_step_us=env_us,
+                   **{f"stage_{k}_us_per_tick": v[1] for k, v in res["stages"].items()})
+    if args.loop_only:
+        _write_json(args.json, figures)
+        return
     floor = bench_physics_floor(profile, args.episodes, args.seed, variants=args.physics_variants)
     variants = floor.pop("variants", None)
     ncon_med, ncon_max, contact_share = floor.pop("contacts")
@@ -348,6 +386,16 @@ def main() -> None:
     print(f"\n## policy inference (64x64 MLP, batch 1)\nONNX Runtime {ort_us:.1f} us, torch eager {torch_us:.1f} us -> ORT / torch = {ort_us / torch_us:.2f}x")
     ik_us, ik_ok, ik_it = bench_ik(profile)
     print(f"\n## IK (warm-started, reachable targets)\nmedian {ik_us:.1f} us, median iterations {ik_it:.0f}, converged {ik_ok * 100:.2f} %")
+    figures.update(physics_floor_us=f1, physics_floor_half_rate_us=f2, camera_us=cam, ort_us=ort_us, torch_us=torch_us,
+                   ik_us=ik_us, ik_converged=ik_ok)
+    _write_json(args.json, figures)
+
+
+def _write_json(path: Path | None, figures: dict) -> None:
+    if path is not None:
+        import json
+
+        path.write_text(json.dumps(figures, indent=1))
 
 
 if __name__ == "__main__":

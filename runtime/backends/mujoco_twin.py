@@ -19,6 +19,19 @@ FINGER_ACTUATORS = ("act_finger_left", "act_finger_right")
 REF_SEGMENTS = 4
 
 
+def _mean(x: np.ndarray) -> float:
+    """float(x.mean()) for the two finger positions, as NumPy computes it ((x0 + x1) / 2), without its call overhead."""
+    return float(x.mean()) if x.size != 2 else float((x[0] + x[1]) / 2.0)
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """``idx`` as the equivalent slice when its entries are consecutive, else ``idx`` itself."""
+    idx = np.asarray(idx)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
+
+
 class MujocoTwin(Backend):
     name = "mujoco"
     simulated = True
@@ -53,7 +66,12 @@ class MujocoTwin(Backend):
         self.block_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "block")
         self.place_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "place_point")
         self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self.profile.robot.tcp_frame)
+        # the hot path indexes with slices where the addresses are consecutive (they are in the
+        # shipped model): a slice is a view, where an index array costs a gather and a copy
+        self._arm_q, self._arm_v, self._fin_q = (_as_slice(a) for a in (self.arm_qadr, self.arm_vadr, self.finger_qadr))
+        self._arm_u, self._fin_u = _as_slice(self.arm_act), _as_slice(self.finger_act)
         self.arm_range = m.jnt_range[[jid(n) for n in ARM_JOINTS]].copy()
+        self._arm_lo, self._arm_hi = self.arm_range[:, 0].copy(), self.arm_range[:, 1].copy()
         self.finger_range = m.jnt_range[jid(FINGER_JOINTS[0])].copy()
         self._last_cmd: JointCommand | None = None
 
@@ -139,9 +157,9 @@ class MujocoTwin(Backend):
         d = self.data
         return RobotState(
             t=t,
-            joint_pos=d.qpos[self.arm_qadr].copy(),
-            joint_vel=d.qvel[self.arm_vadr].copy(),
-            gripper=float(d.qpos[self.finger_qadr].mean()),
+            joint_pos=d.qpos[self._arm_q].copy(),
+            joint_vel=d.qvel[self._arm_v].copy(),
+            gripper=_mean(d.qpos[self._fin_q]),
             objects={
                 "block": d.xpos[self.block_body].copy(),
                 "place_point": d.site_xpos[self.place_site].copy(),
@@ -150,20 +168,22 @@ class MujocoTwin(Backend):
 
     def _write(self, t: float, dt: float, command: JointCommand) -> JointCommand:
         m, d = self.model, self.data
-        q_new = np.minimum(np.maximum(command.joint_pos, self.arm_range[:, 0]), self.arm_range[:, 1])  # np.clip, minus its call overhead
+        q_new = np.minimum(np.maximum(command.joint_pos, self._arm_lo), self._arm_hi)  # np.clip, minus its call overhead
         g_new = float(min(max(float(command.gripper), self.finger_range[0]), self.finger_range[1]))
         q_old, g_old = self._last_cmd.joint_pos, self._last_cmd.gripper
+        dq, dg = q_new - q_old, g_new - g_old
         n = max(1, int(round(dt / m.opt.timestep)))
         # the reference ramps in REF_SEGMENTS pieces (100 Hz at 25 Hz control over 500 Hz physics),
         # each run as one mj_step call with nstep: fine enough to avoid steps in the reference,
         # coarse enough to keep Python out of the physics loop
         seg = max(1, n // REF_SEGMENTS)
+        ctrl, arm_u, fin_u = d.ctrl, self._arm_u, self._fin_u
         done = 0
         while done < n:
             k = min(seg, n - done)
             a = (done + k) / n
-            d.ctrl[self.arm_act] = q_old + a * (q_new - q_old)
-            d.ctrl[self.finger_act] = g_old + a * (g_new - g_old)
+            ctrl[arm_u] = q_old + a * dq
+            ctrl[fin_u] = g_old + a * dg
             mujoco.mj_step(m, d, k)
             done += k
         applied = JointCommand(q_new, g_new)

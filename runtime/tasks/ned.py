@@ -97,54 +97,92 @@ def build_observation(state: RobotState, tcp_pos: np.ndarray, tcp_gravity_angle:
     return obs
 
 
-def split_observation(obs: np.ndarray) -> dict[str, np.ndarray]:
-    out, i = {}, 0
+def _layout_slices() -> tuple[tuple[str, slice], ...]:
+    out, i = [], 0
     for name, n in OBS_LAYOUT:
-        out[name] = np.asarray(obs[i : i + n])
+        out.append((name, slice(i, i + n)))
         i += n
-    return out
+    return tuple(out)
 
 
-def is_held(obs: np.ndarray) -> bool:
-    o = split_observation(obs)
+_SLICES = _layout_slices()
+
+
+def split_observation(obs: np.ndarray) -> dict[str, np.ndarray]:
+    """{slice name: view of ``obs``} after ``OBS_LAYOUT``."""
+    obs = np.asarray(obs)
+    return {name: obs[sl] for name, sl in _SLICES}
+
+
+# The predicates and rewards below come in two forms: on an observation (the public functions) and
+# on its split (``_..._o``), so one tick's success, failure and reward share one split
+# (:meth:`TaskDef.evaluate`, the control loop's hot path).
+Split = dict[str, np.ndarray]
+
+
+def _held_o(o: Split) -> bool:
     g = float(o["gripper"][0])
     return GRIP_MIN <= g <= GRIP_MAX and _norm(o["block_pos"] - o["tcp_pos"]) < HOLD_RADIUS
 
 
-def grab_success(obs: np.ndarray) -> bool:
-    o = split_observation(obs)
-    return is_held(obs) and float(o["block_pos"][2]) > BLOCK_HALF + LIFT_HEIGHT
+def _grab_success_o(o: Split) -> bool:
+    return _held_o(o) and float(o["block_pos"][2]) > BLOCK_HALF + LIFT_HEIGHT
 
 
-def put_success(obs: np.ndarray) -> bool:
-    o = split_observation(obs)
+def _put_success_o(o: Split) -> bool:
     d_xy = _norm(o["block_pos"][:2] - o["place_pos"][:2])
     on_table = float(o["block_pos"][2]) < BLOCK_HALF + 0.004
     return d_xy < PLACE_RADIUS and on_table and float(o["gripper"][0]) > 0.015
 
 
-def grab_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
-    o = split_observation(obs)
+def _grab_reward_o(o: Split, success: bool, failed: bool = False) -> float:
     d = _norm(o["tcp_pos"] - o["block_pos"])
     lift = max(0.0, float(o["block_pos"][2]) - BLOCK_HALF)
-    r = -d + (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * min(lift, LIFT_CAP) if is_held(obs) else 0.0)
+    r = -d + (GRAB_HOLD_BONUS + GRAB_LIFT_GAIN * min(lift, LIFT_CAP) if _held_o(o) else 0.0)
     return r + (SUCCESS_BONUS if success else 0.0)
 
 
-def put_dropped(obs: np.ndarray) -> bool:
-    """The block was let go (or fell) away from the placement point: Put has failed."""
-    o = split_observation(obs)
+def _put_dropped_o(o: Split) -> bool:
     d_xy = _norm(o["block_pos"][:2] - o["place_pos"][:2])
     on_table = float(o["block_pos"][2]) < BLOCK_HALF + 0.004
-    return on_table and not is_held(obs) and d_xy > 2 * PLACE_RADIUS
+    return on_table and not _held_o(o) and d_xy > 2 * PLACE_RADIUS
 
 
-def put_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
-    o = split_observation(obs)
+def _put_reward_o(o: Split, success: bool, failed: bool = False) -> float:
     goal = o["place_pos"].copy()
     goal[2] = BLOCK_HALF
     d = _norm(o["block_pos"] - goal)
     return -d + (SUCCESS_BONUS if success else 0.0) + (FAIL_PENALTY if failed else 0.0)
+
+
+def _never_o(o: Split) -> bool:
+    return False
+
+
+def is_held(obs: np.ndarray) -> bool:
+    """The block is between the closed fingers, at the TCP."""
+    return _held_o(split_observation(obs))
+
+
+def grab_success(obs: np.ndarray) -> bool:
+    return _grab_success_o(split_observation(obs))
+
+
+def put_success(obs: np.ndarray) -> bool:
+    return _put_success_o(split_observation(obs))
+
+
+def grab_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
+    return _grab_reward_o(split_observation(obs), success, failed)
+
+
+def put_dropped(obs: np.ndarray) -> bool:
+    """The block was let go (or fell) away from the placement point: Put has failed."""
+    return _put_dropped_o(split_observation(obs))
+
+
+def put_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
+    return _put_reward_o(split_observation(obs), success, failed)
 
 
 def sparse_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float:
@@ -162,15 +200,24 @@ def never(obs: np.ndarray) -> bool:
 
 @dataclass(frozen=True)
 class TaskDef:
+    """A task's success and failure predicates and its dense reward, each on a split observation."""
+
     name: str
-    success: Callable[[np.ndarray], bool]
-    failure: Callable[[np.ndarray], bool]
-    reward: Callable[[np.ndarray, bool, bool], float]
+    success_o: Callable[[Split], bool]
+    failure_o: Callable[[Split], bool]
+    reward_o: Callable[[Split, bool, bool], float]
+
+    def evaluate(self, obs: np.ndarray) -> tuple[bool, bool, float]:
+        """(success, failed, dense reward) of one observation; failure only counts without success."""
+        o = split_observation(obs)
+        success = bool(self.success_o(o))
+        failed = not success and bool(self.failure_o(o))
+        return success, failed, float(self.reward_o(o, success, failed))
 
 
 TASKS = {
-    "grab": TaskDef("grab", grab_success, never, grab_reward),
-    "put": TaskDef("put", put_success, put_dropped, put_reward),
+    "grab": TaskDef("grab", _grab_success_o, _never_o, _grab_reward_o),
+    "put": TaskDef("put", _put_success_o, _put_dropped_o, _put_reward_o),
 }
 
 
