@@ -211,6 +211,14 @@ def _semantic_checks(p: Profile, src: str) -> None:
         raise ProfileError(f"{src}: field 'task.start' must be one of {', '.join(TASK_STARTS)}, got {p.task.start!r}")
     if p.task.home_ticks < 1:
         raise ProfileError(f"{src}: field 'task.home_ticks' must be at least 1")
+    if p.logging.flush_ticks < 1:
+        raise ProfileError(f"{src}: field 'logging.flush_ticks' must be at least 1 (1 sends every tick)")
+    ik = p.ik
+    if ik.damping <= 0:
+        # the IK's damped normal matrix J J^T + damping I is positive definite only for damping > 0
+        raise ProfileError(f"{src}: field 'ik.damping' must be positive")
+    if ik.max_iters < 1 or ik.eps_pos <= 0 or ik.eps_rot <= 0 or ik.step <= 0 or ik.rot_weight < 0:
+        raise ProfileError(f"{src}: field 'ik' needs max_iters >= 1, positive eps_pos, eps_rot and step, and rot_weight >= 0")
     for t in p.task.sequence:
         if t not in ("grab", "put"):
             raise ProfileError(f"{src}: field 'task.sequence' has unknown task {t!r} (known: grab, put)")

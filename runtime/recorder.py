@@ -89,6 +89,8 @@ class RunRecorder:
             self.rec.set_sinks(*sinks)
         rr.set_log_time_enabled(False, recording=self.rec)
         rr.set_log_tick_enabled(False, recording=self.rec)
+        if flush_ticks < 1:
+            raise ValueError(f"flush_ticks must be at least 1, got {flush_ticks}")
         self.flush_ticks = flush_ticks
         self._ticks: list[int] = []
         self._times: list[float] = []
@@ -113,11 +115,10 @@ class RunRecorder:
     def log_tick(self, tick: int, t: float, obs: np.ndarray, action: np.ndarray, res: StepResult, task_index: int) -> None:
         out = res.tick
         n = len(self._ticks)
-        if n == 0 and self._rows is None:
+        if self._rows is None:
             self._rows = np.empty((self.flush_ticks, TICK_WIDTH))
-        self._ticks.append(tick)
-        self._times.append(t)
         row = self._rows[n]
+        row[:] = np.nan  # a stream the code below fails to fill can never show an earlier tick's values
         o = _OFF
         row[o["joints/position"]] = res.state.joint_pos
         row[o["joints/velocity"]] = res.state.joint_vel
@@ -146,9 +147,13 @@ class RunRecorder:
         else:
             row[o["trajectory/setpoint_velocity"]] = 0.0
             row[o["trajectory/time_to_target"]] = 0.0
-        if self.diagnostics is not None:
-            for k, v in self.diagnostics().items():
-                self._buf[f"backend/{k}"].append(np.array([v]))
+        diag = self.diagnostics() if self.diagnostics is not None else {}
+        for k, v in diag.items():
+            self._buf[f"backend/{k}"].append(np.array([v]))
+        # the tick counts only once its row is complete: an exception above (Ctrl-C included)
+        # leaves it out of the log rather than half-written
+        self._ticks.append(tick)
+        self._times.append(t)
         if n + 1 >= self.flush_ticks:
             self.flush()
 

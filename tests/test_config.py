@@ -37,6 +37,8 @@ def test_ned_sim_loads_by_name_and_by_path():
         (lambda s: s.replace("ctrl_dt = 0.04", "ctrl_dt = 0.0041"), "rates.ctrl_dt"),  # not a multiple
         (lambda s: s.replace('sequence = ["grab", "put"]', 'sequence = ["grab", "fly"]'), "task.sequence"),
         (lambda s: s + "\n[extra]\nx = 1\n", "extra"),
+        (lambda s: s.replace("damping = 1e-4", "damping = 0.0"), "ik.damping"),  # the IK's matrix would be singular
+        (lambda s: s.replace("flush_ticks = 250", "flush_ticks = 0"), "logging.flush_ticks"),
     ],
 )
 def test_bad_field_gives_one_line_naming_file_and_field(tmp_path, edit, field):

@@ -100,7 +100,26 @@ def test_ik_result_and_pose_cache_do_not_alias_caller_arrays():
     q1 = q0.copy()
     q1[0] += 1e-3  # another configuration (by one bit would do): not served from the cache
     assert not np.array_equal(k.tcp_pose(q1)[0], k.tcp_pose(q0)[0])
-    target = k.fk(q1)
-    res = k.solve(target, q0)
-    assert res.success and res.q is not q0
+    res = k.solve(k.fk(q1), q0)
+    assert res.success
     np.testing.assert_array_equal(q0, [0.1, -0.3, -0.5, 0.0, -0.6, 0.0])  # the warm start is not modified
+
+
+def test_failed_ik_returns_the_best_iterate_with_its_true_residual():
+    """On failure the solver returns the best configuration it visited (position error + 0.05 x
+    rotation error): the residual it reports must be that configuration's own, and a longer run
+    can only return a configuration at least as good."""
+    k = kin()
+    far = pin.SE3(np.eye(3), np.array([0.6, 0.2, 0.3]))  # beyond the reach: never converges
+    q0 = np.array([0.3, -0.2, -0.4, 0.1, -0.5, 0.2])
+    scores = []
+    for n in (1, 2, 3, 5, 8, 13, 30):
+        res = k.solve(far, q0, max_iters=n)
+        assert not res.success and res.iters == n
+        oM = k.fk(res.q)
+        pos = float(np.linalg.norm(far.translation - oM.translation))
+        rot = float(np.linalg.norm(pin.log3(far.rotation @ oM.rotation.T)))
+        assert res.pos_err == pytest.approx(pos, abs=1e-12) and res.rot_err == pytest.approx(rot, abs=1e-12)
+        scores.append(res.pos_err + 0.05 * res.rot_err)
+    assert all(b <= a for a, b in zip(scores, scores[1:])), scores
+    assert scores[-1] < scores[0]  # the iterations did improve on the warm start

@@ -116,6 +116,34 @@ def test_wrong_shaped_action_is_held_and_logged_as_nan(tiny_profile, tmp_path):
     assert np.isnan(grab_ticks[short]).all() and np.isfinite(grab_ticks[~short]).all()
 
 
+def test_recorder_never_logs_a_half_written_tick(tiny_profile, tmp_path):
+    """An exception in the middle of log_tick (here a wrong-sized observation; Ctrl-C could land
+    anywhere too) leaves that tick out of the log: no row with another tick's values."""
+    from vias.runtime.cell import NedCell
+    from vias.runtime.recorder import RunRecorder
+
+    prof = load_profile(str(tiny_profile))
+    cell = NedCell(prof)
+    cell.open(0)
+    obs = cell.reset("grab", np.random.default_rng(0))
+    rec = RunRecorder(tmp_path / "h.rrd", recording_id="h", flush_ticks=3)
+    a = np.array([0.5, 0.0, 0.0, -1.0], np.float32)
+    for tick in range(5):
+        res = cell.step(a)
+        if tick == 4:
+            with pytest.raises(ValueError):
+                rec.log_tick(tick, cell.t, obs[:5], a, res, 0)  # the observation row cannot take 5 values
+        else:
+            rec.log_tick(tick, cell.t, obs, a, res, 0)
+        obs = res.obs
+    rec.close()
+    cell.close()
+    for entity in ("policy/observation", "joints/position", "policy/action"):
+        ticks, vals = read_scalars(tmp_path / "h.rrd", entity)
+        assert list(ticks) == [0, 1, 2, 3], entity  # tick 4 was never completed
+        assert np.isfinite(vals).all()
+
+
 def test_rrd_digest_tool_finds_identical_and_different_runs(tiny_profile, tmp_path):
     prof = load_profile(str(tiny_profile))
     for name, seed in (("a", 0), ("b", 0), ("c", 1)):

@@ -73,7 +73,8 @@ def main() -> int:
         rows: dict[str, list[dict]] = {"base": [], "work": []}
         print(f"# bench_compare: {rev} (base) vs the working tree, profile {args.profile}, {args.rounds} interleaved rounds")
         for r in range(1, args.rounds + 1):
-            for side, pp in (("base", base_path), ("work", None)):
+            order = (("base", base_path), ("work", None))
+            for side, pp in order if r % 2 else order[::-1]:  # alternate who goes first
                 fig = bench_once(pp, args, tmp / f"{side}{r}.json")
                 rows[side].append(fig)
                 print(f"round {r} {side:<4}: median tick {fig['tick_median_us']:7.1f} us, wall/tick {fig['tick_wall_us']:7.1f} us, "

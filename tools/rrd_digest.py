@@ -71,15 +71,21 @@ def main(argv: list[str] | None = None) -> int:
             differ += 1
             continue
         (ta, va), (tb, vb) = a[name], b[name]
-        if ta.shape == tb.shape and va.shape == vb.shape and np.array_equal(ta, tb) and np.array_equal(va, vb, equal_nan=True):
+        if digest(ta, va) == digest(tb, vb) and va.shape == vb.shape:  # the bytes: -0.0 is not 0.0 here
             continue
         differ += 1
         if ta.shape != tb.shape or not np.array_equal(ta, tb):
             print(f"{name:<34} ticks differ ({len(ta)} vs {len(tb)} rows)")
             continue
-        rows = np.flatnonzero(np.any(~((va == vb) | (np.isnan(va) & np.isnan(vb))), axis=1))
+        if va.shape != vb.shape:
+            print(f"{name:<34} widths differ ({va.shape[1:]} vs {vb.shape[1:]})")
+            continue
+        ba, bb = va.view(np.uint64).reshape(len(va), -1), vb.view(np.uint64).reshape(len(vb), -1)
+        rows = np.flatnonzero(np.any(ba != bb, axis=1))
         i = rows[0]
-        print(f"{name:<34} {len(rows)} of {len(ta)} rows differ; first at tick {ta[i]}, max |diff| {np.nanmax(np.abs(va - vb)):.3g}")
+        d = np.abs(va - vb)
+        gap = f"max |diff| {np.nanmax(d):.3g}" if np.isfinite(d).any() else "NaN or sign-of-zero differences only"
+        print(f"{name:<34} {len(rows)} of {len(ta)} rows differ; first at tick {ta[i]}, {gap}")
     n = len(set(a) | set(b))
     print(f"{n - differ} of {n} scalar streams bit-identical" + ("" if differ == 0 else f"; {differ} differ"))
     return 1 if differ else 0
