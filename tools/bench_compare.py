@@ -7,7 +7,10 @@ This machine's speed drifts by 2x or more over a day, so a figure measured at on
 compared with one measured at another. This runs ``tools/bench_runtime.py --loop-only`` on ``REV``
 (exported with ``git archive`` into a temporary folder and imported from there as ``vias``) and on
 the working tree, alternately, ``--rounds`` times, and prints each round and the median ratio
-(working tree / base) of the median tick, the wall-time tick, the training env step and each stage.
+(working tree / base) of the median tick, the wall-time tick, the training env step and each stage,
+and ``control_over_physics``: the non-physics stages' time per tick over the physics stage's, within
+one run. Physics code is the same on both sides, so that ratio is the comparison that survives the
+machine speeding up or slowing down between runs.
 The models and profiles are REV's own on its side, so the two sides run the same episodes only if
 REV's policies and profiles are the working tree's; check that with ``tools/rrd_digest.py``.
 """
@@ -76,17 +79,25 @@ def main() -> int:
             order = (("base", base_path), ("work", None))
             for side, pp in order if r % 2 else order[::-1]:  # alternate who goes first
                 fig = bench_once(pp, args, tmp / f"{side}{r}.json")
+                # drift-robust: the control work per tick relative to the physics of the same ticks
+                # (measured tick by tick side by side, so a machine that slows down slows both)
+                fig["control_over_physics"] = sum(v for k, v in fig.items() if k.startswith("stage_") and k != "stage_physics_us_per_tick") \
+                    / fig["stage_physics_us_per_tick"]
                 rows[side].append(fig)
                 print(f"round {r} {side:<4}: median tick {fig['tick_median_us']:7.1f} us, wall/tick {fig['tick_wall_us']:7.1f} us, "
-                      f"env step {fig['env_step_us']:6.1f} us, bare mj_step {fig['bare_us']:6.1f} us", flush=True)
+                      f"env step {fig['env_step_us']:6.1f} us, bare mj_step {fig['bare_us']:6.1f} us, "
+                      f"control / physics {fig['control_over_physics']:.3f}", flush=True)
     keys = [k for k in rows["base"][0] if k in rows["work"][0]]
     print(f"\n{'figure':<34} {'base (median)':>14} {'work (median)':>14} {'work/base':>10}")
     for k in keys:
         b = float(np.median([f[k] for f in rows["base"]]))
         w = float(np.median([f[k] for f in rows["work"]]))
-        # the ratio of medians, and per round the ratio of the two adjacent runs (drift-robust)
+        # per round, the ratio of the two adjacent runs; the median over rounds
         per_round = np.median([fw[k] / fb[k] for fb, fw in zip(rows["base"], rows["work"]) if fb[k]])
-        print(f"{k:<34} {b:14.1f} {w:14.1f} {per_round:10.2f}")
+        print(f"{k:<34} {b:14.3f} {w:14.3f} {per_round:10.2f}" if k == "control_over_physics" else
+              f"{k:<34} {b:14.1f} {w:14.1f} {per_round:10.2f}")
+    print("\nThe absolute figures move with the machine's speed from minute to minute; control_over_physics "
+          "(all non-physics stages / the physics stage, within each run) is the drift-robust comparison.")
     return 0
 
 
