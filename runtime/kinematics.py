@@ -102,21 +102,9 @@ class ArmKinematics:
         self._pose = (oMtcp.translation.copy(), oMtcp.rotation.copy())
         return self._pose[0].copy(), self._pose[1].copy()
 
-    def solve(
-        self,
-        oMdes: pin.SE3,
-        q0: np.ndarray,
-        *,
-        max_iters: int = 60,
-        eps_pos: float = 1e-4,
-        eps_rot: float = 1e-3,
-        damping: float = 1e-4,
-        step: float = 1.0,
-        rot_weight: float = 0.5,
-    ) -> IKResult:
-        """IK toward the pose ``oMdes`` (see :meth:`solve_rp`)."""
-        return self.solve_rp(oMdes.rotation, oMdes.translation, q0, max_iters=max_iters, eps_pos=eps_pos, eps_rot=eps_rot,
-                             damping=damping, step=step, rot_weight=rot_weight)
+    def solve(self, oMdes: pin.SE3, q0: np.ndarray, **settings) -> IKResult:
+        """IK toward the pose ``oMdes``; ``settings`` as for :meth:`solve_rp`."""
+        return self.solve_rp(oMdes.rotation, oMdes.translation, q0, **settings)
 
     def solve_rp(
         self,

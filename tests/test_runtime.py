@@ -70,20 +70,26 @@ def test_log_contains_everything(tiny_profile, tmp_path):
     assert obs.shape == (s.ticks, 23)
 
 
+class EveryKth:
+    """A Grab policy whose every k-th answer is replaced by ``bad(answer)``; counts its calls."""
+
+    task = "grab"
+
+    def __init__(self, real, k, bad):
+        self.real, self.k, self.bad, self.n = real, k, bad, 0
+
+    def __call__(self, obs):
+        self.n += 1
+        a = self.real(obs)
+        return self.bad(a) if self.n % self.k == 0 else a
+
+
 def test_nan_policy_is_held_logged_and_the_loop_survives(tiny_profile, tmp_path):
     prof = load_profile(str(tiny_profile))
     real = load_policies(prof)
-    calls = {"n": 0}
-
-    class Flaky:
-        task = "grab"
-
-        def __call__(self, obs):
-            calls["n"] += 1
-            return np.full(4, np.nan, np.float32) if calls["n"] % 3 == 0 else real["grab"](obs)
-
-    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "n.rrd"), policies={"grab": Flaky(), "put": real["put"]})
-    assert s.faults.get("nan_action", 0) == calls["n"] // 3 >= 10  # every third Grab action, each one a fault
+    flaky = EveryKth(real["grab"], 3, lambda a: np.full(4, np.nan, np.float32))
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "n.rrd"), policies={"grab": flaky, "put": real["put"]})
+    assert s.faults.get("nan_action", 0) == flaky.n // 3 >= 10  # every third Grab action, each one a fault
     assert s.ticks >= 30
     from rerun.chunk import RrdReader
 
@@ -97,23 +103,14 @@ def test_wrong_shaped_action_is_held_and_logged_as_nan(tiny_profile, tmp_path):
     one 4-wide action row per tick (NaN where the action had the wrong shape)."""
     prof = load_profile(str(tiny_profile))
     real = load_policies(prof)
-    calls = {"n": 0}
-
-    class Short:
-        task = "grab"
-
-        def __call__(self, obs):
-            calls["n"] += 1
-            a = real["grab"](obs)
-            return a[:3] if calls["n"] % 4 == 0 else a
-
-    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "w.rrd"), policies={"grab": Short(), "put": real["put"]})
-    assert s.faults.get("bad_action_shape", 0) == calls["n"] // 4 >= 5
+    short = EveryKth(real["grab"], 4, lambda a: a[:3])
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "w.rrd"), policies={"grab": short, "put": real["put"]})
+    assert s.faults.get("bad_action_shape", 0) == short.n // 4 >= 5
     ticks, a = read_scalars(tmp_path / "w.rrd", "policy/action")
     assert a.shape == (s.ticks, 4)
-    grab_ticks = a[: calls["n"]]  # the first episode's Grab ticks, in call order
-    short = np.arange(1, calls["n"] + 1) % 4 == 0
-    assert np.isnan(grab_ticks[short]).all() and np.isfinite(grab_ticks[~short]).all()
+    grab_ticks = a[: short.n]  # the first episode's Grab ticks, in call order
+    is_short = np.arange(1, short.n + 1) % 4 == 0
+    assert np.isnan(grab_ticks[is_short]).all() and np.isfinite(grab_ticks[~is_short]).all()
 
 
 def test_recorder_never_logs_a_half_written_tick(tiny_profile, tmp_path):
