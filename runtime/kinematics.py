@@ -166,10 +166,6 @@ class ArmKinematics:
         return got
 
 
-def _solve_public(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.linalg.solve(a, b)
-
-
 try:
     # np.linalg.solve for a square matrix and a vector is this LAPACK gufunc (dgesv) wrapped in
     # input checks and an errstate context that cost ~4x the 6x6 solve itself. The damped matrix
@@ -183,7 +179,7 @@ try:
 
     _solve(np.eye(2), np.ones(2))
 except Exception:  # pragma: no cover - depends on the NumPy build
-    _solve = _solve_public
+    _solve = np.linalg.solve
 
 
 def tcp_down_rotation(yaw: float, approach_axis: np.ndarray, heading_axis: np.ndarray) -> np.ndarray:

@@ -79,10 +79,6 @@ def main() -> int:
             order = (("base", base_path), ("work", None))
             for side, pp in order if r % 2 else order[::-1]:  # alternate who goes first
                 fig = bench_once(pp, args, tmp / f"{side}{r}.json")
-                # drift-robust: the control work per tick relative to the physics of the same ticks
-                # (measured tick by tick side by side, so a machine that slows down slows both)
-                fig["control_over_physics"] = sum(v for k, v in fig.items() if k.startswith("stage_") and k != "stage_physics_us_per_tick") \
-                    / fig["stage_physics_us_per_tick"]
                 rows[side].append(fig)
                 print(f"round {r} {side:<4}: median tick {fig['tick_median_us']:7.1f} us, wall/tick {fig['tick_wall_us']:7.1f} us, "
                       f"env step {fig['env_step_us']:6.1f} us, bare mj_step {fig['bare_us']:6.1f} us, "

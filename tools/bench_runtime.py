@@ -359,8 +359,13 @@ def main() -> None:
     env_us = bench_env(profile)
     print(f"training env (Gymnasium Grab, random actions, no logging): {env_us:.1f} us/step = {1e6 / env_us:.0f} steps/s; "
           f"env step / bare = {env_us / bare:.2f}x")
+    per_tick = {name: v[1] for name, v in res["stages"].items()}
+    # drift-robust: the control work per tick relative to the physics of the same ticks (measured
+    # tick by tick side by side, so a machine that slows down slows both)
+    control_over_physics = sum(v for name, v in per_tick.items() if name != "physics") / per_tick["physics"]
+    print(f"non-physics stages / physics stage, per tick: {control_over_physics:.3f}")
     figures.update(tick_median_us=res["tick_median_us"], tick_wall_us=tick_us, bare_us=bare, env_step_us=env_us,
-                   **{f"stage_{k}_us_per_tick": v[1] for k, v in res["stages"].items()})
+                   control_over_physics=control_over_physics, **{f"stage_{k}_us_per_tick": v for k, v in per_tick.items()})
     if args.loop_only:
         _write_json(args.json, figures)
         return

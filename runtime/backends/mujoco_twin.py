@@ -19,9 +19,9 @@ FINGER_ACTUATORS = ("act_finger_left", "act_finger_right")
 REF_SEGMENTS = 4
 
 
-def _mean(x: np.ndarray) -> float:
-    """float(x.mean()) for the two finger positions, as NumPy computes it ((x0 + x1) / 2), without its call overhead."""
-    return float(x.mean()) if x.size != 2 else float((x[0] + x[1]) / 2.0)
+def _mean2(x: np.ndarray) -> float:
+    """float(x.mean()) of the two finger positions (FINGER_JOINTS), as NumPy computes it, without its call overhead."""
+    return float((x[0] + x[1]) / 2.0)
 
 
 def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
@@ -159,7 +159,7 @@ class MujocoTwin(Backend):
             t=t,
             joint_pos=d.qpos[self._arm_q].copy(),
             joint_vel=d.qvel[self._arm_v].copy(),
-            gripper=_mean(d.qpos[self._fin_q]),
+            gripper=_mean2(d.qpos[self._fin_q]),
             objects={
                 "block": d.xpos[self.block_body].copy(),
                 "place_point": d.site_xpos[self.place_site].copy(),

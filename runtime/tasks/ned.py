@@ -194,10 +194,6 @@ def sparse_reward(obs: np.ndarray, success: bool, failed: bool = False) -> float
 REWARD_KINDS = ("dense", "sparse")
 
 
-def never(obs: np.ndarray) -> bool:
-    return False
-
-
 @dataclass(frozen=True)
 class TaskDef:
     """A task's success and failure predicates and its dense reward, each on a split observation."""
