@@ -18,6 +18,7 @@ from vias.training.critic import CacheError, CriticCache, CriticMode, make_criti
 from vias.training.critic.cache import CacheRow
 from vias.training.critic.cli import main as cli_main
 from vias.training.critic.critic import BatchAnswer
+from vias.training.critic.prompts import join_prompt
 
 
 def rows(n, backend="openai", model="gpt-4o"):
@@ -257,7 +258,7 @@ def test_schema_v1_file_is_migrated_and_checked(tmp_path):
         assert cache.verify() == 3
         assert cache.get_many("openai", "gpt-4o", "v1", ["prompt 1"])["prompt 1"].value == 0.5
     with sqlite3.connect(path) as conn:
-        assert conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "2"
+        assert conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "3"
 
 
 @pytest.mark.parametrize("field, value, match", [("value", 1.5, r"\[0, 1\]"), ("value", None, "parsed"),
@@ -312,3 +313,103 @@ def test_opening_while_another_writer_holds_a_fresh_file_waits_for_it(tmp_path):
     assert "error" not in result, result.get("error")
     assert result["count"] == 0 and result["waited"] >= 0.4  # it waited for the writer, then opened
     assert sqlite3.connect(path).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+SYSTEM = "You are the critic.\nThree annotated examples:\n" + "Observation: ... Value: 0.5\n" * 40
+
+
+def prompt_rows(n, system=SYSTEM, value=0.5):
+    return [CacheRow.make("openai", "gpt-4o", "v1", join_prompt(system, f"Item 1\nObservation {i}"), "1: 0.5", value)
+            for i in range(n)]
+
+
+def test_the_shared_system_part_is_stored_once(tmp_path):
+    """Prompts of join_prompt's shape keep only their user part per row; the system part (task text
+    and few-shot examples) is stored once, and every read gives back the whole prompt."""
+    path = tmp_path / "c.sqlite"
+    ours, other = prompt_rows(50), prompt_rows(5, system="Another task.")
+    with CriticCache(path) as cache:
+        cache.put_many(ours)
+        cache.put_many(other)
+        got = cache.get_many("openai", "gpt-4o", "v1", [r.prompt for r in ours[:3] + other[:1]])
+        assert sorted(got) == sorted(r.prompt for r in ours[:3] + other[:1])
+        assert [r.prompt for r in cache.iter_rows()] == [r.prompt for r in sorted(ours + other, key=lambda r: r.prompt_sha256)]
+        assert cache.verify() == 55
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("SELECT COUNT(*) FROM prompt_systems").fetchone()[0] == 2
+        stored = dict(conn.execute("SELECT prompt_sha256, prompt FROM answers").fetchall())
+    assert stored[ours[7].prompt_sha256] == "Item 1\nObservation 7"
+    # a prompt of another shape is stored whole
+    with CriticCache(path) as cache:
+        cache.put_many(rows(1))
+        assert cache.get_many("openai", "gpt-4o", "v1", ["prompt 0"])["prompt 0"].value == 0.5
+
+
+def test_a_damaged_or_missing_system_part_is_detected(tmp_path, capsys):
+    path = tmp_path / "c.sqlite"
+    with CriticCache(path) as cache:
+        cache.put_many(prompt_rows(3))
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE prompt_systems SET system = replace(system, 'Value: 0.5', 'Value: 0.9')")
+    with CriticCache(path) as cache, pytest.raises(CacheError, match="c.sqlite.*checksum"):
+        cache.get_many("openai", "gpt-4o", "v1", [prompt_rows(1)[0].prompt])
+    assert cli_main(["cache", "verify", "--cache", str(path)]) == 2
+    assert "checksum" in capsys.readouterr().err
+    with sqlite3.connect(path) as conn:
+        conn.execute("DELETE FROM prompt_systems")
+    with CriticCache(path) as cache, pytest.raises(CacheError, match="c.sqlite.*missing prompt system part"):
+        cache.get_many("openai", "gpt-4o", "v1", [prompt_rows(1)[0].prompt])
+
+
+def test_a_rolled_back_batch_does_not_leave_its_system_part_assumed_stored(tmp_path):
+    """The system part first written by a batch that fails is rolled back with it; the next batch
+    using it must store it again, not point at a part that is not there."""
+    first, second = prompt_rows(2)
+    with CriticCache(tmp_path / "c.sqlite") as cache:
+
+        def one_then_crash():
+            yield first
+            raise RuntimeError("interrupted mid-batch")
+
+        with pytest.raises(RuntimeError):
+            cache.put_many(one_then_crash())
+        cache.put_many([second])
+    with CriticCache(tmp_path / "c.sqlite") as cache:  # a fresh reader: nothing held in memory
+        assert cache.get_many("openai", "gpt-4o", "v1", [second.prompt])[second.prompt].value == 0.5
+        assert cache.verify() == 1
+
+
+def test_schema_v2_file_is_migrated_keeping_whole_prompts(tmp_path):
+    """A schema 2 file (whole prompts per row) opens as 3: its rows stay valid as they are, new rows
+    are stored split, and an export/import into a fresh file stores the old ones split too."""
+    path = tmp_path / "v2.sqlite"
+    old, new = prompt_rows(4)[:2], prompt_rows(4)[2:]
+    with sqlite3.connect(path) as conn:
+        conn.executescript("""
+            CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+            INSERT INTO meta VALUES ('schema_version', '2');
+            CREATE TABLE answers (backend TEXT NOT NULL, model TEXT NOT NULL, template_version TEXT NOT NULL,
+                prompt_sha256 TEXT NOT NULL, prompt TEXT NOT NULL, raw_answer TEXT NOT NULL, value REAL,
+                parsed INTEGER NOT NULL, reason TEXT NOT NULL, tokens_in INTEGER NOT NULL,
+                tokens_out INTEGER NOT NULL, created_unix REAL NOT NULL, row_sha256 TEXT NOT NULL DEFAULT '',
+                PRIMARY KEY (backend, model, template_version, prompt_sha256));
+        """)
+        from vias.training.critic.cache import _values, row_checksum
+
+        for r in old:
+            conn.execute("INSERT INTO answers VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)", (*_values(r), row_checksum(_values(r))))
+    with CriticCache(path) as cache:
+        assert cache.verify() == 2
+        cache.put_many(new)
+        got = cache.get_many("openai", "gpt-4o", "v1", [r.prompt for r in old + new])
+        assert len(got) == 4
+        cache.export_jsonl(tmp_path / "dump.jsonl")
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "3"
+        whole = dict(conn.execute("SELECT prompt_sha256, system_sha256 = '' FROM answers").fetchall())
+    assert [whole[r.prompt_sha256] for r in old + new] == [1, 1, 0, 0]
+    with CriticCache(tmp_path / "fresh.sqlite") as fresh:
+        assert fresh.import_jsonl(tmp_path / "dump.jsonl") == (4, 0)
+        assert fresh.verify() == 4
+    with sqlite3.connect(tmp_path / "fresh.sqlite") as conn:
+        assert conn.execute("SELECT COUNT(*) FROM answers WHERE system_sha256 = ''").fetchone()[0] == 0

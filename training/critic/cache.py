@@ -17,6 +17,14 @@ Every row also carries ``row_sha256``, a checksum over all its other columns. SQ
 byte inside a stored value: such a row would read back as a different, plausible value. The
 checksum catches that: a row that fails it raises :class:`CacheError` naming the file instead of
 being used. ``vias-critic cache verify`` checks every row (and runs ``PRAGMA integrity_check``).
+
+A prompt's system part (the task text and the three few-shot examples: ~1.9 kB of a ~2.3 kB Ned
+V prompt, the same for every item of a run) is stored once, in ``prompt_systems``; a row keeps its
+user part and the system part's sha256 (schema 3). Without that, a 450k-step VIAS-PPO run wrote a
+2 GB cache of the same few-shot text repeated 450k times. The checksum still covers the whole
+prompt as rebuilt on read, so a damaged system part fails every row that uses it. Rows written by
+schema 1 or 2 keep their whole prompt (``system_sha256`` empty) and stay valid; exporting a cache
+and importing it into a fresh file stores them split.
 """
 
 from __future__ import annotations
@@ -31,16 +39,19 @@ from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-SCHEMA_VERSION = 2  # 2: row_sha256 checksum column (v1 files are migrated on open)
+from vias.training.critic.prompts import join_prompt, split_prompt
+
+SCHEMA_VERSION = 3  # 2: row_sha256 checksum column; 3: shared system parts (older files are migrated on open)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS prompt_systems (system_sha256 TEXT PRIMARY KEY, system TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS answers (
     backend TEXT NOT NULL,
     model TEXT NOT NULL,
     template_version TEXT NOT NULL,
     prompt_sha256 TEXT NOT NULL,
-    prompt TEXT NOT NULL,
+    prompt TEXT NOT NULL,    -- the user part if system_sha256 is set, else the whole prompt
     raw_answer TEXT NOT NULL,
     value REAL,              -- NULL: the answer was invalid, the fallback is used
     parsed INTEGER NOT NULL, -- 1: value parsed, 0: fallback
@@ -49,6 +60,7 @@ CREATE TABLE IF NOT EXISTS answers (
     tokens_out INTEGER NOT NULL,
     created_unix REAL NOT NULL,
     row_sha256 TEXT NOT NULL DEFAULT '',  -- checksum over every other column (see row_checksum)
+    system_sha256 TEXT NOT NULL DEFAULT '', -- '' or the key of the prompt's system part in prompt_systems
     PRIMARY KEY (backend, model, template_version, prompt_sha256)
 );
 """
@@ -85,7 +97,9 @@ class CacheRow:
 
 
 _COLUMNS = tuple(CacheRow.__dataclass_fields__)
-_STORED = (*_COLUMNS, "row_sha256")
+_STORED = (*_COLUMNS, "row_sha256", "system_sha256")
+_INSERT = f"INTO answers ({','.join(_STORED)}) VALUES ({','.join('?' * len(_STORED))})"
+_SELECT = f"SELECT {','.join(_STORED)} FROM answers"
 
 
 def row_checksum(values: tuple) -> str:
@@ -116,6 +130,8 @@ class CriticCache:
     def __init__(self, path: str | os.PathLike | None):
         self.path = None if path is None else Path(path)
         self._lock = threading.Lock()
+        self._systems: dict[str, str] = {}  # system parts read or committed by this process, by sha256
+        self._pending: dict[str, str] = {}  # system parts written by the open transaction
         where = ":memory:" if self.path is None else str(self.path)
         self.where = where
         if self.path is not None:
@@ -161,22 +177,27 @@ class CriticCache:
         row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         if row is None:
             self._conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
-        elif row[0] == "1":
-            self._migrate_from_v1()
+        elif row[0] in ("1", "2"):
+            self._migrate(int(row[0]))
         elif row[0] != str(SCHEMA_VERSION):
             raise CacheError(f"critic cache {where} has schema version {row[0]}, this code reads {SCHEMA_VERSION}")
 
-    def _migrate_from_v1(self) -> None:
-        """Add the checksum column and fill it in, in one transaction (v1 rows are trusted as they are)."""
+    def _migrate(self, version: int) -> None:
+        """Bring a schema 1 or 2 file to 3 in one transaction: 1 gains the checksum column, filled in
+        (v1 rows are trusted as they are); both gain ``system_sha256``, empty (rows keep their whole
+        prompt). Another process may have migrated the file meanwhile: each step checks first."""
         self._conn.execute("BEGIN IMMEDIATE")
         try:
             cols = {r[1] for r in self._conn.execute("PRAGMA table_info(answers)")}
             if "row_sha256" not in cols:
                 self._conn.execute("ALTER TABLE answers ADD COLUMN row_sha256 TEXT NOT NULL DEFAULT ''")
-            for r in self._conn.execute(f"SELECT {','.join(_COLUMNS)} FROM answers").fetchall():
-                self._conn.execute(
-                    "UPDATE answers SET row_sha256=? WHERE backend=? AND model=? AND template_version=? "
-                    "AND prompt_sha256=?", (row_checksum(tuple(r)), *r[:4]))
+            if version == 1:
+                for r in self._conn.execute(f"SELECT {','.join(_COLUMNS)} FROM answers").fetchall():
+                    self._conn.execute(
+                        "UPDATE answers SET row_sha256=? WHERE backend=? AND model=? AND template_version=? "
+                        "AND prompt_sha256=?", (row_checksum(tuple(r)), *r[:4]))
+            if "system_sha256" not in cols:
+                self._conn.execute("ALTER TABLE answers ADD COLUMN system_sha256 TEXT NOT NULL DEFAULT ''")
             self._conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
             self._conn.execute("COMMIT")
         except BaseException:
@@ -188,9 +209,25 @@ class CriticCache:
             f"critic cache {self.where} is corrupt ({exc}); move it aside or delete it to start a fresh cache"
         )
 
+    def _system(self, sha: str) -> str:
+        """The stored system part with this sha256 (caller holds the lock)."""
+        text = self._systems.get(sha)
+        if text is None:
+            try:
+                got = self._conn.execute("SELECT system FROM prompt_systems WHERE system_sha256=?", (sha,)).fetchone()
+            except sqlite3.DatabaseError as exc:
+                raise self._corrupt(exc) from exc
+            if got is None:
+                raise self._corrupt(f"a row refers to the missing prompt system part {sha}")
+            text = self._systems[sha] = got[0]
+        return text
+
     def _read(self, r: tuple) -> CacheRow:
-        """A stored row, verified against its checksum: a damaged row is reported, never used."""
-        *values, stored = r
+        """A stored row with its whole prompt rebuilt, verified against its checksum: a damaged row
+        (or system part) is reported, never used. Caller holds the lock."""
+        *values, stored, system_sha = r
+        if system_sha:
+            values[4] = join_prompt(self._system(system_sha), values[4])
         if row_checksum(tuple(values)) != stored:
             raise CacheError(
                 f"critic cache {self.where} is corrupt: the row for backend={values[0]!r} model={values[1]!r} "
@@ -221,8 +258,7 @@ class CriticCache:
                 marks = ",".join("?" * len(chunk))
                 try:
                     rows = self._conn.execute(
-                        f"SELECT {','.join(_STORED)} FROM answers WHERE backend=? AND model=? AND template_version=? "
-                        f"AND prompt_sha256 IN ({marks})",
+                        f"{_SELECT} WHERE backend=? AND model=? AND template_version=? AND prompt_sha256 IN ({marks})",
                         (backend, model, template_version, *chunk),
                     ).fetchall()
                 except sqlite3.DatabaseError as exc:
@@ -234,22 +270,43 @@ class CriticCache:
                         out[row.prompt] = row
         return out
 
+    def _insert(self, verb: str, row: CacheRow) -> None:
+        """Write one row inside the caller's transaction, its system part stored once (caller holds
+        the lock). A system part is remembered only once its transaction commits (see _commit)."""
+        stored, system = _stored(row)
+        if system is not None:
+            sha = stored[-1]
+            if sha not in self._systems and sha not in self._pending:
+                self._conn.execute("INSERT OR IGNORE INTO prompt_systems VALUES (?, ?)", (sha, system))
+                self._pending[sha] = system
+        self._conn.execute(f"{verb} {_INSERT}", stored)
+
+    def _begin(self) -> None:
+        self._pending: dict[str, str] = {}
+        self._conn.execute("BEGIN IMMEDIATE")
+
+    def _commit(self) -> None:
+        self._conn.execute("COMMIT")
+        self._systems.update(self._pending)
+        self._pending = {}
+
+    def _rollback(self) -> None:
+        self._pending = {}
+        self._conn.execute("ROLLBACK")
+
     def put_many(self, rows: Iterable[CacheRow]) -> int:
         """Insert all rows in one transaction; on any error nothing is written."""
         n = 0
         with self._lock:
             try:
-                self._conn.execute("BEGIN IMMEDIATE")
+                self._begin()
                 try:
                     for row in rows:
-                        self._conn.execute(
-                            f"INSERT OR REPLACE INTO answers ({','.join(_STORED)}) VALUES ({','.join('?' * len(_STORED))})",
-                            _stored(row),
-                        )
+                        self._insert("INSERT OR REPLACE", row)
                         n += 1
-                    self._conn.execute("COMMIT")
+                    self._commit()
                 except BaseException:
-                    self._conn.execute("ROLLBACK")
+                    self._rollback()
                     raise
             except sqlite3.DatabaseError as exc:
                 if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
@@ -268,13 +325,13 @@ class CriticCache:
         """Every row, each verified against its checksum."""
         with self._lock:
             try:
-                rows = self._conn.execute(
-                    f"SELECT {','.join(_STORED)} FROM answers ORDER BY backend, model, template_version, prompt_sha256"
-                ).fetchall()
+                rows = self._conn.execute(f"{_SELECT} ORDER BY backend, model, template_version, prompt_sha256").fetchall()
             except sqlite3.DatabaseError as exc:
                 raise self._corrupt(exc) from exc
         for r in rows:
-            yield self._read(r)
+            with self._lock:
+                row = self._read(r)
+            yield row
 
     def verify(self) -> int:
         """Full check: ``PRAGMA integrity_check`` plus every row's checksum. Returns the row count."""
@@ -285,6 +342,14 @@ class CriticCache:
                 raise self._corrupt(exc) from exc
         if problems != ["ok"]:
             raise self._corrupt(f"PRAGMA integrity_check: {'; '.join(problems[:5])}")
+        with self._lock:
+            try:
+                systems = self._conn.execute("SELECT system_sha256, system FROM prompt_systems").fetchall()
+            except sqlite3.DatabaseError as exc:
+                raise self._corrupt(exc) from exc
+        for sha, text in systems:  # an unused damaged part would fail no row: check each against its key
+            if prompt_sha256(text) != sha:
+                raise self._corrupt(f"the prompt system part stored as {sha} fails its checksum")
         n = 0
         for row in self.iter_rows():
             check_row(row, f"critic cache {self.where}")
@@ -323,16 +388,13 @@ class CriticCache:
                 rows.append(row)
         before = self.count()
         with self._lock:
-            self._conn.execute("BEGIN IMMEDIATE")
+            self._begin()
             try:
                 for row in rows:
-                    self._conn.execute(
-                        f"INSERT OR IGNORE INTO answers ({','.join(_STORED)}) VALUES ({','.join('?' * len(_STORED))})",
-                        _stored(row),
-                    )
-                self._conn.execute("COMMIT")
+                    self._insert("INSERT OR IGNORE", row)
+                self._commit()
             except BaseException:
-                self._conn.execute("ROLLBACK")
+                self._rollback()
                 raise
         added = self.count() - before
         return added, len(rows) - added
@@ -346,9 +408,17 @@ def _values(row: CacheRow) -> tuple:
             str(row.reason), int(row.tokens_in), int(row.tokens_out), float(row.created_unix))
 
 
-def _stored(row: CacheRow) -> tuple:
+def _stored(row: CacheRow) -> tuple[tuple, str | None]:
+    """(the row's stored columns in ``_STORED`` order, its system part or None). The checksum is
+    over the logical row, whole prompt included; a prompt of ``join_prompt``'s shape is stored as its
+    user part plus the sha256 of its system part."""
     values = _values(row)
-    return (*values, row_checksum(values))
+    checksum = row_checksum(values)
+    parts = split_prompt(values[4])
+    if parts is None:
+        return (*values, checksum, ""), None
+    system, user = parts
+    return (*values[:4], user, *values[5:], checksum, prompt_sha256(system)), system
 
 
 def _row(r: tuple) -> CacheRow:

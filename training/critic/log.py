@@ -36,11 +36,11 @@ from pathlib import Path
 from typing import Any
 
 from vias.training.critic.base import CriticResult, Provenance
+from vias.training.critic.prompts import join_prompt, split_prompt
 
 LOG_FILENAME = "critic_log.jsonl"
 PROMPTS_FILENAME = "critic_prompts.jsonl"
 FIELDS = ("step", "f", "learned_value", "observed_return", "cache_hit", "parsed", "backend", "tokens_in", "tokens_out")
-_SYSTEM, _USER = "[system]\n", "\n\n[user]\n"  # the shape of prompts.join_prompt
 
 
 def _sha(text: str) -> str:
@@ -92,9 +92,9 @@ class CriticLogWriter:
             return sha
         if self._pfh is None:
             self._pfh = self.prompts_path.open("a", encoding="utf-8", buffering=1)
-        system, sep, user = prompt.partition(_USER)
-        if sep and system.startswith(_SYSTEM):  # join_prompt's shape: store the shared system part once
-            system = system[len(_SYSTEM):]
+        parts = split_prompt(prompt)
+        if parts is not None:  # join_prompt's shape: store the shared system part once
+            system, user = parts
             sys_sha = _sha(system)
             if sys_sha not in self._seen:
                 self._pfh.write(json.dumps({"system_sha256": sys_sha, "system": system}) + "\n")
@@ -185,7 +185,7 @@ def read_prompts(path: str | os.PathLike) -> dict[str, str]:
     out = {}
     for rec in entries:
         text = rec["prompt"] if "prompt" in rec else (
-            _SYSTEM + systems[rec["system_sha256"]] + _USER + rec["user"] if rec["system_sha256"] in systems else None)
+            join_prompt(systems[rec["system_sha256"]], rec["user"]) if rec["system_sha256"] in systems else None)
         if text is not None and _sha(text) == rec["prompt_sha256"]:  # a damaged entry is left out, not trusted
             out[rec["prompt_sha256"]] = text
     return out

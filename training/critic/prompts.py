@@ -24,9 +24,22 @@ class DomainError(ValueError):
     """The domain handed the critic something it cannot use (wrong example count, bad value)."""
 
 
+_SYSTEM_HEAD, _USER_HEAD = "[system]\n", "\n\n[user]\n"
+
+
 def join_prompt(system: str, user: str) -> str:
     """The one-string form of a request, as logged and hashed."""
-    return f"[system]\n{system}\n\n[user]\n{user}"
+    return f"{_SYSTEM_HEAD}{system}{_USER_HEAD}{user}"
+
+
+def split_prompt(prompt: str) -> tuple[str, str] | None:
+    """(system, user) with ``join_prompt(system, user) == prompt``, or None for a prompt not of that
+    shape. The log sidecar and the answer cache store the system part (the task text and the three
+    few-shot examples, the same for every item of a run) once, and the user part per item."""
+    if not prompt.startswith(_SYSTEM_HEAD):
+        return None
+    system, sep, user = prompt[len(_SYSTEM_HEAD):].partition(_USER_HEAD)
+    return (system, user) if sep else None
 
 
 def _check_examples(domain: CriticDomain, mode: CriticMode) -> list[FewShotExample]:
