@@ -161,6 +161,7 @@ def run(
     can_render = hasattr(cell.backend, "render")
     pacer = None
     n_faults_logged = 0
+    tick = 0  # ticks done so far, read by the summary however the run ends
     wall0 = time.perf_counter()
     try:
         cell.open(seed)
@@ -171,7 +172,6 @@ def run(
             progress(f"running {episodes} episode(s) of {' -> '.join(profile.task.sequence)} on '{cell.backend.name}'"
                      f"{' paced to real time' if pace else ''}; Ctrl-C stops and keeps the log")
         pacer = Pacer(profile.rates.ctrl_dt) if pace else None
-        tick = 0
 
         def policy_free_ticks(results, action: np.ndarray) -> None:
             """Ticks the policy does not drive (hand-over holds, homing): logged with ``action``, paced."""
@@ -231,7 +231,6 @@ def run(
                     if res.failed:
                         break
                 summary.outcomes.append(TaskOutcome(ep, task, success, k))
-                summary.ticks = tick
                 if recorder:
                     recorder.log_event(tick, cell.t, "task", f"episode {ep}: {task} {'succeeded' if success else 'failed'} after {k} ticks", level="INFO")
                 if progress:
@@ -243,9 +242,10 @@ def run(
     except Exception as e:  # keep the log readable, then report
         summary.error = f"{type(e).__name__}: {e}"
         if recorder:
-            recorder.log_event(summary.ticks, cell.t, "error", summary.error, level="ERROR")
+            recorder.log_event(tick, cell.t, "error", summary.error, level="ERROR")
         raise
     finally:
+        summary.ticks = tick  # an interrupted run counts the ticks it did, not those up to its last whole task
         summary.wall_time = time.perf_counter() - wall0
         summary.sim_time = cell.t
         summary.faults = cell.ctrl.faults.counts()

@@ -176,6 +176,8 @@ def test_interrupted_run_leaves_a_readable_log(tiny_profile, tmp_path):
     assert s.interrupted
     ticks, q = read_scalars(tmp_path / "i.rrd", "joints/position")
     assert len(ticks) == 17 and q.shape == (17, 6)  # everything before Ctrl-C, flushed at close
+    assert s.ticks == 17  # the summary counts them too (it said 0: it counted only finished tasks)
+    assert s.sim_time == pytest.approx(17 * prof.rates.ctrl_dt)
 
 
 def test_mirror_mock_profile_runs_the_whole_pipeline(tiny_profile, tmp_path):
