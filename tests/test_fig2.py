@@ -53,6 +53,7 @@ def test_a_completed_run_with_other_settings_is_not_reused(tmp_path):
     other = subprocess.run([*base, "--gae-lambda", "0.9"], capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
     out = other.stdout + other.stderr
     assert "was made with other settings" in out and "skipped (done)" not in out
+    assert other.returncode == 1 and "1 of 1 runs failed" in other.stderr  # a failed run fails the command
 
 
 def test_reward_options_enter_the_settings_only_off_their_defaults():

@@ -337,6 +337,11 @@ def main() -> None:
     with (Path(a.out) / "fig2.md").open("a") as f:
         f.write(f"Wall time of this invocation: {wall:.0f} s = {wall / 60:.1f} min with {a.workers} worker(s) (runs already complete were not rerun).\n")
     print(f"fig2 wall time {wall:.0f} s; outputs in {a.out}/fig2.{{csv,png,md}}")
+    if failed:
+        # a figure with runs missing is not a finished job: say so in the exit status, so a script
+        # or CI step running this does not take the partial figure for the whole
+        raise SystemExit(f"{len(failed)} of {len(jobs)} runs failed (listed above); the same command reruns only "
+                         f"those, reusing the finished runs")
 
 
 if __name__ == "__main__":
