@@ -13,7 +13,7 @@ from vias.runtime.tasks import ned
 from vias.runtime.tasks.env import NedSkillEnv
 from vias.training.critic import CriticItem, CriticMode, make_critic
 from vias.training.ned_domain import NedDomain, privileged_v
-from vias.training.vias_ppo import Args, linear_beta, train_vias
+from vias.training.vias_ppo import Args, linear_beta, shaped_target, train_vias
 from test_env import scripted
 
 
@@ -70,9 +70,11 @@ def test_beta_schedule_decays_linearly_then_holds():
 
 
 def test_shaped_target_minimises_the_shaped_value_loss():
+    """The design claim in vias_ppo's docstring, on the function the callback uses: the shaped target
+    is where gradient descent on (R - V)^2 + beta (f - V)^2 ends."""
     rng = np.random.default_rng(0)
     R, f, beta = rng.normal(size=50), rng.uniform(size=50), 0.7
-    target = (R + beta * f) / (1 + beta)
+    target = shaped_target(R, f, beta)
     V = torch.zeros(50, requires_grad=True)
     opt = torch.optim.SGD([V], lr=0.1)
     for _ in range(500):
@@ -283,3 +285,12 @@ def test_fixed_f_map_divides_by_the_return_scale_when_rewards_are_normalised(tmp
     scale = float(np.sqrt(stats.ret_rms.var + stats.epsilon))
     assert scale != 1.0
     assert abs(last["mean_f_hat"] - 10.0 * last["mean_f"] / scale) < 1e-6 * max(1.0, abs(last["mean_f_hat"]))
+
+
+def test_value_initialization_fits_v_to_the_critic_before_learning(tmp_path):
+    """VI (off by default for PPO, as in the paper): V regressed onto f * vi_scale on random-action
+    states, before the first rollout; the fit is recorded and lowers the error to the critic."""
+    a = train_vias(tiny(tmp_path, "vi", vi_samples=64, vi_epochs=30, vi_scale=2.0))
+    assert a["vi_samples"] == 64
+    assert a["vi_final_mse"] < 0.5 * a["vi_initial_mse"]
+    assert a["critic_stats"]["queries"] == 64 + 512 // 2  # VI's labels, then AS on every 2nd step of 2 envs

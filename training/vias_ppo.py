@@ -143,6 +143,12 @@ def linear_beta(args: Args):
     return schedule
 
 
+def shaped_target(x: np.ndarray, f_hat: np.ndarray, beta: float) -> np.ndarray:
+    """(x + beta f_hat) / (1 + beta): the minimiser over V of (x - V)^2 + beta (f_hat - V)^2. With x
+    the value target R it is the shaped target R'; with x the value estimate V, ``--shape-gae``'s V'."""
+    return (x + beta * f_hat) / (1.0 + beta)
+
+
 class AdaptiveShaping(BaseCallback):
     """AS on V: query f every M steps, shape the value targets at rollout end."""
 
@@ -200,7 +206,7 @@ class AdaptiveShaping(BaseCallback):
             f_hat = self._f_hat(f)
             if beta > 0:
                 shaped = buf.values if self.args.shape_gae else R  # V inside GAE, or V's regression target
-                shaped[pos] = (shaped[pos] + beta * f_hat) / (1.0 + beta)
+                shaped[pos] = shaped_target(shaped[pos], f_hat, beta)
             fs.append(f)
             f_hats.append(f_hat)
             vs.append(v)
@@ -260,14 +266,19 @@ def value_initialization(model, critic, args: Args) -> dict:
     x = torch.as_tensor(np.concatenate(normed)[: args.vi_samples], dtype=torch.float32)
     f = critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw]).values
     y = torch.as_tensor(f * args.vi_scale, dtype=torch.float32)
+    with torch.no_grad():
+        initial = float(((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean())
     opt = torch.optim.Adam(model.policy.parameters(), lr=1e-3)
+    loss = torch.tensor(initial)
     for _ in range(args.vi_epochs):
         loss = ((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
     env.reset()
-    return {"vi_samples": len(raw), "vi_final_mse": float(loss)}
+    with torch.no_grad():
+        final = float(((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean())
+    return {"vi_samples": len(raw), "vi_initial_mse": initial, "vi_final_mse": final}
 
 
 class _VIAtStart(BaseCallback):
