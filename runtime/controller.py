@@ -156,13 +156,17 @@ class ArmController:
 
     def _checked(self, traj: TrajectoryStep, q_prev: np.ndarray, tick: int, t: float, faults: list[FaultEvent]) -> TrajectoryStep:
         """The safety check on a set-point about to be sent: a Ruckig refusal is recorded, and a
-        set-point outside the joint or velocity limits is recorded and replaced by a hold."""
+        set-point outside the joint or velocity limits is recorded and replaced by the last set-point
+        sent, the generator restarting at rest there. Not by a jerk-limited stop (``hold``): the
+        generator's own state produced the bad set-point, and a stop planned from that state carries
+        its motion on (measured: with the check's velocity limit cut 1000x, the "held" arm kept moving
+        5, 20, 35, 61 mrad over four ticks)."""
         if not traj.ok:
             faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
         kind, detail = check_setpoint(traj.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)
         if kind is not None:
             faults.append(self.faults.record(tick, t, kind, detail))
-            return self.hold()
+            return self.tg.stop_at(q_prev)
         return traj
 
     def _gripper_toward(self, goal: float) -> None:

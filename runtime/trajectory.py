@@ -43,6 +43,12 @@ class JointTrajectoryGenerator:
         self.inp.target_acceleration = [0.0] * self.n
         self.reset(np.zeros(self.n))
 
+    def stop_at(self, q: np.ndarray, ok: bool = True) -> TrajectoryStep:
+        """Restart at rest at ``q`` and return that as the step: a set-point that repeats ``q``
+        exactly, with nothing derived from the generator's state before (which the caller rejects)."""
+        self.reset(q)
+        return TrajectoryStep(self.q.copy(), np.zeros(self.n), np.zeros(self.n), 0.0, ok, False)
+
     def reset(self, q: np.ndarray) -> None:
         """Start at rest at ``q`` (e.g. the measured configuration)."""
         self.inp.current_position = np.asarray(q, float).tolist()
@@ -62,8 +68,7 @@ class JointTrajectoryGenerator:
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
             # Ruckig refused this input (it raises on some numerically degenerate states). Stay at
             # the current set-point, at rest; the caller records the fault and holds.
-            self.reset(self.q)
-            return TrajectoryStep(self.q.copy(), np.zeros(self.n), np.zeros(self.n), 0.0, False, False)
+            return self.stop_at(self.q, ok=False)
         self.out.pass_to_input(self.inp)
         # round-off leaves velocities/accelerations of ~1e-17 at rest, an input on which Ruckig can
         # fail ("error in step 2"); snap them to exact zero

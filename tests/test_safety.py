@@ -72,3 +72,42 @@ def test_setpoint_checks():
     a, kind, _ = validate_action(np.array([3.0, -3.0, 0.2, 0.0]), 4)
     assert kind is None
     np.testing.assert_array_equal(a, [1.0, -1.0, 0.2, 0.0])
+
+
+def test_action_semantics_tcp_displacement_and_gripper_rate():
+    """a[0:3] moves the TCP target by a * ee_step from the measured TCP; a[3] > 0 closes the gripper
+    at the profile's rate limit, a[3] <= 0 opens it the same way."""
+    cell = mock_cell()
+    lim, dt = cell.profile.limits, cell.ctrl.ctrl_dt
+    g_step = lim.gripper_speed * dt
+    a = np.array([0.5, -0.25, 0.75, 1.0])
+    grip = [cell.ctrl._gripper_cmd]
+    for _ in range(3):
+        tcp_now = cell.kin.tcp_position(cell.state.joint_pos)
+        r = cell.step(a)
+        assert not r.tick.workspace_clamped
+        np.testing.assert_allclose(r.tick.tcp_target, tcp_now + a[:3] * lim.ee_step, rtol=0, atol=1e-15)
+        grip.append(r.tick.command.gripper)
+    # closing, one rate step a tick, stopping at closed
+    expected = [max(grip[0] - k * g_step, cell.ctrl.gripper_closed) for k in range(4)]
+    np.testing.assert_allclose(grip, expected, rtol=0, atol=1e-15)
+    assert grip[1] < grip[0] and grip[-1] == cell.ctrl.gripper_closed
+    r = cell.step(np.array([0.0, 0.0, 0.0, -0.2]))
+    assert r.tick.command.gripper == pytest.approx(grip[-1] + g_step)  # a[3] <= 0: back toward open
+
+
+def test_a_setpoint_over_the_velocity_limit_is_not_sent_and_the_arm_holds():
+    """The last check before the backend: a set-point faster than the safety layer's velocity limit
+    (here the limit is cut below what the trajectory generator was built with) is not sent; the last
+    set-point is repeated, tick after tick, however often the policy asks to move."""
+    cell = mock_cell()
+    cell.ctrl.v_max = cell.ctrl.v_max * 1e-3
+    q_sent = np.array(cell.ctrl.tg.q)
+    for _ in range(4):
+        r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+        assert [f.kind for f in r.tick.faults] == ["velocity_limit"]
+        np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)  # it moved 5-61 mrad before the fix
+        np.testing.assert_array_equal(r.state.joint_pos, q_sent)  # the mirror mock applies exactly that
+    cell.ctrl.v_max = cell.ctrl.v_max * 1e3
+    r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))  # limits restored: it moves again, from rest
+    assert r.tick.faults == [] and np.abs(r.tick.command.joint_pos - q_sent).max() > 0
