@@ -143,8 +143,28 @@ def test_sparse_reward_is_the_bonus_on_the_same_episode(task):
     assert info_s["success"] and info_d["success"]
     assert rewards[-1] == ned.SUCCESS_BONUS and all(r == 0.0 for r in rewards[:-1])
     assert len(rewards) > 5
-    # a Put drop away from the point is the failure penalty
-    assert ned.sparse_reward(od, False, True) == ned.FAIL_PENALTY
+    dense.close()
+    sparse.close()
+
+
+def test_put_fails_when_the_block_is_let_go_away_from_the_point():
+    """Opening the gripper at Put's start (always away from the point) drops the block: the episode
+    ends as failed, not successful, with FAIL_PENALTY on that tick in both reward kinds."""
+    dense, sparse = NedSkillEnv("put"), NedSkillEnv("put", reward="sparse")
+    od, _ = dense.reset(seed=3)
+    os_, _ = sparse.reset(seed=3)
+    assert ned.is_held(od) and not ned.put_dropped(od)
+    let_go = np.array([0.0, 0.0, 0.0, -1.0], np.float32)
+    for k in range(dense.max_ticks):
+        od, rd, td, trd, info_d = dense.step(let_go)
+        os_, rs, ts, _, info_s = sparse.step(let_go)
+        if td or trd:
+            break
+    assert td and not trd and k < 40  # ended by the drop, long before the tick limit
+    assert info_d["failed"] and not info_d["success"] and info_s["failed"] and ts
+    assert ned.put_dropped(od)
+    assert rs == ned.FAIL_PENALTY
+    assert rd < ned.FAIL_PENALTY  # -distance + FAIL_PENALTY
     dense.close()
     sparse.close()
 

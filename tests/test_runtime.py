@@ -98,6 +98,49 @@ def test_nan_policy_is_held_logged_and_the_loop_survives(tiny_profile, tmp_path)
     assert np.all(np.isfinite(q))
 
 
+class Fixed:
+    """A policy that always answers the same action."""
+
+    def __init__(self, task, action):
+        self.task, self.action = task, np.asarray(action, np.float32)
+
+    def __call__(self, obs):
+        return self.action
+
+
+def test_a_failed_grab_skips_put_and_the_next_episode_starts(tiny_profile):
+    """Put needs Grab's end state: an episode whose Grab fails (here: a policy that never moves, to
+    the tick limit) runs no Put, and the next episode starts with Grab again."""
+    prof = load_profile(str(tiny_profile))
+    real = load_policies(prof)
+    s = run(prof, seed=0, episodes=2, rrd_path=None, policies={"grab": Fixed("grab", [0, 0, 0, -1]), "put": real["put"]})
+    got = [(o.episode, o.task, o.success, o.ticks) for o in s.outcomes]
+    assert got == [(0, "grab", False, prof.task.max_ticks), (1, "grab", False, prof.task.max_ticks)]
+    assert s.ticks == 2 * prof.task.max_ticks and s.episodes == 2
+
+
+def test_put_ends_when_the_block_is_dropped(tiny_profile):
+    """After a Grab (the scripted reference controller), a Put policy that opens the gripper at once
+    drops the block away from the point: Put ends as failed, long before its tick limit."""
+    from vias.runtime.tasks.scripted import CONTROLLERS
+
+    prof = load_profile(str(tiny_profile))
+    prof = dataclasses.replace(prof, task=dataclasses.replace(prof.task, max_ticks=150))
+    s = run(prof, seed=0, episodes=1, rrd_path=None,
+            policies={"grab": _Scripted("grab", CONTROLLERS["grab"]), "put": Fixed("put", [0, 0, 0, -1])})
+    (grab, put) = s.outcomes
+    assert grab.task == "grab" and grab.success
+    assert put.task == "put" and not put.success and put.ticks < 40
+
+
+class _Scripted:
+    def __init__(self, task, fn):
+        self.task, self.fn = task, fn
+
+    def __call__(self, obs):
+        return np.asarray(self.fn(obs), np.float32)
+
+
 def test_wrong_shaped_action_is_held_and_logged_as_nan(tiny_profile, tmp_path):
     """A policy answering 3 numbers instead of 4: each such tick is a held fault, and the log keeps
     one 4-wide action row per tick (NaN where the action had the wrong shape)."""
@@ -253,6 +296,12 @@ def test_pacer_counts_deadline_misses():
             time.sleep(0.05)  # overrun one period by far
         p.wait()
     assert p.misses >= 1 and len(p.lateness) == 5 and max(p.lateness) > 0.02
+    # on time: no miss, and the ticks really are paced (a pacer that never sleeps fails this)
+    p = Pacer(0.05)
+    t0 = time.monotonic()
+    for _ in range(5):
+        p.wait()
+    assert p.misses == 0 and time.monotonic() - t0 >= 5 * 0.05 - 1e-3
 
 
 def test_cli_ned_sim_with_shipped_policies_is_deterministic(tmp_path):
