@@ -1,7 +1,10 @@
 """Safety layer: validate actions and set-points, record faults, never stop the loop.
 
-Any NaN/inf action, IK failure or limit violation turns into a *hold* (the trajectory target is
-set to the current set-point, so the arm comes to a jerk-limited stop) plus a :class:`FaultEvent`.
+Any NaN/inf action, IK failure or limit violation turns into a *hold* plus a :class:`FaultEvent`.
+After a bad action or an IK failure the trajectory target is set to the current set-point, so the
+arm comes to a jerk-limited stop. A set-point that breaks a joint or velocity limit is not sent:
+the last set-point is repeated and the trajectory generator restarts at rest there, since its own
+state produced the bad set-point (``ArmController._checked``).
 """
 
 from __future__ import annotations
