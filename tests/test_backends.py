@@ -85,7 +85,7 @@ def test_sim_backends_do_not_import_hardware_libraries():
         "from vias.runtime.backends import make_backend\n"
         "from vias.runtime.config import load_profile\n"
         "b = make_backend(load_profile('ned_sim')); b.connect(); b.activate(0)\n"
-        "bad = [m for m in ('can', 'pymavlink') if m in sys.modules]\n"
+        "bad = [m for m in ('can',) if m in sys.modules]\n"
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -115,3 +115,19 @@ def test_bound_policy_call_is_session_run_bit_for_bit(two_runs):
         assert got.dtype == np.float32 and got.shape == (4,)
         np.testing.assert_array_equal(got, want)
     assert not np.array_equal(answers[0], answers[1])  # earlier answers were not overwritten by later calls
+
+
+@pytest.mark.parametrize("task", ["grab", "put"])
+def test_evaluate_scores_known_policies(task):
+    """The success rate written into every policy file's metadata comes from ppo_ned.evaluate: it
+    gives the scripted reference controller 1.0 and a policy that never moves (gripper open) 0.0,
+    and the mean return of the two is ordered accordingly."""
+    from vias.runtime.tasks.scripted import CONTROLLERS
+    from vias.training.ppo_ned import evaluate
+
+    args = Args(task=task, put_start="synthetic")
+    ret_ok, succ_ok = evaluate(CONTROLLERS[task], args, episodes=3, seed0=100)
+    idle = np.array([0.0, 0.0, 0.0, 1.0 if task == "put" else -1.0], np.float32)  # Put: keep holding, never place
+    ret_idle, succ_idle = evaluate(lambda obs: idle, dataclasses.replace(args, max_ticks=40), episodes=2, seed0=100)
+    assert succ_ok == 1.0 and succ_idle == 0.0
+    assert ret_ok > ret_idle

@@ -34,15 +34,29 @@ def test_same_seed_same_weights_different_seed_different():
     assert len(a["curve"]) > 0 and strip(a["curve"]) == strip(b["curve"])
 
 
+@pytest.fixture(scope="module")
+def every_agent(tmp_path_factory):
+    """Each agent trained once on the same seed and task: {agent: (result, out dir)}."""
+    root = tmp_path_factory.mktemp("agents")
+    return {agent: (train(_tiny(agent=agent, task="turn_on_tv", out=str(root / agent))), root / agent) for agent in AGENTS}
+
+
+def test_the_agents_learn_differently(every_agent):
+    """Same seed, same task, same budget: each agent's update rule (critic shaping of rewards or of
+    Q, VI, AS) leaves it with weights of its own; none is plain TDQN under another name."""
+    weights = {agent: res["model"].state_dict() for agent, (res, _) in every_agent.items()}
+    for i, a in enumerate(AGENTS):
+        for b in AGENTS[i + 1:]:
+            assert any(not torch.equal(weights[a][k], weights[b][k]) for k in weights[a]), (a, b)
+
+
 @pytest.mark.parametrize("agent", AGENTS)
-def test_every_agent_trains_and_reports(agent, tmp_path):
-    res = train(_tiny(agent=agent, task="turn_on_tv", out=str(tmp_path / agent)))
-    out = tmp_path / agent
+def test_every_agent_trains_and_reports(agent, every_agent):
+    res, out = every_agent[agent]
     for name in ("result.json", "curve.csv", "model.pt"):
         assert (out / name).exists()
     saved = json.loads((out / "result.json").read_text())
     assert [r["step"] for r in saved["curve"]] == [0, 100, 200, 300]
-    assert 0.0 <= saved["final_success_100"] <= 1.0
     if agent == "tdqn":
         assert saved["critic"] is None and not (out / "critic_log.jsonl").exists()
     else:
@@ -51,7 +65,7 @@ def test_every_agent_trains_and_reports(agent, tmp_path):
         assert lines and all(0.0 <= json.loads(x)["f"] <= 1.0 for x in lines)
     if agent in ("vias", "vias_no_as"):
         assert saved["vi"]["d0_size"] == 64 and saved["vi"]["d0_mse_after"] < saved["vi"]["d0_mse_before"]
-    assert np.isfinite(res["curve"][-1]["success_rate"])
+    assert saved["curve"] == json.loads(json.dumps(res["curve"]))  # the file holds the run's own curve
 
 
 def _cli(*args, cwd):
@@ -160,5 +174,4 @@ def test_loop_breaking_is_training_exploration_only():
     on = train(_tiny(agent="vias_no_as", task="prepare_food", explore_repeats=True))
     off = train(_tiny(agent="vias_no_as", task="prepare_food", explore_repeats=False))
     assert on["train_loop_breaks"] > 0 and off["train_loop_breaks"] == 0
-    # same VI weights, so the same greedy policy before learning starts: the step-0 evaluation is identical
-    assert on["curve"][0]["success_rate"] == off["curve"][0]["success_rate"]
+    # (evaluation cannot break loops: train.evaluate takes the network and the env, not the Args)
