@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # README quick-start command 2 (and what .ci/run calls): set-up, then the default test suite.
-# Long experiments are marked `slow` and excluded; run them with: .venv/bin/pytest -m slow
+# A test marked `slow` would be excluded (pyproject addopts); none is at present: the long
+# experiments are CLI jobs (vias-fig2, vias-household), run outside the suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh

@@ -73,9 +73,9 @@ class Args:
     final_eval_episodes: int = 50
     """episodes for the exported file's success rate (seeds 10_000 + i)"""
     out: str = ""
-    """ONNX path; default models/policies/<task>_ppo.onnx"""
+    """ONNX path; default models/policies/<task>_ppo.onnx (vias-train-vias-ppo: <task>_vias_ppo.onnx)"""
     run_dir: str = ""
-    """where curves and the SB3 checkpoint go; default runs/train/<task>_ppo_seed<seed>"""
+    """where curves and the SB3 checkpoint go; default runs/train/<task>_ppo_seed<seed> (VIAS: <task>_vias_ppo_seed<seed>)"""
     export: bool = True
     progress: bool = True
 
