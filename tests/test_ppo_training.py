@@ -61,6 +61,14 @@ def test_onnx_matches_torch_eager(two_runs):
     got = np.stack([pol(o) for o in obs])
     np.testing.assert_allclose(got, ref, atol=1e-5)
     assert np.all(np.abs(got) <= 1.0)  # clipping is inside the graph
+    # observations far outside the training statistics: VecNormalize clips the normalised value at
+    # +-clip_obs, and so must the graph (these inputs lie 50 sigma out; unclipped they act otherwise)
+    far = (vn.obs_rms.mean + rng.choice([-50.0, 50.0], size=(16, 23)) * np.sqrt(vn.obs_rms.var + vn.epsilon)).astype(np.float32)
+    np.testing.assert_allclose(np.stack([pol(o) for o in far]), torch_actions(model, vn, far), atol=1e-5)
+    with torch.no_grad():
+        unclipped = (far - vn.obs_rms.mean) / np.sqrt(vn.obs_rms.var + vn.epsilon)
+        act, _, _ = model.policy(torch.as_tensor(unclipped, dtype=torch.float32), deterministic=True)
+    assert np.abs(np.clip(act.numpy(), -1, 1) - torch_actions(model, vn, far)).max() > 1e-3  # the clip mattered
 
 
 def test_metadata_records_command_seed_steps_and_success(two_runs):
