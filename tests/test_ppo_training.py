@@ -108,6 +108,28 @@ def test_policy_validation_refuses_mismatches(two_runs, tmp_path):
     with pytest.raises(PolicyError, match=r"output 'actions' shape \['batch', 4\] does not match action_dim 3"):
         OnnxPolicy(tmp_path / "wrong_width.onnx")
 
+    def edited(name, edit):
+        m = onnx.load(a["onnx"])
+        edit(m)
+        onnx.save(m, tmp_path / name)
+        return tmp_path / name
+
+    def meta_set(key, value):
+        return lambda m: setattr(next(p for p in m.metadata_props if p.key == key), "value", value)
+
+    def rename_input(m):
+        m.graph.input[0].name = "x"
+        for node in m.graph.node:
+            node.input[:] = ["x" if i == "obs" else i for i in node.input]
+
+    with pytest.raises(PolicyError, match=r"expected one input named 'obs', got \['x'\]"):
+        OnnxPolicy(edited("renamed.onnx", rename_input))
+    with pytest.raises(PolicyError, match=r"input 'obs' shape \['batch', 23\] does not match obs_dim 22"):
+        OnnxPolicy(edited("obs_dim.onnx", meta_set("vias.obs_dim", "22")))
+    short_layout = json.dumps([list(x) for x in OBS_LAYOUT[:-1]])  # 22 of the 23 entries
+    with pytest.raises(PolicyError, match="obs_layout sums to 22, not obs_dim 23"):
+        OnnxPolicy(edited("layout.onnx", meta_set("vias.obs_layout", short_layout)))
+
 
 def test_bound_policy_call_is_session_run_bit_for_bit(two_runs):
     """The runtime calls the policy through an I/O binding to fixed buffers; it must give exactly what
