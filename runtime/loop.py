@@ -88,7 +88,13 @@ class RunSummary:
 
 
 class Pacer:
-    """Sleeps to keep tick k at ``start + k * ctrl_dt`` of the monotonic clock; counts misses."""
+    """Sleeps to keep tick k at ``start + k * ctrl_dt`` of the monotonic clock; counts misses.
+
+    A late tick is counted and the schedule moves on from it: the deadlines after a stall (GC, a
+    slow bus read) are ``ctrl_dt`` apart again from the late tick, not the missed deadlines of a
+    fixed grid. Catching up on the old grid would send the ticks behind it back to back, each
+    set-point planned and speed-checked for ``ctrl_dt`` but sent ~0 ms after the last, asking the
+    drives for more than the velocity limit."""
 
     def __init__(self, ctrl_dt: float) -> None:
         self.ctrl_dt = ctrl_dt
@@ -103,9 +109,11 @@ class Pacer:
         now = time.monotonic()
         if now > deadline:
             self.misses += 1
+            self.lateness.append(now - deadline)
+            self.start = now - self.k * self.ctrl_dt  # the next tick is due one period from now
         else:
             time.sleep(deadline - now)
-        self.lateness.append(max(0.0, time.monotonic() - deadline))
+            self.lateness.append(max(0.0, time.monotonic() - deadline))
 
 
 def policy_provenance(policy: OnnxPolicy) -> str:

@@ -290,12 +290,17 @@ def test_pacer_counts_deadline_misses():
 
     from vias.runtime.loop import Pacer
 
-    p = Pacer(0.01)
-    for k in range(5):
+    p = Pacer(0.02)
+    stamps = []
+    for k in range(8):
         if k == 2:
-            time.sleep(0.05)  # overrun one period by far
+            time.sleep(0.1)  # overrun by five periods
         p.wait()
-    assert p.misses >= 1 and len(p.lateness) == 5 and max(p.lateness) > 0.02
+        stamps.append(time.monotonic())
+    assert p.misses == 1 and len(p.lateness) == 8 and max(p.lateness) > 0.06  # one stall, one miss
+    # after the stall the ticks are a period apart again, not sent back to back to catch up
+    gaps = np.diff(stamps[2:])
+    assert gaps.min() > 0.015, gaps
     # on time: no miss, and the ticks really are paced (a pacer that never sleeps fails this)
     p = Pacer(0.05)
     t0 = time.monotonic()
