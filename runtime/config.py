@@ -11,6 +11,7 @@ control loop, trivially picklable) and the error format exactly one line.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -151,6 +152,8 @@ def _check(value: Any, tp: Any, where: str, src: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ProfileError(f"{src}: field '{where}' must be a number, got {value!r}")
+        if not math.isfinite(value):  # TOML has nan and inf; no field of a profile means either
+            raise ProfileError(f"{src}: field '{where}' must be a finite number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -207,6 +210,23 @@ def _semantic_checks(p: Profile, src: str) -> None:
         raise ProfileError(f"{src}: field 'limits.workspace_min' must be below limits.workspace_max")
     if not 0 < lim.joint_vel_scale <= 1:
         raise ProfileError(f"{src}: field 'limits.joint_vel_scale' must be in (0, 1]")
+    # a negative step or speed would invert the policy's actions; zero would freeze them
+    for name in ("ee_step", "gripper_speed"):
+        if getattr(lim, name) <= 0:
+            raise ProfileError(f"{src}: field 'limits.{name}' must be positive, got {getattr(lim, name)!r}")
+    t = p.task
+    for name, low in (("episodes", 1), ("max_ticks", 1), ("settle_ticks", 0)):
+        if getattr(t, name) < low:
+            raise ProfileError(f"{src}: field 'task.{name}' must be at least {low}, got {getattr(t, name)!r}")
+    lg = p.logging
+    if lg.camera_hz < 0:
+        raise ProfileError(f"{src}: field 'logging.camera_hz' must be >= 0 (0 disables images), got {lg.camera_hz!r}")
+    if lg.camera_hz > 0 and (lg.camera_width < 1 or lg.camera_height < 1):
+        raise ProfileError(f"{src}: field 'logging.camera_width'/'camera_height' must be at least 1")
+    try:
+        lg.rrd_path.format(profile=p.name, seed=0)
+    except (KeyError, IndexError, ValueError) as e:
+        raise ProfileError(f"{src}: field 'logging.rrd_path' may use only {{profile}} and {{seed}}, got {lg.rrd_path!r} ({type(e).__name__}: {e})") from None
     if p.task.start not in TASK_STARTS:
         raise ProfileError(f"{src}: field 'task.start' must be one of {', '.join(TASK_STARTS)}, got {p.task.start!r}")
     if p.task.home_ticks < 1:

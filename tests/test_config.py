@@ -39,6 +39,17 @@ def test_ned_sim_loads_by_name_and_by_path():
         (lambda s: s + "\n[extra]\nx = 1\n", "extra"),
         (lambda s: s.replace("damping = 1e-4", "damping = 0.0"), "ik.damping"),  # the IK's matrix would be singular
         (lambda s: s.replace("flush_ticks = 250", "flush_ticks = 0"), "logging.flush_ticks"),
+        # values of the right type that would invert, freeze or poison control (TOML has nan and inf)
+        (lambda s: s.replace("ee_step = 0.015", "ee_step = -0.015"), "limits.ee_step"),
+        (lambda s: s.replace("gripper_speed = 0.2", "gripper_speed = -0.2"), "limits.gripper_speed"),
+        (lambda s: s.replace("workspace_max = [0.36, 0.22, 0.25]", "workspace_max = [0.36, nan, 0.25]"), "limits.workspace_max[1]"),
+        (lambda s: s.replace("eps_pos = 1e-4", "eps_pos = inf"), "ik.eps_pos"),
+        (lambda s: s.replace("ctrl_dt = 0.04", "ctrl_dt = nan"), "rates.ctrl_dt"),
+        (lambda s: s.replace("max_ticks = 100", "max_ticks = 0"), "task.max_ticks"),
+        (lambda s: s.replace("episodes = 5", "episodes = 0"), "task.episodes"),
+        (lambda s: s.replace("settle_ticks = 10", "settle_ticks = -1"), "task.settle_ticks"),
+        (lambda s: s.replace("camera_hz = 1.0", "camera_hz = -1.0"), "logging.camera_hz"),
+        (lambda s: s.replace('rrd_path = "runs/{profile}_seed{seed}.rrd"', 'rrd_path = "runs/{name}.rrd"'), "logging.rrd_path"),
     ],
 )
 def test_bad_field_gives_one_line_naming_file_and_field(tmp_path, edit, field):
