@@ -147,27 +147,39 @@ class ArmController:
         tick = self.tick
         self.tick += 1
         tcp_now = self.kin.tcp_position(state.joint_pos)
-        q_prev = self.tg.q
+        sent = self._sent()
         traj = self.tg.step(np.minimum(np.maximum(np.asarray(q_goal, float), self.kin.q_min), self.kin.q_max))
         faults: list[FaultEvent] = []
-        traj = self._checked(traj, q_prev, tick, t, faults)
+        traj = self._checked(traj, sent, tick, t, faults)
         self._gripper_toward(self.gripper_open)
         return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
 
-    def _checked(self, traj: TrajectoryStep, q_prev: np.ndarray, tick: int, t: float, faults: list[FaultEvent]) -> TrajectoryStep:
-        """The safety check on a set-point about to be sent: a Ruckig refusal is recorded, and a
-        set-point outside the joint or velocity limits is recorded and replaced by the last set-point
-        sent, the generator restarting at rest there. Not by a jerk-limited stop (``hold``): the
-        generator's own state produced the bad set-point, and a stop planned from that state carries
-        its motion on (measured: with the check's velocity limit cut 1000x, the "held" arm kept moving
-        5, 20, 35, 61 mrad over four ticks)."""
+    def _sent(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The commanded state last sent: set-point, velocity, acceleration (replaced, never written
+        in place, by the generator, so holding the references is enough)."""
+        tg = self.tg
+        return tg.q, tg.qd, tg.qdd
+
+    def _checked(self, traj: TrajectoryStep, sent: tuple, tick: int, t: float, faults: list[FaultEvent]) -> TrajectoryStep:
+        """The safety check on a set-point about to be sent. A Ruckig refusal is recorded. A set-point
+        outside the joint or velocity limits is recorded and never sent: the generator goes back to
+        the state last sent (``sent``) and plans a jerk-limited stop from there; should that stop's
+        first set-point fail the check too, the last set-point is repeated and the generator restarts
+        at rest on it. Never a stop planned from the state that produced the bad set-point: that
+        carries its motion on (measured before this was fixed: with the check's velocity limit cut
+        1000x, the "held" arm kept moving 5, 20, 35, 61 mrad over four ticks)."""
         if not traj.ok:
             faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
+        q_prev = sent[0]
         kind, detail = check_setpoint(traj.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)
-        if kind is not None:
-            faults.append(self.faults.record(tick, t, kind, detail))
-            return self.tg.stop_at(q_prev)
-        return traj
+        if kind is None:
+            return traj
+        faults.append(self.faults.record(tick, t, kind, detail))
+        self.tg.restore(*sent)
+        stop = self.tg.step(q_prev)
+        if stop.ok and check_setpoint(stop.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)[0] is None:
+            return stop
+        return self.tg.stop_at(q_prev)
 
     def _gripper_toward(self, goal: float) -> None:
         """Rate-limited gripper set-point toward ``goal``."""
@@ -176,10 +188,13 @@ class ArmController:
 
     def hold_tick(self, state: RobotState, t: float) -> TickOutput:
         """A tick with no policy action: come to rest at the current set-point, gripper as it is."""
+        tick = self.tick
         self.tick += 1
         tcp_now = self.kin.tcp_position(state.joint_pos)
-        traj = self.hold()
-        return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj)
+        sent = self._sent()
+        faults: list[FaultEvent] = []
+        traj = self._checked(self.hold(), sent, tick, t, faults)
+        return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
 
     # -- one control tick ---------------------------------------------------------------------
     def step(self, state: RobotState, action: np.ndarray, t: float) -> TickOutput:
@@ -193,7 +208,8 @@ class ArmController:
         self.sw.lap("safety")
         if a is None:
             faults.append(self.faults.record(tick, t, kind, detail))
-            traj = self.hold()
+            sent = self._sent()
+            traj = self._checked(self.hold(), sent, tick, t, faults)
             self.sw.lap("ruckig")
             return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
 
@@ -210,7 +226,7 @@ class ArmController:
             rot_weight=ik_cfg.rot_weight,
         )
         self.sw.lap("ik")
-        q_prev = self.tg.q  # the set-point sent last tick (replaced, never written in place, by the generator)
+        sent = self._sent()  # the state sent last tick
         if ik.success:
             traj = self.tg.step(ik.q)
         else:
@@ -221,7 +237,7 @@ class ArmController:
             )
             traj = self.hold()
         self.sw.lap("ruckig")
-        traj = self._checked(traj, q_prev, tick, t, faults)
+        traj = self._checked(traj, sent, tick, t, faults)
         # gripper: rate-limited toward open/closed
         self._gripper_toward(self.gripper_closed if a[3] > 0 else self.gripper_open)
         self.sw.lap("safety")

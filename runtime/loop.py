@@ -188,7 +188,7 @@ def run(
                 if recorder:
                     recorder.log_tick(tick, cell.t, res.obs, action, res, -1)
                     for ev in res.tick.faults:
-                        recorder.log_event(ev.tick, ev.t, ev.kind, ev.detail)
+                        recorder.log_event(ev.tick, cell.t, ev.kind, ev.detail)  # with its tick's row (stamped after the step)
                 tick += 1
                 if pacer:
                     pacer.wait()
@@ -221,7 +221,7 @@ def run(
                     if recorder:
                         recorder.log_tick(tick, cell.t, obs, action, res, ti)
                         for ev in res.tick.faults:
-                            recorder.log_event(ev.tick, ev.t, ev.kind, ev.detail)
+                            recorder.log_event(ev.tick, cell.t, ev.kind, ev.detail)  # with its tick's row (stamped after the step)
                         if cam_every and tick % cam_every == 0:
                             path = _tcp_path(cell) if res.tick.traj is not None else None
                             recorder.log_scene(tick, cell.t, res, path)
@@ -262,15 +262,17 @@ def run(
         if pacer:
             summary.deadline_misses = pacer.misses
             summary.jitter_ms_p99 = float(np.percentile(pacer.lateness, 99) * 1e3) if pacer.lateness else 0.0
-        if recorder:
-            recorder.close()
-        cell.close()
+        try:
+            if recorder:
+                recorder.close()
+        finally:
+            cell.close()  # the drives go back to a safe state even if closing the log fails
     return summary
 
 
-def _tcp_path(cell: NedCell, n: int = 8) -> np.ndarray:
+def _tcp_path(cell: NedCell, n: int = 8) -> np.ndarray | None:
     qs = cell.ctrl.tg.sample(n)
-    return np.array([cell.kin.tcp_position(q) for q in qs])
+    return None if qs is None else np.array([cell.kin.tcp_position(q) for q in qs])
 
 
 def _profile_text(profile: Profile) -> str:

@@ -148,10 +148,13 @@ class RunRecorder:
             row[o["trajectory/setpoint_velocity"]] = 0.0
             row[o["trajectory/time_to_target"]] = 0.0
         diag = self.diagnostics() if self.diagnostics is not None else {}
-        for k, v in diag.items():
-            self._buf[f"backend/{k}"].append(np.array([v]))
+        diag_rows = [(f"backend/{k}", np.array([v])) for k, v in diag.items()]
         # the tick counts only once its row is complete: an exception above (Ctrl-C included)
-        # leaves it out of the log rather than half-written
+        # leaves it out of the log rather than half-written. The diagnostics columns grow with the
+        # tick, after everything that can raise, or one longer column would make Rerun drop that
+        # stream's whole batch at the flush
+        for key, v in diag_rows:
+            self._buf[key].append(v)
         self._ticks.append(tick)
         self._times.append(t)
         if n + 1 >= self.flush_ticks:

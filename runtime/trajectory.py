@@ -58,6 +58,16 @@ class JointTrajectoryGenerator:
         self.q = np.asarray(q, float).copy()
         self.qd = np.zeros(self.n)
         self.qdd = np.zeros(self.n)
+        self.planned = False  # no trajectory since the reset: nothing for sample() to show
+
+    def restore(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> None:
+        """Go back to a commanded state (the set-point last sent, with its velocity and
+        acceleration), e.g. to plan a stop from it after a set-point planned later was rejected."""
+        self.inp.current_position = np.asarray(q, float).tolist()
+        self.inp.current_velocity = np.asarray(qd, float).tolist()
+        self.inp.current_acceleration = np.asarray(qdd, float).tolist()
+        self.q, self.qd, self.qdd = q, qd, qdd
+        self.planned = False
 
     def step(self, q_target: np.ndarray) -> TrajectoryStep:
         self.inp.target_position = np.asarray(q_target, float).tolist()
@@ -78,14 +88,18 @@ class JointTrajectoryGenerator:
         self.q = np.array(out.new_position)
         self.qd = np.array(out.new_velocity)
         self.qdd = np.array(out.new_acceleration)
+        self.planned = True
         remaining = max(0.0, out.trajectory.duration - out.time)
         # the step shares the fresh arrays (they are replaced, never written in place, next tick);
         # the set-point is read-only so that no consumer can alter the generator's state through it
         self.q.flags.writeable = False
         return TrajectoryStep(self.q, self.qd, self.qdd, remaining, True, bool(out.new_calculation))
 
-    def sample(self, n_points: int) -> np.ndarray:
-        """[n_points, 6] positions along the current trajectory, from now to its end (for logging)."""
+    def sample(self, n_points: int) -> np.ndarray | None:
+        """[n_points, 6] positions along the current trajectory, from now to its end (for logging);
+        None after a reset or stop, when Ruckig's last trajectory is no longer the plan."""
+        if not self.planned:
+            return None
         traj = self.out.trajectory
         t0, t1 = self.out.time, max(self.out.time, traj.duration)
         ts = np.linspace(t0, t1, n_points)

@@ -111,3 +111,42 @@ def test_a_setpoint_over_the_velocity_limit_is_not_sent_and_the_arm_holds():
     cell.ctrl.v_max = cell.ctrl.v_max * 1e3
     r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))  # limits restored: it moves again, from rest
     assert r.tick.faults == [] and np.abs(r.tick.command.joint_pos - q_sent).max() > 0
+
+
+class _RefusingRuckig:
+    def update(self, inp, out):
+        import ruckig
+
+        raise ruckig.RuckigError("stubbed refusal")
+
+
+@pytest.mark.parametrize("path", ["hold_tick", "nan_action", "policy_tick"])
+def test_a_ruckig_refusal_is_a_fault_on_every_path(path):
+    """Holds (the hand-over ticks, a NaN action) go through the same set-point checks as a policy
+    tick: a Ruckig refusal there is recorded too, and the arm stays on the last set-point."""
+    cell = mock_cell()
+    q_sent = np.array(cell.ctrl.tg.q)
+    cell.ctrl.tg.otg = _RefusingRuckig()
+    r = cell.hold() if path == "hold_tick" else cell.step(np.array([np.nan, 0, 0, 0] if path == "nan_action" else [0.5, 0, 0, 0]))
+    assert "trajectory" in [f.kind for f in r.tick.faults]
+    np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
+
+
+def test_a_rejected_setpoint_while_moving_is_followed_by_a_smooth_stop():
+    """Moving at speed when a set-point is rejected: the stop is planned from the state last sent,
+    so the command keeps within the acceleration limit instead of stopping dead in one tick."""
+    cell = mock_cell()
+    for _ in range(8):  # get moving
+        cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    q_sent, qd_sent = np.array(cell.ctrl.tg.q), np.array(cell.ctrl.tg.qd)
+    assert np.abs(qd_sent).max() > 0.05
+    v_max = cell.ctrl.v_max.copy()
+    cell.ctrl.v_max = np.abs(qd_sent) * 1.001 + 1e-6  # the next, faster set-point breaks the limit
+    r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    cell.ctrl.v_max = v_max
+    kinds = [f.kind for f in r.tick.faults]
+    assert kinds == ["velocity_limit"], kinds
+    dt, a_max = cell.ctrl.ctrl_dt, np.array(cell.profile.limits.joint_acc)
+    v_new = (r.tick.command.joint_pos - q_sent) / dt
+    assert np.all(np.abs(r.tick.traj.qd - qd_sent) <= a_max * dt * (1 + 1e-6))  # decelerating within the limit
+    assert np.abs(v_new).max() > 0  # not a dead stop: still moving, slower

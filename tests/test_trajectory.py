@@ -40,6 +40,13 @@ def test_sampled_path_starts_near_the_setpoint_and_ends_at_target():
     assert path.shape == (10, 6)
     np.testing.assert_allclose(path[-1], target, atol=1e-9)
     np.testing.assert_allclose(path[0], tg.q, atol=1e-9)
+    # after a reset or a stop the last trajectory is no longer the plan: nothing to show
+    tg.stop_at(tg.q)
+    assert tg.sample(10) is None
+    tg.step(np.zeros(6))
+    assert tg.sample(10).shape == (10, 6)
+    tg.reset(np.zeros(6))
+    assert tg.sample(10) is None
 
 
 def test_degenerate_rest_state_from_a_long_training_run_is_handled():
