@@ -54,6 +54,13 @@ def test_a_completed_run_with_other_settings_is_not_reused(tmp_path):
     out = other.stdout + other.stderr
     assert "was made with other settings" in out and "skipped (done)" not in out
     assert other.returncode == 1 and "1 of 1 runs failed" in other.stderr  # a failed run fails the command
+    # and the figure written under the new settings does not show the old run as if it were theirs
+    md = (tmp_path / "fig2.md").read_text()
+    assert "gae_lambda 0.9" in md and "| grab | ppo | 1 |" not in md
+    assert "Left out, made with other settings than the ones above:** grab/ppo/seed0" in md
+    again = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--aggregate-only", "--tasks", "grab", "--agents", "ppo",
+                            "--seeds", "1", "--gae-lambda", "0.9", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert again.returncode == 0 and "| grab | ppo | 1 |" not in (tmp_path / "fig2.md").read_text()
 
 
 def test_reward_options_enter_the_settings_only_off_their_defaults():
@@ -68,13 +75,17 @@ def test_reward_options_enter_the_settings_only_off_their_defaults():
     assert run_settings("put", "ppo", 0, Args(reward="sparse", norm_reward=False))["reward"] == "sparse"  # both agents
 
 
-def _fake_run(out, task, agent, success_rates, episodes=10, seed=0):
+def _fake_run(out, task, agent, success_rates, episodes=10, seed=0, args=None):
+    """A finished run with known curves, recorded with the settings ``args`` (default: Args()) give."""
+    from vias.training.fig2 import Args, run_settings
+
     d = out / f"{task}_{agent}_seed{seed}"
     d.mkdir(parents=True)
     rows = ["timesteps,mean_return,success_rate,episodes"]
     rows += [f"{(i + 1) * 1024},{10.0 * r:.1f},{r},{episodes}" for i, r in enumerate(success_rates)]
     (d / "train_curve.csv").write_text("\n".join(rows) + "\n")
-    (d / "result.json").write_text(json.dumps({"eval_success_rate": success_rates[-1], "wall_seconds": 1.0}))
+    settings = run_settings(task, agent, seed, args or Args())
+    (d / "result.json").write_text(json.dumps({"eval_success_rate": success_rates[-1], "wall_seconds": 1.0, "settings": settings}))
 
 
 def test_training_success_table_counts_successes_and_steps_to_each_level(tmp_path):

@@ -148,9 +148,24 @@ def seed_range(a: Args) -> range:
     return range(a.seed_start, a.seed_start + a.seeds)
 
 
-def complete_seeds(out: Path, task: str, a: Args) -> list[int]:
-    """The seeds for which every agent's run of ``task`` completed (the comparison is paired)."""
-    return [s for s in seed_range(a) if all((out / f"{task}_{ag}_seed{s}" / "result.json").exists() for ag in a.agents)]
+def complete_seeds(out: Path, task: str, a: Args, other_settings: list[str] | None = None) -> list[int]:
+    """The seeds for which every agent's run of ``task`` completed with this invocation's settings
+    (the comparison is paired). A completed run made with other settings is left out, never
+    aggregated under this invocation's header; its name is appended to ``other_settings``."""
+    seeds = []
+    for s in seed_range(a):
+        ok = True
+        for ag in a.agents:
+            done = out / f"{task}_{ag}_seed{s}" / "result.json"
+            if not done.exists():
+                ok = False
+            elif json.loads(done.read_text()).get("settings") != run_settings(task, ag, s, a):
+                ok = False
+                if other_settings is not None:
+                    other_settings.append(f"{task}/{ag}/seed{s}")
+        if ok:
+            seeds.append(s)
+    return seeds
 
 
 SUCCESS_LEVELS = (0.5, 0.9)
@@ -233,10 +248,11 @@ def aggregate(a: Args) -> str:
     lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "
                  "| steps to half of PPO's gain | ratio there |")
     lines.append("|---|---|---|---|---|---|---|---|---|")
+    other_settings: list[str] = []
     for ti, task in enumerate(a.tasks):
         ax = axes[0, ti]
         curves = {}
-        seeds = complete_seeds(out, task, a)
+        seeds = complete_seeds(out, task, a, other_settings)
         for agent in a.agents:
             per_seed = [load_curve(out / f"{task}_{agent}_seed{s}" / curve_file(a)) for s in seeds]
             if not per_seed:
@@ -295,6 +311,9 @@ def aggregate(a: Args) -> str:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
+    if other_settings:
+        lines.append(f"\n**Left out, made with other settings than the ones above:** {', '.join(other_settings)} "
+                     "(rerun with their settings, or use another --out).")
     walls = [json.loads(p.read_text()).get("wall_seconds", 0.0) for p in out.glob("*/result.json")]
     lines.append(f"\nSum of per-run wall time: {sum(walls) / 60:.1f} min over {len(walls)} runs.")
     md = "\n".join(lines) + "\n"
