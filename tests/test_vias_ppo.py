@@ -294,3 +294,28 @@ def test_value_initialization_fits_v_to_the_critic_before_learning(tmp_path):
     assert a["vi_samples"] == 64
     assert a["vi_final_mse"] < 0.5 * a["vi_initial_mse"]
     assert a["critic_stats"]["queries"] == 64 + 512 // 2  # VI's labels, then AS on every 2nd step of 2 envs
+
+
+def test_value_initialization_leaves_sb3_on_the_envs_current_observation(tmp_path):
+    """VI steps the envs before learning; PPO's first stored observation must be the envs' current
+    one (what the shaping callback also reads), not the one SB3 took before VI ran."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vias.training import vias_ppo
+    from vias.training.ppo_ned import train as ppo_train
+
+    seen = {}
+
+    class Probe(BaseCallback):
+        def _on_training_start(self):
+            env = self.model.get_env()
+            seen["same"] = np.array_equal(self.model._last_obs, env.normalize_obs(env.get_original_obs()))
+
+        def _on_step(self):
+            return True
+
+    args = Args(task="grab", total_timesteps=128, n_envs=2, n_steps=64, batch_size=64, n_epochs=1, max_ticks=20, eval_every=0,
+                progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-noisy", vi_samples=32, vi_epochs=2, rerun=False)
+    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=None)
+    ppo_train(args, algo_name="vias_ppo", callbacks=[vias_ppo._VIAtStart(critic, args), Probe()])
+    assert seen["same"]

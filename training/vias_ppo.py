@@ -269,13 +269,16 @@ def value_initialization(model, critic, args: Args) -> dict:
     with torch.no_grad():
         initial = float(((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean())
     opt = torch.optim.Adam(model.policy.parameters(), lr=1e-3)
-    loss = torch.tensor(initial)
     for _ in range(args.vi_epochs):
         loss = ((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
-    env.reset()
+    # SB3 took its first observation before the callbacks started; VI's random steps moved the envs
+    # on, so learning starts from a fresh reset, and SB3 must start from that one too (else the first
+    # transition of each env pairs the old observation with the new state)
+    model._last_obs = env.reset()
+    model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
     with torch.no_grad():
         final = float(((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean())
     return {"vi_samples": len(raw), "vi_initial_mse": initial, "vi_final_mse": final}
