@@ -73,6 +73,8 @@ def test_reward_options_enter_the_settings_only_off_their_defaults():
     assert sparse["reward"] == "sparse" and sparse["norm_reward"] is False
     assert sparse["f_map"] == "fixed" and sparse["f_scale"] == 10.0
     assert run_settings("put", "ppo", 0, Args(reward="sparse", norm_reward=False))["reward"] == "sparse"  # both agents
+    assert "critic_gamma" not in dense and run_settings("grab", "vias", 0, Args(critic_gamma=0.98))["critic_gamma"] == 0.98
+    assert "critic_gamma" not in run_settings("grab", "ppo", 0, Args(critic_gamma=0.98))  # PPO has no critic
 
 
 def _fake_run(out, task, agent, success_rates, episodes=10, seed=0, args=None):

@@ -319,3 +319,24 @@ def test_value_initialization_leaves_sb3_on_the_envs_current_observation(tmp_pat
     critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=None)
     ppo_train(args, algo_name="vias_ppo", callbacks=[vias_ppo._VIAtStart(critic, args), Probe()])
     assert seen["same"]
+
+
+def test_critic_gamma_sets_the_simulated_values_discount_and_its_examples():
+    """--critic-gamma: the privileged value is gamma_c ** (ticks still needed), in the few-shot
+    examples' values too; the default stays 0.9, the value of every committed run."""
+    from vias.training.ned_domain import GAMMA_C, remaining_ticks
+
+    env = NedSkillEnv("grab")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    r = remaining_ticks(obs, "grab")
+    assert 5 < r < 100
+    d09, d98 = NedDomain("grab"), NedDomain("grab", gamma_c=0.98)
+    item = CriticItem(obs.astype(np.float64))
+    assert GAMMA_C == 0.9 and d09.privileged_value(item, CriticMode.V) == pytest.approx(0.9**r)
+    assert d98.privileged_value(item, CriticMode.V) == pytest.approx(0.98**r)
+    v09 = [e.value for e in d09.few_shot_examples(CriticMode.V)]
+    v98 = [e.value for e in d98.few_shot_examples(CriticMode.V)]
+    assert v98[0] > v09[0] and d98.name != d09.name
+    with pytest.raises(ValueError, match="gamma_c"):
+        NedDomain("grab", gamma_c=1.5)

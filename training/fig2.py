@@ -55,6 +55,8 @@ class Args:
     smooth_points: int = 10
     """curve points in the trailing moving average behind 'final return' and 'steps to reach'"""
     critic: str = "sim-noisy"
+    critic_gamma: float = VArgs.critic_gamma
+    """per-tick discount of the simulated critic's value (VIAS only)"""
     workers: int = 2
     out: str = "results/fig2"
     aggregate_only: bool = False
@@ -92,6 +94,8 @@ def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
             common["f_map"] = a.f_map
         if a.f_map == "fixed":
             common["f_scale"] = a.f_scale
+        if a.critic_gamma != VArgs.critic_gamma:
+            common["critic_gamma"] = a.critic_gamma
     return common
 
 
@@ -242,7 +246,7 @@ def aggregate(a: Args) -> str:
     seed_text = f"{a.seeds} seeds requested" + (f" ({a.seed_start}..{a.seed_start + a.seeds - 1})" if a.seed_start else "")
     lines.append(f"{seed_text}, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
-                 f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}; reward {a.reward}, "
+                 f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}, critic gamma {a.critic_gamma}; reward {a.reward}, "
                  f"norm_reward {a.norm_reward}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
                  "seed-mean curve; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
     lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "

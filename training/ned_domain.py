@@ -58,19 +58,24 @@ def remaining_ticks(obs: np.ndarray, task: str) -> float:
     raise ValueError(f"unknown task {task!r}")
 
 
-def privileged_v(obs: np.ndarray, task: str) -> float:
+def privileged_v(obs: np.ndarray, task: str, gamma_c: float = GAMMA_C) -> float:
     r = remaining_ticks(obs, task)
-    return 0.0 if math.isinf(r) else float(GAMMA_C**r)
+    return 0.0 if math.isinf(r) else float(gamma_c**r)
 
 
 class NedDomain:
     """CriticDomain for one Ned skill (V mode)."""
 
-    def __init__(self, task: str) -> None:
+    def __init__(self, task: str, gamma_c: float = GAMMA_C) -> None:
+        """``gamma_c``: the per-tick discount of the simulated value (and of the few-shot examples'
+        values, which the prompt shows); 0.9 by default, every committed run's value."""
         if task not in TASK_TEXT:
             raise ValueError(f"unknown task {task!r}")
+        if not 0.0 < gamma_c <= 1.0:
+            raise ValueError(f"gamma_c must be in (0, 1], got {gamma_c!r}")
         self.task = task
-        self.name = f"ned-{task}"
+        self.gamma_c = float(gamma_c)
+        self.name = f"ned-{task}" if gamma_c == GAMMA_C else f"ned-{task}-g{gamma_c:g}"
         self._examples = self._make_examples()
 
     def task_text(self) -> str:
@@ -90,7 +95,7 @@ class NedDomain:
         return self._examples
 
     def privileged_value(self, item: CriticItem, mode: CriticMode) -> float:
-        return privileged_v(np.asarray(item.observation, dtype=np.float64), self.task)
+        return privileged_v(np.asarray(item.observation, dtype=np.float64), self.task, self.gamma_c)
 
     # three annotated examples, built from synthetic states so their values are exact
     def _make_examples(self) -> list[FewShotExample]:
@@ -112,4 +117,5 @@ class NedDomain:
                 (obs((0.22, 0.12, h + 0.03), (0.22, 0.12, h + 0.03), 0.0118), "holding the block right above the point: lower and open remain"),
                 (obs((0.30, -0.05, h), (0.30, -0.05, 0.05), 0.02), "the block was dropped away from the point: the task has failed"),
             ]
-        return [FewShotExample(self.describe_observation(o), round(privileged_v(o, self.task), 2), None, why) for o, why in cases]
+        return [FewShotExample(self.describe_observation(o), round(privileged_v(o, self.task, self.gamma_c), 2), None, why)
+                for o, why in cases]

@@ -70,7 +70,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from vias.runtime.tasks import ned
 from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_critic
 
-from .ned_domain import NedDomain
+from .ned_domain import GAMMA_C, NedDomain
 from .ppo_ned import Args as PPOArgs
 from .ppo_ned import train
 
@@ -80,6 +80,8 @@ class Args(PPOArgs):
     critic: str = "sim-noisy"
     """critic spec: sim-clean | sim-noisy | sim-poor (SIMULATED from privileged state) or openai:gpt-4o, ..."""
     critic_seed: int = 0
+    critic_gamma: float = GAMMA_C
+    """per-tick discount of the simulated critic's value (GAMMA_C = 0.9, every committed run; PPO's own gamma is 0.98)"""
     every_m: int = 1
     """query the critic every M steps of each env (the paper's M)"""
     beta0: float = 3.0
@@ -302,7 +304,7 @@ def train_vias(args: Args) -> dict:
     run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_vias_ppo_seed{args.seed}")
     run_dir.mkdir(parents=True, exist_ok=True)
     args.run_dir = str(run_dir)
-    critic = make_critic(args.critic, NedDomain(args.task), CriticMode.V, seed=args.critic_seed, cache_path=args.cache or run_dir / "critic.sqlite")
+    critic = make_critic(args.critic, NedDomain(args.task, args.critic_gamma), CriticMode.V, seed=args.critic_seed, cache_path=args.cache or run_dir / "critic.sqlite")
     shaping = AdaptiveShaping(args, critic, run_dir)
     callbacks = [shaping]
     vi = None
@@ -311,7 +313,8 @@ def train_vias(args: Args) -> dict:
         callbacks.insert(0, vi)
     meta = {"vias.critic": critic.backend_name, "vias.critic_simulated": str(critic.backend_name.startswith("simulated:")).lower(),
             "vias.shaping": f"AS on V: every_m={args.every_m}, beta0={args.beta0}, beta_min={args.beta_min}, decay_fraction={args.beta_decay_fraction}, "
-                            f"f_map={f_map_text(args.f_map, args.f_scale)}, shape_gae={args.shape_gae}; VI samples={args.vi_samples}"}
+                            f"f_map={f_map_text(args.f_map, args.f_scale)}, shape_gae={args.shape_gae}, critic_gamma={args.critic_gamma}; "
+                            f"VI samples={args.vi_samples}"}
     result = train(args, algo_name="vias_ppo", callbacks=callbacks, extra_metadata=meta)
     result["critic"] = critic.backend_name
     result["critic_stats"] = critic.stats()
