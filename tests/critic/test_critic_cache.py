@@ -238,18 +238,24 @@ def test_cli_on_a_missing_cache_is_an_error_and_creates_nothing(tmp_path, capsys
     assert "no critic cache" in capsys.readouterr().err and not path.exists()
 
 
+def _old_schema(conn, version: int) -> None:
+    """The tables as schema 1 (no checksum column) or 2 (checksum, whole prompts) created them."""
+    checksum = ", row_sha256 TEXT NOT NULL DEFAULT ''" if version >= 2 else ""
+    conn.executescript(f"""
+        CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+        INSERT INTO meta VALUES ('schema_version', '{version}');
+        CREATE TABLE answers (backend TEXT NOT NULL, model TEXT NOT NULL, template_version TEXT NOT NULL,
+            prompt_sha256 TEXT NOT NULL, prompt TEXT NOT NULL, raw_answer TEXT NOT NULL, value REAL,
+            parsed INTEGER NOT NULL, reason TEXT NOT NULL, tokens_in INTEGER NOT NULL,
+            tokens_out INTEGER NOT NULL, created_unix REAL NOT NULL{checksum},
+            PRIMARY KEY (backend, model, template_version, prompt_sha256));
+    """)
+
+
 def test_schema_v1_file_is_migrated_and_checked(tmp_path):
     path = tmp_path / "old.sqlite"
     with sqlite3.connect(path) as conn:
-        conn.executescript("""
-            CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-            INSERT INTO meta VALUES ('schema_version', '1');
-            CREATE TABLE answers (backend TEXT NOT NULL, model TEXT NOT NULL, template_version TEXT NOT NULL,
-                prompt_sha256 TEXT NOT NULL, prompt TEXT NOT NULL, raw_answer TEXT NOT NULL, value REAL,
-                parsed INTEGER NOT NULL, reason TEXT NOT NULL, tokens_in INTEGER NOT NULL,
-                tokens_out INTEGER NOT NULL, created_unix REAL NOT NULL,
-                PRIMARY KEY (backend, model, template_version, prompt_sha256));
-        """)
+        _old_schema(conn, 1)
         for r in rows(3):
             conn.execute("INSERT INTO answers VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
                          (r.backend, r.model, r.template_version, r.prompt_sha256, r.prompt, r.raw_answer, r.value,
@@ -385,15 +391,7 @@ def test_schema_v2_file_is_migrated_keeping_whole_prompts(tmp_path):
     path = tmp_path / "v2.sqlite"
     old, new = prompt_rows(4)[:2], prompt_rows(4)[2:]
     with sqlite3.connect(path) as conn:
-        conn.executescript("""
-            CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-            INSERT INTO meta VALUES ('schema_version', '2');
-            CREATE TABLE answers (backend TEXT NOT NULL, model TEXT NOT NULL, template_version TEXT NOT NULL,
-                prompt_sha256 TEXT NOT NULL, prompt TEXT NOT NULL, raw_answer TEXT NOT NULL, value REAL,
-                parsed INTEGER NOT NULL, reason TEXT NOT NULL, tokens_in INTEGER NOT NULL,
-                tokens_out INTEGER NOT NULL, created_unix REAL NOT NULL, row_sha256 TEXT NOT NULL DEFAULT '',
-                PRIMARY KEY (backend, model, template_version, prompt_sha256));
-        """)
+        _old_schema(conn, 2)
         from vias.training.critic.cache import _values, row_checksum
 
         for r in old:
