@@ -225,8 +225,9 @@ def _semantic_checks(p: Profile, src: str) -> None:
         raise ProfileError(f"{src}: field 'logging.camera_width'/'camera_height' must be at least 1")
     try:
         lg.rrd_path.format(profile=p.name, seed=0)
-    except (KeyError, IndexError, ValueError) as e:
-        raise ProfileError(f"{src}: field 'logging.rrd_path' may use only {{profile}} and {{seed}}, got {lg.rrd_path!r} ({type(e).__name__}: {e})") from None
+    except (KeyError, IndexError, ValueError, AttributeError, TypeError) as e:
+        raise ProfileError(f"{src}: field 'logging.rrd_path' may use only {{profile}} and {{seed}} (write {{{{ and }}}} for literal "
+                           f"braces), got {lg.rrd_path!r} ({type(e).__name__}: {e})") from None
     if p.task.start not in TASK_STARTS:
         raise ProfileError(f"{src}: field 'task.start' must be one of {', '.join(TASK_STARTS)}, got {p.task.start!r}")
     if p.task.home_ticks < 1:

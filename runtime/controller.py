@@ -177,7 +177,9 @@ class ArmController:
         faults.append(self.faults.record(tick, t, kind, detail))
         self.tg.restore(*sent)
         stop = self.tg.step(q_prev)
-        if stop.ok and check_setpoint(stop.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)[0] is None:
+        if not stop.ok:
+            faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the stop after a limit fault"))
+        elif check_setpoint(stop.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)[0] is None:
             return stop
         return self.tg.stop_at(q_prev)
 

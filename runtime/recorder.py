@@ -174,6 +174,8 @@ class RunRecorder:
         self.rec.log("world/place_point", rr.Points3D([res.state.objects["place_point"]], radii=0.02, colors=[(30, 220, 60)]))
         if tcp_path is not None and len(tcp_path) > 1:
             self.rec.log("world/planned_tcp_path", rr.LineStrips3D([tcp_path], colors=[(0, 160, 255)]))
+        else:  # no live plan (after a reset or a stop): clear the last one, or the viewer keeps showing it
+            self.rec.log("world/planned_tcp_path", rr.Clear(recursive=False))
 
     def log_image(self, tick: int, t: float, image: np.ndarray) -> None:
         self._at(tick, t)

@@ -3,8 +3,9 @@
 Any NaN/inf action, IK failure or limit violation turns into a *hold* plus a :class:`FaultEvent`.
 After a bad action or an IK failure the trajectory target is set to the current set-point, so the
 arm comes to a jerk-limited stop. A set-point that breaks a joint or velocity limit is not sent:
-the last set-point is repeated and the trajectory generator restarts at rest there, since its own
-state produced the bad set-point (``ArmController._checked``).
+the generator goes back to the state last sent and plans a jerk-limited stop from there, never
+from the state that produced the bad set-point; only if that stop fails the checks too is the last
+set-point repeated, the generator restarting at rest on it (``ArmController._checked``).
 """
 
 from __future__ import annotations

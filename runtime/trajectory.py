@@ -64,8 +64,8 @@ class JointTrajectoryGenerator:
         """Go back to a commanded state (the set-point last sent, with its velocity and
         acceleration), e.g. to plan a stop from it after a set-point planned later was rejected."""
         self.inp.current_position = np.asarray(q, float).tolist()
-        self.inp.current_velocity = np.asarray(qd, float).tolist()
-        self.inp.current_acceleration = np.asarray(qdd, float).tolist()
+        self.inp.current_velocity = _snap(np.asarray(qd, float).tolist())  # as step() leaves them
+        self.inp.current_acceleration = _snap(np.asarray(qdd, float).tolist())
         self.q, self.qd, self.qdd = q, qd, qdd
         self.planned = False
 

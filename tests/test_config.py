@@ -50,6 +50,7 @@ def test_ned_sim_loads_by_name_and_by_path():
         (lambda s: s.replace("settle_ticks = 10", "settle_ticks = -1"), "task.settle_ticks"),
         (lambda s: s.replace("camera_hz = 1.0", "camera_hz = -1.0"), "logging.camera_hz"),
         (lambda s: s.replace('rrd_path = "runs/{profile}_seed{seed}.rrd"', 'rrd_path = "runs/{name}.rrd"'), "logging.rrd_path"),
+        (lambda s: s.replace('rrd_path = "runs/{profile}_seed{seed}.rrd"', 'rrd_path = "runs/{seed.x}.rrd"'), "logging.rrd_path"),
     ],
 )
 def test_bad_field_gives_one_line_naming_file_and_field(tmp_path, edit, field):

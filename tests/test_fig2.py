@@ -54,6 +54,7 @@ def test_a_completed_run_with_other_settings_is_not_reused(tmp_path):
     out = other.stdout + other.stderr
     assert "was made with other settings" in out and "skipped (done)" not in out
     assert other.returncode == 1 and "1 of 1 runs failed" in other.stderr  # a failed run fails the command
+    assert "made with other settings: use another --out or delete those run folders" in other.stderr
     # and the figure written under the new settings does not show the old run as if it were theirs
     md = (tmp_path / "fig2.md").read_text()
     assert "gae_lambda 0.9" in md and "| grab | ppo | 1 |" not in md
@@ -111,3 +112,11 @@ def test_seed_start_selects_the_seeds_aggregated(tmp_path):
     md = aggregate(Args(tasks=("put",), seeds=1, seed_start=1, out=str(tmp_path)))
     assert "1 seeds requested (1..1)" in md
     assert "| put | vias | 1 | 200 / 200 | 1.00 |" in md  # seed 1's runs, not seed 0's
+
+
+def test_a_bad_critic_gamma_is_refused_before_any_run(tmp_path):
+    for module in ("vias.training.fig2", "vias.training.vias_ppo"):
+        r = subprocess.run([sys.executable, "-m", module, "--critic-gamma", "1.5", "--run-dir" if module.endswith("ppo") else "--out",
+                            str(tmp_path / module)], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+        assert r.returncode == 1 and "--critic-gamma must be in (0, 1], got 1.5" in r.stderr, (module, r.stderr[-500:])
+        assert not (tmp_path / module).exists() or not any((tmp_path / module).iterdir())  # nothing trained

@@ -334,3 +334,31 @@ def test_cli_ned_sim_ppo_runs_the_plain_ppo_policies(tmp_path):
     assert r.returncode == 0, r.stderr
     assert re.search(r"policy grab +grab_ppo\.onnx, ppo, 400,000 steps", r.stdout), r.stdout
     assert "critic" not in r.stdout.split("episodes")[0]  # plain PPO: no critic in its provenance
+
+
+def test_a_stale_planned_path_is_cleared_in_the_log(tiny_profile, tmp_path):
+    """After a stop there is no plan; the scene log clears the last planned path, or the viewer (which
+    shows an entity's latest value) would keep drawing it."""
+    from rerun.chunk import RrdReader
+
+    from vias.runtime.cell import NedCell
+    from vias.runtime.loop import _tcp_path
+    from vias.runtime.recorder import RunRecorder
+
+    prof = load_profile(str(tiny_profile))
+    cell = NedCell(prof)
+    cell.open(0)
+    cell.reset("grab", np.random.default_rng(0))
+    rec = RunRecorder(tmp_path / "p.rrd", recording_id="p", flush_ticks=10)
+    res = cell.step(np.array([1.0, 0.0, 0.0, -1.0], np.float32))
+    path = _tcp_path(cell)
+    assert path is not None and path.shape == (8, 3)
+    rec.log_scene(0, cell.t, res, path)
+    cell.ctrl.tg.stop_at(cell.ctrl.tg.q)
+    assert _tcp_path(cell) is None
+    rec.log_scene(1, cell.t, res, _tcp_path(cell))
+    rec.close()
+    cell.close()
+    columns = [f.name for c in RrdReader(str(tmp_path / "p.rrd")).stream() if c.entity_path == "/world/planned_tcp_path"
+               for f in c.to_record_batch().schema]
+    assert any("LineStrips3D" in n for n in columns) and any("Clear" in n for n in columns), columns

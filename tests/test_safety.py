@@ -150,3 +150,26 @@ def test_a_rejected_setpoint_while_moving_is_followed_by_a_smooth_stop():
     v_new = (r.tick.command.joint_pos - q_sent) / dt
     assert np.all(np.abs(r.tick.traj.qd - qd_sent) <= a_max * dt * (1 + 1e-6))  # decelerating within the limit
     assert np.abs(v_new).max() > 0  # not a dead stop: still moving, slower
+
+
+def test_a_refused_stop_after_a_limit_fault_is_recorded_and_the_setpoint_repeated():
+    cell = mock_cell()
+    for _ in range(3):
+        cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    q_sent = np.array(cell.ctrl.tg.q)
+    cell.ctrl.v_max = cell.ctrl.v_max * 1e-3  # the next set-point breaks the limit
+    real = cell.ctrl.tg.otg
+
+    class ThenRefuse:  # plans the (rejected) set-point, then refuses the stop
+        calls = 0
+
+        def update(self, inp, out):
+            ThenRefuse.calls += 1
+            if ThenRefuse.calls == 1:
+                return real.update(inp, out)
+            return _RefusingRuckig().update(inp, out)
+
+    cell.ctrl.tg.otg = ThenRefuse()
+    r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    assert [f.kind for f in r.tick.faults] == ["velocity_limit", "trajectory"]
+    np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)

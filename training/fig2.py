@@ -318,7 +318,8 @@ def aggregate(a: Args) -> str:
     if other_settings:
         lines.append(f"\n**Left out, made with other settings than the ones above:** {', '.join(other_settings)} "
                      "(rerun with their settings, or use another --out).")
-    walls = [json.loads(p.read_text()).get("wall_seconds", 0.0) for p in out.glob("*/result.json")]
+    left_out = {name.replace("/", "_") for name in other_settings}
+    walls = [json.loads(p.read_text()).get("wall_seconds", 0.0) for p in out.glob("*/result.json") if p.parent.name not in left_out]
     lines.append(f"\nSum of per-run wall time: {sum(walls) / 60:.1f} min over {len(walls)} runs.")
     md = "\n".join(lines) + "\n"
     (out / "fig2.md").write_text(md)
@@ -327,6 +328,8 @@ def aggregate(a: Args) -> str:
 
 def main() -> None:
     a = tyro.cli(Args)
+    if not 0.0 < a.critic_gamma <= 1.0:  # checked before any run starts, not inside each VIAS worker
+        raise SystemExit(f"vias-fig2: --critic-gamma must be in (0, 1], got {a.critic_gamma}")
     Path(a.out).mkdir(parents=True, exist_ok=True)
     if a.aggregate_only:
         print(aggregate(a))
@@ -363,8 +366,11 @@ def main() -> None:
     if failed:
         # a figure with runs missing is not a finished job: say so in the exit status, so a script
         # or CI step running this does not take the partial figure for the whole
-        raise SystemExit(f"{len(failed)} of {len(jobs)} runs failed (listed above); the same command reruns only "
-                         f"those, reusing the finished runs")
+        clash = sum("was made with other settings" in e for *_, e in failed)
+        advice = ("the same command reruns only those, reusing the finished runs" if not clash else
+                  f"{clash} of them were made with other settings: use another --out or delete those run folders; "
+                  "the same command then reruns only what is missing")
+        raise SystemExit(f"{len(failed)} of {len(jobs)} runs failed (listed above); {advice}")
 
 
 if __name__ == "__main__":

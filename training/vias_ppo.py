@@ -330,7 +330,10 @@ def train_vias(args: Args) -> dict:
 
 def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    train_vias(tyro.cli(Args))
+    args = tyro.cli(Args)
+    if not 0.0 < args.critic_gamma <= 1.0:  # before any run folder is made
+        raise SystemExit(f"vias-train-vias-ppo: --critic-gamma must be in (0, 1], got {args.critic_gamma}")
+    train_vias(args)
 
 
 if __name__ == "__main__":

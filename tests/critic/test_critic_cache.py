@@ -411,3 +411,20 @@ def test_schema_v2_file_is_migrated_keeping_whole_prompts(tmp_path):
         assert fresh.verify() == 4
     with sqlite3.connect(tmp_path / "fresh.sqlite") as conn:
         assert conn.execute("SELECT COUNT(*) FROM answers WHERE system_sha256 = ''").fetchone()[0] == 0
+
+
+def test_a_stale_migration_decision_does_not_rewrite_checksums(tmp_path):
+    """Two processes open a schema 1 file; one migrates it and writes split rows before the other gets
+    the write lock. The late one must see the migration done, not recompute checksums over user parts
+    (which would make the new rows read as corrupt)."""
+    path = tmp_path / "v1.sqlite"
+    with sqlite3.connect(path) as conn:
+        _old_schema(conn, 1)
+    first = prompt_rows(1)[0]
+    with CriticCache(path) as a:  # migrates to 3
+        a.put_many([first])
+    with CriticCache(path) as late:
+        late._migrate(1)  # what the second process decided when it read "1" before the first migrated
+    with CriticCache(path) as c:
+        assert c.get_many("openai", "gpt-4o", "v1", [first.prompt])[first.prompt].value == 0.5
+        assert c.verify() == 1

@@ -188,11 +188,15 @@ class CriticCache:
         prompt). Another process may have migrated the file meanwhile: each step checks first."""
         self._conn.execute("BEGIN IMMEDIATE")
         try:
+            now = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+            if now is not None and now[0] == str(SCHEMA_VERSION):  # another process migrated it first
+                self._conn.execute("COMMIT")
+                return
             cols = {r[1] for r in self._conn.execute("PRAGMA table_info(answers)")}
             if "row_sha256" not in cols:
                 self._conn.execute("ALTER TABLE answers ADD COLUMN row_sha256 TEXT NOT NULL DEFAULT ''")
             if version == 1:
-                for r in self._conn.execute(f"SELECT {','.join(_COLUMNS)} FROM answers").fetchall():
+                for r in self._conn.execute(f"SELECT {','.join(_COLUMNS)} FROM answers WHERE row_sha256 = ''").fetchall():
                     self._conn.execute(
                         "UPDATE answers SET row_sha256=? WHERE backend=? AND model=? AND template_version=? "
                         "AND prompt_sha256=?", (row_checksum(tuple(r)), *r[:4]))
