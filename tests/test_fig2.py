@@ -26,8 +26,8 @@ def test_fig2_smoke_and_resume(tmp_path):
 
     assert imread(tmp_path / "fig2.png").shape[0] == 2 * 4 * 120  # two rows of panels: return, training success
     # the deterministic-evaluation grid is still written, and --curve eval aggregates it instead
-    ev = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--aggregate-only", "--curve", "eval", "--tasks", "grab", "--seeds", "1",
-                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    # (aggregation takes the runs' settings flags too: runs made with other settings are left out)
+    ev = subprocess.run([*args, "--aggregate-only", "--curve", "eval"], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
     assert ev.returncode == 0, ev.stderr[-2000:]
     rows = (tmp_path / "fig2.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 3  # 2 agents x evaluations at 0, 256, 512
