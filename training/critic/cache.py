@@ -36,6 +36,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -276,7 +277,7 @@ class CriticCache:
 
     def _insert(self, verb: str, row: CacheRow) -> None:
         """Write one row inside the caller's transaction, its system part stored once (caller holds
-        the lock). A system part is remembered only once its transaction commits (see _commit)."""
+        the lock). A system part is remembered only once its transaction commits (see _writing)."""
         stored, system = _stored(row)
         if system is not None:
             sha = stored[-1]
@@ -285,33 +286,31 @@ class CriticCache:
                 self._pending[sha] = system
         self._conn.execute(f"{verb} {_INSERT}", stored)
 
-    def _begin(self) -> None:
-        self._pending: dict[str, str] = {}
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """One write transaction (caller holds the lock): committed if the block ends normally, rolled
+        back on any exception; the system parts it wrote are remembered only once committed."""
+        self._pending = {}
         self._conn.execute("BEGIN IMMEDIATE")
-
-    def _commit(self) -> None:
+        try:
+            yield
+        except BaseException:
+            self._pending = {}
+            self._conn.execute("ROLLBACK")
+            raise
         self._conn.execute("COMMIT")
         self._systems.update(self._pending)
         self._pending = {}
-
-    def _rollback(self) -> None:
-        self._pending = {}
-        self._conn.execute("ROLLBACK")
 
     def put_many(self, rows: Iterable[CacheRow]) -> int:
         """Insert all rows in one transaction; on any error nothing is written."""
         n = 0
         with self._lock:
             try:
-                self._begin()
-                try:
+                with self._writing():
                     for row in rows:
                         self._insert("INSERT OR REPLACE", row)
                         n += 1
-                    self._commit()
-                except BaseException:
-                    self._rollback()
-                    raise
             except sqlite3.DatabaseError as exc:
                 if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
                     raise CacheError(f"critic cache {self.where} stayed locked by another process: {exc}") from exc
@@ -391,15 +390,9 @@ class CriticCache:
                 check_row(row, f"{in_path}:{lineno}")
                 rows.append(row)
         before = self.count()
-        with self._lock:
-            self._begin()
-            try:
-                for row in rows:
-                    self._insert("INSERT OR IGNORE", row)
-                self._commit()
-            except BaseException:
-                self._rollback()
-                raise
+        with self._lock, self._writing():
+            for row in rows:
+                self._insert("INSERT OR IGNORE", row)
         added = self.count() - before
         return added, len(rows) - added
 
