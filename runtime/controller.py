@@ -171,7 +171,7 @@ class ArmController:
         if not traj.ok:
             faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
         q_prev = sent[0]
-        kind, detail = check_setpoint(traj.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)
+        kind, detail = self._limit_fault(traj.q, q_prev)
         if kind is None:
             return traj
         faults.append(self.faults.record(tick, t, kind, detail))
@@ -179,9 +179,18 @@ class ArmController:
         stop = self.tg.step(q_prev)
         if not stop.ok:
             faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the stop after a limit fault"))
-        elif check_setpoint(stop.q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)[0] is None:
+        elif self._limit_fault(stop.q, q_prev)[0] is None:
             return stop
         return self.tg.stop_at(q_prev)
+
+    def _limit_fault(self, q: np.ndarray, q_prev: np.ndarray) -> tuple[str | None, str]:
+        """check_setpoint with this controller's joint and velocity limits."""
+        return check_setpoint(q, q_prev, self.ctrl_dt, self.kin.q_min, self.kin.q_max, self.v_max)
+
+    def _checked_hold(self, tick: int, t: float, faults: list[FaultEvent]) -> TrajectoryStep:
+        """A hold (jerk-limited stop at the current set-point) through the same checks as any set-point."""
+        sent = self._sent()
+        return self._checked(self.hold(), sent, tick, t, faults)
 
     def _gripper_toward(self, goal: float) -> None:
         """Rate-limited gripper set-point toward ``goal``."""
@@ -193,9 +202,8 @@ class ArmController:
         tick = self.tick
         self.tick += 1
         tcp_now = self.kin.tcp_position(state.joint_pos)
-        sent = self._sent()
         faults: list[FaultEvent] = []
-        traj = self._checked(self.hold(), sent, tick, t, faults)
+        traj = self._checked_hold(tick, t, faults)
         return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
 
     # -- one control tick ---------------------------------------------------------------------
@@ -210,8 +218,7 @@ class ArmController:
         self.sw.lap("safety")
         if a is None:
             faults.append(self.faults.record(tick, t, kind, detail))
-            sent = self._sent()
-            traj = self._checked(self.hold(), sent, tick, t, faults)
+            traj = self._checked_hold(tick, t, faults)
             self.sw.lap("ruckig")
             return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
 

@@ -187,8 +187,7 @@ def run(
             for res in results:
                 if recorder:
                     recorder.log_tick(tick, cell.t, res.obs, action, res, -1)
-                    for ev in res.tick.faults:
-                        recorder.log_event(ev.tick, cell.t, ev.kind, ev.detail)  # with its tick's row (stamped after the step)
+                    recorder.log_faults(res.tick.faults, cell.t)
                 tick += 1
                 if pacer:
                     pacer.wait()
@@ -220,8 +219,7 @@ def run(
                     res = cell.step(action)
                     if recorder:
                         recorder.log_tick(tick, cell.t, obs, action, res, ti)
-                        for ev in res.tick.faults:
-                            recorder.log_event(ev.tick, cell.t, ev.kind, ev.detail)  # with its tick's row (stamped after the step)
+                        recorder.log_faults(res.tick.faults, cell.t)
                         if cam_every and tick % cam_every == 0:
                             path = _tcp_path(cell) if res.tick.traj is not None else None
                             recorder.log_scene(tick, cell.t, res, path)

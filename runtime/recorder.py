@@ -165,6 +165,11 @@ class RunRecorder:
         self._at(tick, t)
         self.rec.log(f"events/{kind}", rr.TextLog(text, level=level))
 
+    def log_faults(self, faults, t: float) -> None:
+        """A tick's fault events, stamped on ``sim_time`` with its row's time ``t`` (after the step)."""
+        for ev in faults:
+            self.log_event(ev.tick, t, ev.kind, ev.detail)
+
     def log_scene(self, tick: int, t: float, res: StepResult, tcp_path: np.ndarray | None) -> None:
         self._at(tick, t)
         out = res.tick
