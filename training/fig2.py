@@ -35,6 +35,7 @@ import numpy as np
 import tyro
 
 from .vias_ppo import Args as VArgs
+from .ned_domain import gamma_c_problem
 from .vias_ppo import f_map_text
 
 
@@ -155,7 +156,7 @@ def seed_range(a: Args) -> range:
 def complete_seeds(out: Path, task: str, a: Args, other_settings: list[str] | None = None) -> list[int]:
     """The seeds for which every agent's run of ``task`` completed with this invocation's settings
     (the comparison is paired). A completed run made with other settings is left out, never
-    aggregated under this invocation's header; its name is appended to ``other_settings``."""
+    aggregated under this invocation's header; its run folder's name is appended to ``other_settings``."""
     seeds = []
     for s in seed_range(a):
         ok = True
@@ -166,7 +167,7 @@ def complete_seeds(out: Path, task: str, a: Args, other_settings: list[str] | No
             elif json.loads(done.read_text()).get("settings") != run_settings(task, ag, s, a):
                 ok = False
                 if other_settings is not None:
-                    other_settings.append(f"{task}/{ag}/seed{s}")
+                    other_settings.append(done.parent.name)
         if ok:
             seeds.append(s)
     return seeds
@@ -316,10 +317,10 @@ def aggregate(a: Args) -> str:
             w.writeheader()
             w.writerows(rows)
     if other_settings:
-        lines.append(f"\n**Left out, made with other settings than the ones above:** {', '.join(other_settings)} "
+        shown = ", ".join(name.replace("_", "/") for name in other_settings)  # grab_ppo_seed0 -> grab/ppo/seed0
+        lines.append(f"\n**Left out, made with other settings than the ones above:** {shown} "
                      "(rerun with their settings, or use another --out).")
-    left_out = {name.replace("/", "_") for name in other_settings}
-    walls = [json.loads(p.read_text()).get("wall_seconds", 0.0) for p in out.glob("*/result.json") if p.parent.name not in left_out]
+    walls = [json.loads(p.read_text()).get("wall_seconds", 0.0) for p in out.glob("*/result.json") if p.parent.name not in other_settings]
     lines.append(f"\nSum of per-run wall time: {sum(walls) / 60:.1f} min over {len(walls)} runs.")
     md = "\n".join(lines) + "\n"
     (out / "fig2.md").write_text(md)
@@ -328,8 +329,8 @@ def aggregate(a: Args) -> str:
 
 def main() -> None:
     a = tyro.cli(Args)
-    if not 0.0 < a.critic_gamma <= 1.0:  # checked before any run starts, not inside each VIAS worker
-        raise SystemExit(f"vias-fig2: --critic-gamma must be in (0, 1], got {a.critic_gamma}")
+    if problem := gamma_c_problem(a.critic_gamma, "--critic-gamma"):  # before any run starts, not inside each VIAS worker
+        raise SystemExit(f"vias-fig2: {problem}")
     Path(a.out).mkdir(parents=True, exist_ok=True)
     if a.aggregate_only:
         print(aggregate(a))

@@ -58,6 +58,11 @@ def remaining_ticks(obs: np.ndarray, task: str) -> float:
     raise ValueError(f"unknown task {task!r}")
 
 
+def gamma_c_problem(gamma_c: float, name: str = "gamma_c") -> str | None:
+    """Why ``gamma_c`` cannot be the simulated value's discount, or None if it can."""
+    return None if 0.0 < gamma_c <= 1.0 else f"{name} must be in (0, 1], got {gamma_c!r}"
+
+
 def privileged_v(obs: np.ndarray, task: str, gamma_c: float = GAMMA_C) -> float:
     r = remaining_ticks(obs, task)
     return 0.0 if math.isinf(r) else float(gamma_c**r)
@@ -71,8 +76,8 @@ class NedDomain:
         values, which the prompt shows); 0.9 by default, every committed run's value."""
         if task not in TASK_TEXT:
             raise ValueError(f"unknown task {task!r}")
-        if not 0.0 < gamma_c <= 1.0:
-            raise ValueError(f"gamma_c must be in (0, 1], got {gamma_c!r}")
+        if problem := gamma_c_problem(gamma_c):
+            raise ValueError(problem)
         self.task = task
         self.gamma_c = float(gamma_c)
         self.name = f"ned-{task}" if gamma_c == GAMMA_C else f"ned-{task}-g{gamma_c:g}"

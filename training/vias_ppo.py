@@ -70,7 +70,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from vias.runtime.tasks import ned
 from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_critic
 
-from .ned_domain import GAMMA_C, NedDomain
+from .ned_domain import GAMMA_C, NedDomain, gamma_c_problem
 from .ppo_ned import Args as PPOArgs
 from .ppo_ned import train
 
@@ -331,8 +331,8 @@ def train_vias(args: Args) -> dict:
 def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = tyro.cli(Args)
-    if not 0.0 < args.critic_gamma <= 1.0:  # before any run folder is made
-        raise SystemExit(f"vias-train-vias-ppo: --critic-gamma must be in (0, 1], got {args.critic_gamma}")
+    if problem := gamma_c_problem(args.critic_gamma, "--critic-gamma"):  # before any run folder is made
+        raise SystemExit(f"vias-train-vias-ppo: {problem}")
     train_vias(args)
 
 
