@@ -268,11 +268,15 @@ def value_initialization(model, critic, args: Args) -> dict:
     x = torch.as_tensor(np.concatenate(normed)[: args.vi_samples], dtype=torch.float32)
     f = critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw]).values
     y = torch.as_tensor(f * args.vi_scale, dtype=torch.float32)
+
+    def mse() -> torch.Tensor:
+        return ((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean()
+
     with torch.no_grad():
-        initial = float(((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean())
+        initial = float(mse())
     opt = torch.optim.Adam(model.policy.parameters(), lr=1e-3)
     for _ in range(args.vi_epochs):
-        loss = ((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean()
+        loss = mse()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -282,7 +286,7 @@ def value_initialization(model, critic, args: Args) -> dict:
     model._last_obs = env.reset()
     model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
     with torch.no_grad():
-        final = float(((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean())
+        final = float(mse())
     return {"vi_samples": len(raw), "vi_initial_mse": initial, "vi_final_mse": final}
 
 
