@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 
 from .backends import make_backend
-from .backends.base import Backend, BackendError, RobotState
+from .backends.base import Backend, BackendError, JointCommand, RobotState
 from .config import Profile
 from .controller import ArmController, Stopwatch, TickOutput
 from .kinematics import ArmKinematics
@@ -69,6 +69,7 @@ class NedCell:
             self.backend.connect()
         if not self.backend.is_active:
             self.backend.activate(seed)
+            self.ctrl.engaged = False  # freshly activated drives: what they hold is read, not assumed
 
     def close(self) -> None:
         self.backend.disconnect()
@@ -104,12 +105,15 @@ class NedCell:
         if not hasattr(self.backend, "set_scene"):
             raise BackendError(f"backend '{self.backend.name}' cannot reset the scene to a task state (a hardware cell has no software reset)")
         # a held block: fingers at the block's width, commanded closed, so they squeeze it
-        self.backend.set_scene(init["joint_pos"], init["gripper"], init["block"], init["place"], quat,
-                               gripper_command=0.0 if init["held"] else None)
+        g_cmd = 0.0 if init["held"] else float(init["gripper"])
+        self.backend.set_scene(init["joint_pos"], init["gripper"], init["block"], init["place"], quat, gripper_command=g_cmd)
         if init["held"] and hasattr(self.backend, "settle"):
             self.backend.settle(0.3)  # let the grasp settle before the episode starts
         self.task = task
-        return self.begin(task)
+        self.state = self.backend.read(self.t, self.ctrl_dt)
+        # the controller starts from the scene's set-points, not the settled (sagged, squeezed) state
+        self.ctrl.reset(self.state, self.ctrl.tick, JointCommand(np.asarray(init["joint_pos"], float), g_cmd))
+        return self.observe(self.state)
 
     def reset_put_after_grab(self, rng: np.random.Generator, settle_ticks: int = 10, max_ticks: int = 150,
                              grab_policy: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
@@ -145,7 +149,8 @@ class NedCell:
         trajectory finished, the gripper open) or raises :class:`BackendError` after ``max_ticks``."""
         self.task = task
         self.state = self.backend.read(self.t, self.ctrl_dt)
-        self.ctrl.reset(self.state, self.ctrl.tick)
+        if not self.ctrl.engaged:
+            self.ctrl.reset(self.state, self.ctrl.tick)
         for _ in range(max_ticks):
             res = self._advance(self.ctrl.move_tick(self.state, self.q_home, self.t))
             yield res
@@ -156,10 +161,14 @@ class NedCell:
                            f"(largest joint error {err:.3f} rad, tolerance {HOME_TOL} rad)")
 
     def begin(self, task: str) -> np.ndarray:
-        """Start ``task`` from whatever state the cell is in (e.g. Put right after Grab)."""
+        """Start ``task`` from whatever state the cell is in (e.g. Put right after Grab). The
+        controller carries on from what it last sent: the same set-point, velocity and gripper
+        command, so the hand-over neither moves the arm nor eases the grip. Only a controller that
+        has sent nothing yet starts from the measured state."""
         self.task = task
         self.state = self.backend.read(self.t, self.ctrl_dt)
-        self.ctrl.reset(self.state, self.ctrl.tick)
+        if not self.ctrl.engaged:
+            self.ctrl.reset(self.state, self.ctrl.tick)
         return self.observe(self.state)
 
     def observe(self, state: RobotState) -> np.ndarray:

@@ -91,6 +91,7 @@ class ArmController:
         self.gripper_closed = 0.0
         self.tick = 0
         self._gripper_cmd = self.gripper_open
+        self.engaged = False  # True once reset() has given the generator a set-point to start from
 
     def _tcp_axes(self) -> tuple[np.ndarray, np.ndarray]:
         """Which TCP-frame axes are the approach (from the tool flange to the TCP) and the heading.
@@ -114,10 +115,15 @@ class ArmController:
         return approach, heading
 
     # -- lifecycle ------------------------------------------------------------------------------
-    def reset(self, state: RobotState, tick: int = 0) -> None:
-        self.tg.reset(state.joint_pos)
-        self._gripper_cmd = float(state.gripper)
+    def reset(self, state: RobotState, tick: int = 0, setpoint: JointCommand | None = None) -> None:
+        """Start at rest at ``setpoint``, the command the joints are holding (e.g. a scene just set),
+        or, without one, at the measured state (first contact with a cell whose command is unknown).
+        Not between skills: a set-point sent is continued from, never replaced by the measured
+        joints, which lag it by the servo's tracking error (6.6 mrad after Grab on the twin)."""
+        self.tg.reset(state.joint_pos if setpoint is None else setpoint.joint_pos)
+        self._gripper_cmd = float(state.gripper if setpoint is None else setpoint.gripper)
         self.tick = tick
+        self.engaged = True
 
     def tcp_rotation_for(self, p: np.ndarray) -> np.ndarray:
         """Gripper down, heading radially away from the base (the hot path: one small matmul)."""
@@ -165,7 +171,9 @@ class ArmController:
         outside the joint or velocity limits is recorded and never sent: the generator goes back to
         the state last sent (``sent``) and plans a jerk-limited stop from there; should that stop's
         first set-point fail the check too, the last set-point is repeated and the generator restarts
-        at rest on it. Never a stop planned from the state that produced the bad set-point: that
+        at rest on it: a dead stop, which breaks the acceleration and jerk limits to stay on a checked
+        set-point, so when the arm was moving it is recorded as a fault of its own ("dead_stop").
+        Never a stop planned from the state that produced the bad set-point: that
         carries its motion on (measured before this was fixed: with the check's velocity limit cut
         1000x, the "held" arm kept moving 5, 20, 35, 61 mrad over four ticks)."""
         if not traj.ok:
@@ -181,6 +189,10 @@ class ArmController:
             faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the stop after a limit fault"))
         elif self._limit_fault(stop.q, q_prev)[0] is None:
             return stop
+        speed = float(np.max(np.abs(sent[1])))
+        if speed > 0.0:
+            faults.append(self.faults.record(tick, t, "dead_stop", f"no stop within the limits: halted from {speed:.3f} rad/s "
+                                             f"in one tick, over the acceleration and jerk limits"))
         return self.tg.stop_at(q_prev)
 
     def _limit_fault(self, q: np.ndarray, q_prev: np.ndarray) -> tuple[str | None, str]:

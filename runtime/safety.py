@@ -20,7 +20,7 @@ import numpy as np
 class FaultEvent:
     tick: int
     t: float  # [s] loop time
-    kind: str  # "nan_action", "bad_action_shape", "ik_failure", "joint_limit", "velocity_limit", "trajectory"
+    kind: str  # "nan_action", "bad_action_shape", "ik_failure", "joint_limit", "velocity_limit", "trajectory", "dead_stop"
     detail: str
 
 

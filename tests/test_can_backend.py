@@ -261,7 +261,12 @@ def test_runtime_over_can_is_paced_deterministic_and_does_what_the_twin_does(tmp
         tb, vb = read_scalars(tmp_path / "b.rrd", e)
         np.testing.assert_array_equal(ta, tb)
         np.testing.assert_array_equal(va, vb)  # lockstep drives: bit-identical through the bus
-    assert [(o.task, o.success, o.ticks) for o in a.outcomes] == [(o.task, o.success, o.ticks) for o in twin.outcomes]
+    # the same skills, with the same outcomes, as on the twin. Not the same tick counts: the wire
+    # rounds joints to micro-units, and contact amplifies that (measured 17 Dec: 3e-4 rad apart by
+    # the end of Grab; Put took 66 ticks over the bus, 68 on the twin; the twin alone, its readings
+    # rounded to 1e-6 rad, changed the tick count of 6 of 18 task episodes by one)
+    assert [(o.task, o.success) for o in a.outcomes] == [(o.task, o.success) for o in twin.outcomes]
+    assert [o.task for o in a.outcomes] == ["grab", "put"]
     # the link is logged tick by tick and summarised (wall-clock figures: logged, never compared)
     ticks, rtt = read_scalars(tmp_path / "a.rrd", "backend/sync_round_trip_ms")
     assert len(ticks) == a.ticks and np.all((rtt > 0) & (rtt < 50.0))  # every read answered within sync_timeout_ms

@@ -172,3 +172,55 @@ def test_put_fails_when_the_block_is_let_go_away_from_the_point():
 def test_unknown_reward_kind_is_refused():
     with pytest.raises(ValueError, match="reward must be one of 'dense', 'sparse'"):
         NedSkillEnv("grab", reward="shaped")
+
+
+def _grab_then_hold(cell, rng):
+    obs = cell.reset("grab", rng)
+    grab = scripted("grab")
+    for _ in range(150):
+        r = cell.step(grab(obs))
+        obs = r.obs
+        if r.success:
+            break
+    assert r.success
+    for _ in range(cell.profile.task.settle_ticks):
+        r = cell.hold()
+    return r.tick.command
+
+
+def test_the_hand_over_to_put_neither_moves_the_arm_nor_eases_the_grip():
+    """Between skills the controller carries on from what it sent. The measured joints lag the
+    set-point (servo tracking error under gravity) and the fingers stop at the block's width, so a
+    restart from the measured state would step the joint command and open the grip to the block."""
+    from vias.runtime.config import load_profile
+
+    cell = NedCell(load_profile("ned_sim"))
+    cell.open(0)
+    sent = _grab_then_hold(cell, np.random.default_rng(0))
+    # the lag this guards against is there, so the test can tell the two behaviours apart
+    assert np.max(np.abs(cell.state.joint_pos - sent.joint_pos)) > 1e-3
+    assert sent.gripper == 0.0 and cell.state.gripper > 0.5 * ned.BLOCK_HALF
+    cell.begin("put")
+    r = cell.hold()
+    np.testing.assert_allclose(r.tick.command.joint_pos, sent.joint_pos, rtol=0, atol=1e-12)
+    assert r.tick.command.gripper == 0.0
+    assert ned.is_held(r.obs)
+
+
+def test_a_put_reset_starts_the_controller_on_the_scene_setpoints_and_a_fresh_activation_on_the_measured_state():
+    from vias.runtime.config import load_profile
+
+    cell = NedCell(load_profile("ned_sim"))
+    cell.open(0)
+    cell.reset("put", np.random.default_rng(1))
+    tw = cell.backend
+    scene_q = tw.data.ctrl[tw.arm_act].copy()  # the joint set-points the scene was set with
+    assert np.max(np.abs(cell.state.joint_pos - scene_q)) > 1e-3  # the grasp settled below them
+    r = cell.hold()
+    np.testing.assert_allclose(r.tick.command.joint_pos, scene_q, rtol=0, atol=1e-12)
+    assert r.tick.command.gripper == 0.0  # still squeezing, not eased to the block's width
+    # disconnected and activated again, the controller assumes nothing it sent before
+    cell.close()
+    cell.open(0)
+    cell.begin("grab")
+    np.testing.assert_array_equal(cell.ctrl.tg.q, cell.state.joint_pos)

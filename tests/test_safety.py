@@ -128,7 +128,8 @@ def test_a_ruckig_refusal_is_a_fault_on_every_path(path):
     q_sent = np.array(cell.ctrl.tg.q)
     cell.ctrl.tg.otg = _RefusingRuckig()
     r = cell.hold() if path == "hold_tick" else cell.step(np.array([np.nan, 0, 0, 0] if path == "nan_action" else [0.5, 0, 0, 0]))
-    assert "trajectory" in [f.kind for f in r.tick.faults]
+    kinds = [f.kind for f in r.tick.faults]
+    assert "trajectory" in kinds and "dead_stop" not in kinds  # at rest, staying put breaks no limit
     np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
 
 
@@ -157,6 +158,8 @@ def test_a_refused_stop_after_a_limit_fault_is_recorded_and_the_setpoint_repeate
     for _ in range(3):
         cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
     q_sent = np.array(cell.ctrl.tg.q)
+    speed = float(np.abs(cell.ctrl.tg.qd).max())
+    assert speed > 0.01
     cell.ctrl.v_max = cell.ctrl.v_max * 1e-3  # the next set-point breaks the limit
     real = cell.ctrl.tg.otg
 
@@ -171,5 +174,8 @@ def test_a_refused_stop_after_a_limit_fault_is_recorded_and_the_setpoint_repeate
 
     cell.ctrl.tg.otg = ThenRefuse()
     r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
-    assert [f.kind for f in r.tick.faults] == ["velocity_limit", "trajectory"]
+    # moving when it stops dead: the broken acceleration limit is on record too, with the speed
+    assert [f.kind for f in r.tick.faults] == ["velocity_limit", "trajectory", "dead_stop"]
+    assert f"halted from {speed:.3f} rad/s" in r.tick.faults[-1].detail
     np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
+    assert np.all(r.tick.traj.qd == 0)
