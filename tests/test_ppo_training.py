@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import subprocess
 
 import numpy as np
 import onnx
@@ -10,6 +11,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecNormalize
 
+from vias.runtime.config import REPO_ROOT
 from vias.runtime.policy import OnnxPolicy, PolicyError, PolicySpec
 from vias.runtime.controller import ACTION_DIM, ACTION_SEMANTICS
 from vias.runtime.tasks import OBS_LAYOUT
@@ -79,6 +81,19 @@ def test_metadata_records_command_seed_steps_and_success(two_runs):
     assert meta["vias.task"] == "grab" and meta["vias.seed"] == "0" and meta["vias.total_timesteps"] == "256"
     assert json.loads(meta["vias.obs_layout"]) == [list(x) for x in OBS_LAYOUT]
     assert float(meta["vias.eval_success_rate"]) == pytest.approx(a["eval_success_rate"], abs=5e-4)  # written as %.3f
+    # the code it was trained with: this checkout's commit (tests run from a git clone)
+    head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    assert meta["vias.code_version"] in (head, head + "+changes")
+
+
+def test_code_version_names_the_commit_or_the_override(monkeypatch, tmp_path):
+    from vias.training import ppo_ned
+
+    monkeypatch.setenv("VIAS_CODE_VERSION", "f7b0bd9 (exported tree)")
+    assert ppo_ned.code_version() == "f7b0bd9 (exported tree)"
+    monkeypatch.delenv("VIAS_CODE_VERSION")
+    monkeypatch.setattr(ppo_ned, "REPO_ROOT", tmp_path)  # not a git checkout
+    assert ppo_ned.code_version() == "unknown"
 
 
 def test_policy_validation_refuses_mismatches(two_runs, tmp_path):

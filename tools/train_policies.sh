@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Reproduce the shipped Ned policies in models/policies/ (same seeds and budgets as the shipped
-# files; each file's metadata records the command that produced it). Training is deterministic
-# per seed on one machine; the output path does not affect the weights.
+# files; each file's metadata records the command and the commit that produced it). Training is
+# deterministic per seed for one code version on one machine (the output path does not affect the
+# weights); another commit can give another network of about the same quality (README).
 #   VIAS-PPO (the ned_sim default; SIMULATED critic sim-noisy): grab_vias_ppo.onnx, put_vias_ppo.onnx
 #   plain PPO (profile ned_sim_ppo, the comparison):            grab_ppo.onnx, put_ppo.onnx
 # The VIAS Put starts its episodes where the VIAS Grab policy ends (--put-start after_policy_grab,
 # reading models/policies/grab_vias_ppo.onnx), so the Grabs are trained first.
-# Two jobs at a time on a 2-core machine: ~10 min for the Grab pair, ~25 min for the Put pair.
+# Two jobs at a time on a 2-core machine: ~10-25 min for the Grab pair; the Put pair took 21 min (PPO)
+# and 62 min (VIAS, a Grab episode per reset) on 17 Dec, beside other jobs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh

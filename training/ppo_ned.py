@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shlex
+import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -200,6 +202,24 @@ def command_line() -> str:
     return " ".join([head, *(shlex.quote(a) for a in sys.argv[1:])])
 
 
+def code_version() -> str:
+    """Which code a run was made with: the checkout's commit, with "+changes" when tracked files
+    differ from it. ``VIAS_CODE_VERSION`` overrides it (a run from an exported copy of the tree,
+    which has no git history); "unknown" when neither says. Training is deterministic per seed for
+    one code version only: a change elsewhere (IK, tasks, physics) can give another network."""
+    if os.environ.get("VIAS_CODE_VERSION"):
+        return os.environ["VIAS_CODE_VERSION"]
+
+    def git(*a: str) -> str:
+        return subprocess.run(["git", "-C", str(REPO_ROOT), *a], capture_output=True, text=True, timeout=20, check=True).stdout.strip()
+
+    try:
+        head = git("rev-parse", "--short=12", "HEAD")
+        return head + ("+changes" if git("status", "--porcelain", "--untracked-files=no") else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
 def seed_everything(seed: int) -> None:
     torch.set_num_threads(1)
     torch.manual_seed(seed)
@@ -234,6 +254,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
             "vias.env_id": ENV_IDS[args.task],
             "vias.algo": algo_name,
             "vias.command": command,
+            "vias.code_version": code_version(),
             "vias.seed": str(args.seed),
             "vias.total_timesteps": str(args.total_timesteps),
             "vias.args": asdict(args),

@@ -1,0 +1,47 @@
+"""The shipped ONNX policies in models/policies/: what their metadata and the README claim of them
+still holds on the current code (tasks, controller, physics)."""
+
+import dataclasses
+import json
+
+import pytest
+
+from vias.runtime.config import REPO_ROOT, load_profile
+from vias.runtime.loop import run
+from vias.runtime.policy import OnnxPolicy
+from vias.training.ppo_ned import Args, evaluate
+
+SHIPPED = sorted((REPO_ROOT / "models" / "policies").glob("*.onnx"))
+ENV_FIELDS = ("task", "max_ticks", "put_start", "grab_policy", "reward")  # what shapes the env it was evaluated in
+
+
+def test_the_four_policies_are_shipped():
+    assert [p.name for p in SHIPPED] == ["grab_ppo.onnx", "grab_vias_ppo.onnx", "put_ppo.onnx", "put_vias_ppo.onnx"]
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_a_shipped_file_still_scores_what_its_metadata_records(path):
+    """The file's recorded evaluation, re-run with its recorded protocol (its own env, 50 seeded
+    episodes) on the current code. A change that moves a shipped policy's figure fails here: the
+    17 Dec hand-over fix did (the Put files were retrained with it)."""
+    pol = OnnxPolicy(path)
+    m = pol.metadata
+    assert m["vias.eval_protocol"].startswith("50 randomized episodes, seeds 10000..10049, exported ONNX policy")
+    recorded = json.loads(m["vias.args"])
+    args = Args(**{k: v for k, v in recorded.items() if k in ENV_FIELDS})
+    ret, succ = evaluate(pol, args, 50, seed0=10_000)
+    assert (f"{succ:.3f}", f"{ret:.3f}") == (m["vias.eval_success_rate"], m["vias.eval_mean_return"])
+    assert succ >= 0.9  # issue 2's target for a shipped policy, in its own env
+
+
+def test_the_default_pair_meets_the_success_target_in_the_runtime():
+    """Issue 5's target for the VIAS-trained pair that ned_sim runs: Grab then Put through the
+    runtime, each skill >= 90 % of 50 randomized episodes (Put over the episodes whose Grab
+    succeeded). Seed 0 is deterministic, so this checks the README's figure itself."""
+    prof = load_profile("ned_sim")
+    prof = dataclasses.replace(prof, logging=dataclasses.replace(prof.logging, enabled=False))
+    s = run(prof, seed=0, episodes=50)
+    grabs = [o.success for o in s.outcomes if o.task == "grab"]
+    puts = [o.success for o in s.outcomes if o.task == "put"]
+    assert len(grabs) == 50 and len(puts) == sum(grabs) and s.faults == {}
+    assert sum(grabs) >= 45 and sum(puts) >= 0.9 * len(puts), (sum(grabs), sum(puts), len(puts))
