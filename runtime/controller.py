@@ -190,7 +190,7 @@ class ArmController:
         elif self._limit_fault(stop.q, q_prev)[0] is None:
             return stop
         speed = float(np.max(np.abs(sent[1])))
-        if speed > 0.0:
+        if speed > 1e-9:  # not the round-off Ruckig leaves at rest
             faults.append(self.faults.record(tick, t, "dead_stop", f"no stop within the limits: halted from {speed:.3f} rad/s "
                                              f"in one tick, over the acceleration and jerk limits"))
         return self.tg.stop_at(q_prev)

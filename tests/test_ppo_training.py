@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 import subprocess
 
 import numpy as np
@@ -75,6 +76,7 @@ def test_onnx_matches_torch_eager(two_runs):
 
 def test_metadata_records_command_seed_steps_and_success(two_runs):
     _, a, _ = two_runs
+    assert "VIAS_CODE_VERSION" not in os.environ  # the fixture's trainings would have recorded it
     meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}
     for key in ("vias.task", "vias.obs_layout", "vias.action_semantics", "vias.command", "vias.seed", "vias.total_timesteps", "vias.eval_success_rate", "vias.eval_protocol"):
         assert key in meta, key
@@ -86,13 +88,29 @@ def test_metadata_records_command_seed_steps_and_success(two_runs):
     assert meta["vias.code_version"] in (head, head + "+changes")
 
 
-def test_code_version_names_the_commit_or_the_override(monkeypatch, tmp_path):
+def test_code_version_names_the_commit_or_the_override(monkeypatch, tmp_path, tmp_path_factory):
     from vias.training import ppo_ned
 
     monkeypatch.setenv("VIAS_CODE_VERSION", "f7b0bd9 (exported tree)")
     assert ppo_ned.code_version() == "f7b0bd9 (exported tree)"
     monkeypatch.delenv("VIAS_CODE_VERSION")
-    monkeypatch.setattr(ppo_ned, "REPO_ROOT", tmp_path)  # not a git checkout
+    # a checkout: clean, then changed in a code path (+changes), but not by training's output
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], capture_output=True, text=True, check=True).stdout.strip()
+    (tmp_path / "training").mkdir()
+    (tmp_path / "models" / "policies").mkdir(parents=True)
+    (tmp_path / "training" / "x.py").write_text("a = 1\n")
+    (tmp_path / "models" / "policies" / "p.onnx").write_text("v1")
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    monkeypatch.setattr(ppo_ned, "REPO_ROOT", tmp_path)
+    head = git("rev-parse", "--short=12", "HEAD")
+    (tmp_path / "models" / "policies" / "p.onnx").write_text("v2")  # a training just wrote its file
+    assert ppo_ned.code_version() == head
+    (tmp_path / "training" / "new.py").write_text("b = 2\n")  # new code, not yet committed
+    assert ppo_ned.code_version() == head + "+changes"
+    outside = tmp_path_factory.mktemp("plain")  # a folder in no git checkout
+    monkeypatch.setattr(ppo_ned, "REPO_ROOT", outside)
     assert ppo_ned.code_version() == "unknown"
 
 

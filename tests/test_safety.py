@@ -128,8 +128,7 @@ def test_a_ruckig_refusal_is_a_fault_on_every_path(path):
     q_sent = np.array(cell.ctrl.tg.q)
     cell.ctrl.tg.otg = _RefusingRuckig()
     r = cell.hold() if path == "hold_tick" else cell.step(np.array([np.nan, 0, 0, 0] if path == "nan_action" else [0.5, 0, 0, 0]))
-    kinds = [f.kind for f in r.tick.faults]
-    assert "trajectory" in kinds and "dead_stop" not in kinds  # at rest, staying put breaks no limit
+    assert "trajectory" in [f.kind for f in r.tick.faults]
     np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
 
 

@@ -22,8 +22,12 @@ def test_the_four_policies_are_shipped():
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
 def test_a_shipped_file_still_scores_what_its_metadata_records(path):
     """The file's recorded evaluation, re-run with its recorded protocol (its own env, 50 seeded
-    episodes) on the current code. A change that moves a shipped policy's figure fails here: the
-    17 Dec hand-over fix did (the Put files were retrained with it)."""
+    episodes) on the current code, to the last printed digit. A change that moves a shipped
+    policy's figure fails here: the 17 Dec hand-over fix moved the old put_ppo.onnx's mean return
+    from 6.179 to 6.165 with its success unchanged, which a tolerance would have let through.
+    Exact agreement holds for the pinned mujoco / onnxruntime builds on this machine type (CI's);
+    a CPU with other float kernels can differ by an episode (a 1e-7 relative change of put_ppo's
+    actions moves it from 45/50 to 46/50, found by a review)."""
     pol = OnnxPolicy(path)
     m = pol.metadata
     assert m["vias.eval_protocol"].startswith("50 randomized episodes, seeds 10000..10049, exported ONNX policy")
@@ -37,7 +41,7 @@ def test_a_shipped_file_still_scores_what_its_metadata_records(path):
 def test_the_default_pair_meets_the_success_target_in_the_runtime():
     """Issue 5's target for the VIAS-trained pair that ned_sim runs: Grab then Put through the
     runtime, each skill >= 90 % of 50 randomized episodes (Put over the episodes whose Grab
-    succeeded). Seed 0 is deterministic, so this checks the README's figure itself."""
+    succeeded), on seed 0, the README's first row (deterministic: the same episodes every run)."""
     prof = load_profile("ned_sim")
     prof = dataclasses.replace(prof, logging=dataclasses.replace(prof.logging, enabled=False))
     s = run(prof, seed=0, episodes=50)

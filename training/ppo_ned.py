@@ -202,10 +202,15 @@ def command_line() -> str:
     return " ".join([head, *(shlex.quote(a) for a in sys.argv[1:])])
 
 
+CODE_PATHS = ("runtime", "training", "hw_profiles", "models", ":(exclude)models/policies", "pyproject.toml", "setup.py")
+"""What a trained network depends on. Not models/policies/: training writes its output there (and
+a Put trained from a Grab file records that file by hash)."""
+
+
 def code_version() -> str:
-    """Which code a run was made with: the checkout's commit, with "+changes" when tracked files
-    differ from it. ``VIAS_CODE_VERSION`` overrides it (a run from an exported copy of the tree,
-    which has no git history); "unknown" when neither says. Training is deterministic per seed for
+    """Which code a run was made with: the checkout's commit, with "+changes" when a file under
+    ``CODE_PATHS`` differs from it or is new there. ``VIAS_CODE_VERSION`` overrides it (a run from an
+    exported copy of the tree, which has no git history); "unknown" when neither says. Training is deterministic per seed for
     one code version only: a change elsewhere (IK, tasks, physics) can give another network."""
     if os.environ.get("VIAS_CODE_VERSION"):
         return os.environ["VIAS_CODE_VERSION"]
@@ -215,7 +220,7 @@ def code_version() -> str:
 
     try:
         head = git("rev-parse", "--short=12", "HEAD")
-        return head + ("+changes" if git("status", "--porcelain", "--untracked-files=no") else "")
+        return head + ("+changes" if git("status", "--porcelain", "--", *CODE_PATHS) else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -229,6 +234,7 @@ def seed_everything(seed: int) -> None:
 def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict | None = None, callbacks=(), **algo_kwargs) -> dict:
     """Train, export and evaluate. ``callbacks`` (SB3 callbacks) are how VIAS plugs in its shaping."""
     seed_everything(args.seed)
+    version = code_version()  # the code as training starts (HEAD may move during a long run)
     run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_{algo_name}_seed{args.seed}")
     out = Path(args.out or REPO_ROOT / "models" / "policies" / f"{args.task}_{algo_name}.onnx")
     venv = VecNormalize(make_env(args), norm_obs=True, norm_reward=args.norm_reward, clip_obs=10.0, gamma=args.gamma)
@@ -254,7 +260,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
             "vias.env_id": ENV_IDS[args.task],
             "vias.algo": algo_name,
             "vias.command": command,
-            "vias.code_version": code_version(),
+            "vias.code_version": version,
             "vias.seed": str(args.seed),
             "vias.total_timesteps": str(args.total_timesteps),
             "vias.args": asdict(args),
