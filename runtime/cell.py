@@ -149,8 +149,7 @@ class NedCell:
         trajectory finished, the gripper open) or raises :class:`BackendError` after ``max_ticks``."""
         self.task = task
         self.state = self.backend.read(self.t, self.ctrl_dt)
-        if not self.ctrl.engaged:
-            self.ctrl.reset(self.state, self.ctrl.tick)
+        self.ctrl.engage(self.state)
         for _ in range(max_ticks):
             res = self._advance(self.ctrl.move_tick(self.state, self.q_home, self.t))
             yield res
@@ -167,8 +166,7 @@ class NedCell:
         has sent nothing yet starts from the measured state."""
         self.task = task
         self.state = self.backend.read(self.t, self.ctrl_dt)
-        if not self.ctrl.engaged:
-            self.ctrl.reset(self.state, self.ctrl.tick)
+        self.ctrl.engage(self.state)
         return self.observe(self.state)
 
     def observe(self, state: RobotState) -> np.ndarray:

@@ -125,6 +125,12 @@ class ArmController:
         self.tick = tick
         self.engaged = True
 
+    def engage(self, state: RobotState) -> None:
+        """Before a task or homing: carry on from what was last sent, or, if nothing has been sent
+        since the drives were activated, start at rest at the measured state."""
+        if not self.engaged:
+            self.reset(state, self.tick)
+
     def tcp_rotation_for(self, p: np.ndarray) -> np.ndarray:
         """Gripper down, heading radially away from the base (the hot path: one small matmul)."""
         return down_heading_frame(math.atan2(p[1], p[0])) @ self._local_T

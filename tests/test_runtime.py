@@ -362,4 +362,3 @@ def test_a_stale_planned_path_is_cleared_in_the_log(tiny_profile, tmp_path):
     columns = [f.name for c in RrdReader(str(tmp_path / "p.rrd")).stream() if c.entity_path == "/world/planned_tcp_path"
                for f in c.to_record_batch().schema]
     assert any("LineStrips3D" in n for n in columns) and any("Clear" in n for n in columns), columns
-

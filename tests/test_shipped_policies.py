@@ -12,7 +12,7 @@ from vias.runtime.policy import OnnxPolicy
 from vias.training.ppo_ned import Args, evaluate
 
 SHIPPED = sorted((REPO_ROOT / "models" / "policies").glob("*.onnx"))
-ENV_FIELDS = ("task", "max_ticks", "put_start", "grab_policy", "reward")  # what shapes the env it was evaluated in
+ARGS_FIELDS = {f.name for f in dataclasses.fields(Args)}  # the recorded options plain training knows (not the critic's)
 
 
 def test_the_four_policies_are_shipped():
@@ -32,7 +32,7 @@ def test_a_shipped_file_still_scores_what_its_metadata_records(path):
     m = pol.metadata
     assert m["vias.eval_protocol"].startswith("50 randomized episodes, seeds 10000..10049, exported ONNX policy")
     recorded = json.loads(m["vias.args"])
-    args = Args(**{k: v for k, v in recorded.items() if k in ENV_FIELDS})
+    args = Args(**{k: v for k, v in recorded.items() if k in ARGS_FIELDS})
     ret, succ = evaluate(pol, args, 50, seed0=10_000)
     assert (f"{succ:.3f}", f"{ret:.3f}") == (m["vias.eval_success_rate"], m["vias.eval_mean_return"])
     assert succ >= 0.9  # issue 2's target for a shipped policy, in its own env
