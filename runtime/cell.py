@@ -48,6 +48,7 @@ class NedCell:
         self.t = 0.0
         self.task = "grab"
         self.state: RobotState | None = None
+        self._engaged_on = -1  # the backend's activation count when the controller was last started
         self.q_home = self._solve_home()
 
     def _solve_home(self) -> np.ndarray:
@@ -69,7 +70,6 @@ class NedCell:
             self.backend.connect()
         if not self.backend.is_active:
             self.backend.activate(seed)
-            self.ctrl.engaged = False  # freshly activated drives: what they hold is read, not assumed
 
     def close(self) -> None:
         self.backend.disconnect()
@@ -113,6 +113,7 @@ class NedCell:
         self.state = self.backend.read(self.t, self.ctrl_dt)
         # the controller starts from the scene's set-points, not the settled (sagged, squeezed) state
         self.ctrl.reset(self.state, self.ctrl.tick, JointCommand(np.asarray(init["joint_pos"], float), g_cmd))
+        self._engaged_on = self.backend.activations
         return self.observe(self.state)
 
     def reset_put_after_grab(self, rng: np.random.Generator, settle_ticks: int = 10, max_ticks: int = 150,
@@ -149,7 +150,7 @@ class NedCell:
         trajectory finished, the gripper open) or raises :class:`BackendError` after ``max_ticks``."""
         self.task = task
         self.state = self.backend.read(self.t, self.ctrl_dt)
-        self.ctrl.engage(self.state)
+        self._engage()
         for _ in range(max_ticks):
             res = self._advance(self.ctrl.move_tick(self.state, self.q_home, self.t))
             yield res
@@ -166,8 +167,16 @@ class NedCell:
         has sent nothing yet starts from the measured state."""
         self.task = task
         self.state = self.backend.read(self.t, self.ctrl_dt)
-        self.ctrl.engage(self.state)
+        self._engage()
         return self.observe(self.state)
+
+    def _engage(self) -> None:
+        # drives activated since the controller last sent anything (by open() or on the backend
+        # directly) hold what they read, not that command: the controller assumes nothing it sent
+        if self._engaged_on != self.backend.activations:
+            self.ctrl.engaged = False
+        self.ctrl.engage(self.state)
+        self._engaged_on = self.backend.activations
 
     def observe(self, state: RobotState) -> np.ndarray:
         tcp, R = self.kin.tcp_pose(state.joint_pos)

@@ -224,3 +224,24 @@ def test_a_put_reset_starts_the_controller_on_the_scene_setpoints_and_a_fresh_ac
     cell.open(0)
     cell.begin("grab")
     np.testing.assert_array_equal(cell.ctrl.tg.q, cell.state.joint_pos)
+
+
+def test_drives_activated_again_on_the_backend_itself_are_not_driven_from_the_old_setpoint():
+    """Not only NedCell.open(): a deactivate/activate straight on the backend (a driver's own
+    recovery, a tool) also makes the controller start from what the drives read."""
+    from vias.runtime.config import load_profile
+
+    cell = NedCell(load_profile("ned_sim"))
+    cell.open(0)
+    _grab_then_hold(cell, np.random.default_rng(0))
+    before = cell.backend.activations
+    cell.backend.deactivate()
+    cell.backend.activate(3)  # the twin's activation resets its state: the arm is elsewhere now
+    assert cell.backend.activations == before + 1
+    cell.begin("grab")
+    np.testing.assert_array_equal(cell.ctrl.tg.q, cell.state.joint_pos)
+    assert cell.ctrl._gripper_cmd == cell.state.gripper
+    # and with no new activation, the next skill carries on from what was sent
+    r = cell.hold()
+    cell.begin("put")
+    np.testing.assert_allclose(cell.hold().tick.command.joint_pos, r.tick.command.joint_pos, rtol=0, atol=1e-9)

@@ -64,6 +64,7 @@ class Backend(abc.ABC):
         self.profile = profile
         self._connected = False
         self._active = False
+        self._activations = 0
 
     # -- features: readable while disconnected ------------------------------------------------
     @property
@@ -91,6 +92,12 @@ class Backend(abc.ABC):
     def is_active(self) -> bool:
         return self._active
 
+    @property
+    def activations(self) -> int:
+        """How many times the drives have been activated. A consumer that remembers a command it
+        sent compares this to know the drives were (re)enabled since, holding whatever they read."""
+        return self._activations
+
     # -- lifecycle ------------------------------------------------------------------------------
     def connect(self) -> None:
         if self._connected:
@@ -102,6 +109,7 @@ class Backend(abc.ABC):
         self._require(connected=True)
         self._activate(seed)
         self._active = True
+        self._activations += 1
 
     def read(self, t: float, dt: float) -> RobotState:
         self._require(connected=True, active=True)
