@@ -120,3 +120,65 @@ def test_a_bad_critic_gamma_is_refused_before_any_run(tmp_path):
                             str(tmp_path / module)], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
         assert r.returncode == 1 and "--critic-gamma must be in (0, 1], got 1.5" in r.stderr, (module, r.stderr[-500:])
         assert not (tmp_path / module).exists() or not any((tmp_path / module).iterdir())  # nothing trained
+
+
+def test_settings_that_cannot_make_a_figure_are_refused_before_any_run(tmp_path):
+    from vias.training.fig2 import Args, args_problem
+
+    assert args_problem(Args()) is None
+    assert "--eval-every" in args_problem(Args(curve="eval"))  # it used to fail only after all the training
+    assert args_problem(Args(curve="eval", eval_every=256)) is None
+    sparse_fixed = dict(reward="sparse", f_map="fixed")
+    assert "--no-norm-reward" in args_problem(Args(**sparse_fixed))  # f_hat would be divided by a ~0 return scale
+    assert args_problem(Args(**sparse_fixed, norm_reward=False)) is None
+    assert args_problem(Args(**sparse_fixed, agents=("ppo",))) is None  # PPO alone maps no f
+    for module, flag in (("vias.training.fig2", "--out"), ("vias.training.vias_ppo", "--run-dir")):
+        r = subprocess.run([sys.executable, "-m", module, "--reward", "sparse", "--f-map", "fixed", flag, str(tmp_path / module)],
+                           capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+        assert r.returncode == 1 and "needs --no-norm-reward" in r.stderr, (module, r.stderr[-500:])
+        assert not (tmp_path / module).exists() or not any((tmp_path / module).iterdir())
+
+
+def test_a_run_stopped_before_fig2_recorded_its_settings_is_retrained_not_refused(tmp_path):
+    """Training writes its own result.json first; fig2 adds the settings after. A run killed between
+    the two is unfinished: retrained on resume, and neither aggregated nor reported as made with
+    other settings."""
+    from vias.training.fig2 import Args, aggregate, complete_seeds, run_one
+
+    a = Args(tasks=("grab",), agents=("ppo",), seeds=1, total_timesteps=256, n_envs=2, workers=1, out=str(tmp_path))
+    d = tmp_path / "grab_ppo_seed0"
+    d.mkdir()
+    (d / "result.json").write_text(json.dumps({"task": "grab", "algo": "ppo", "seed": 0}))  # as train() leaves it
+    other = []
+    assert complete_seeds(tmp_path, "grab", a, other) == [] and other == []
+    assert "Left out" not in aggregate(a)
+    res = run_one("grab", "ppo", 0, a)
+    assert not res.get("skipped") and res["settings"]["total_timesteps"] == 256
+    assert json.loads((d / "result.json").read_text())["settings"] == res["settings"]
+    assert not list(d.glob("*.tmp"))  # written through a temporary file, renamed over the old one
+    assert complete_seeds(tmp_path, "grab", a) == [0]
+    md = aggregate(a)
+    assert f"Code version of the runs (`vias.code_version`): {res['code_version']} (1 runs)." in md
+
+
+def test_the_summary_says_when_the_runs_were_trained_by_different_code(tmp_path):
+    from vias.training.fig2 import Args, aggregate
+
+    _fake_run(tmp_path, "put", "ppo", [0.0] * 20)
+    _fake_run(tmp_path, "put", "vias", [1.0] * 20)
+    r = tmp_path / "put_vias_seed0" / "result.json"
+    r.write_text(json.dumps(json.loads(r.read_text()) | {"code_version": "abc123"}))
+    md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path)))
+    assert "abc123 (1 runs), not recorded (1 runs) -- **more than one: the runs were trained by different code**." in md
+    # a run whose result.json predates the key: the version its exported policy records
+    import onnx
+    from onnx import TensorProto, helper
+
+    g = helper.make_graph([helper.make_node("Identity", ["obs"], ["actions"])], "g",
+                          [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, 2])],
+                          [helper.make_tensor_value_info("actions", TensorProto.FLOAT, [1, 2])])
+    m = helper.make_model(g)
+    helper.set_model_props(m, {"vias.code_version": "abc123"})
+    onnx.save(m, str(tmp_path / "put_ppo_seed0" / "put_ppo.onnx"))
+    md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path)))
+    assert "Code version of the runs (`vias.code_version`): abc123 (2 runs)." in md

@@ -340,3 +340,108 @@ def test_critic_gamma_sets_the_simulated_values_discount_and_its_examples():
     assert v98[0] > v09[0] and d98.name != d09.name
     with pytest.raises(ValueError, match="gamma_c"):
         NedDomain("grab", gamma_c=1.5)
+
+
+def test_feedback_mask_keeps_parsed_answers_and_never_a_failed_request():
+    from vias.training.critic.base import CriticResult, Provenance
+    from vias.training.vias_ppo import feedback_mask
+
+    def prov(raw, parsed):
+        return Provenance(prompt="p", raw_answer=raw, value=0.7 if parsed else 0.0, parsed=parsed, cache_hit=False,
+                          backend="b", model="m", template_version="t")
+
+    res = CriticResult(np.array([0.7, 0.0, 0.0], np.float32), [prov("0.7", True), prov("n/a", False), prov(None, False)])
+    np.testing.assert_array_equal(feedback_mask(res, "fallback"), [True, True, False])  # an unparsed answer's fallback 0 is used
+    np.testing.assert_array_equal(feedback_mask(res, "skip"), [True, False, False])
+    with pytest.raises(ValueError, match="provenance"):
+        feedback_mask(CriticResult(np.zeros(2, np.float32), [prov("0.1", True)]), "skip")
+
+
+def test_skipped_answers_leave_their_value_targets_alone(tmp_path):
+    """--invalid-feedback skip: the targets of states whose answer did not parse are PPO's own; the
+    others are shaped as usual. sim-poor answers 10 % of the states with non-numeric text."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vias.training import vias_ppo
+    from vias.training.ppo_ned import train as ppo_train
+
+    seen = {}
+
+    class Probe(BaseCallback):
+        def __init__(self, key):
+            super().__init__()
+            self.key = key
+
+        def _on_step(self):
+            return True
+
+        def _on_rollout_end(self):
+            if self.key not in seen:
+                seen[self.key] = self.model.rollout_buffer.returns.copy()
+                if self.key == "after":
+                    seen["pending"] = [(pos, np.array([p.parsed for p in res.provenance])) for pos, res, _, _ in cb.pending]
+
+    args = Args(task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
+                progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-poor", every_m=1, beta0=2.0, rerun=False,
+                invalid_feedback="skip")
+    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
+    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
+    ppo_train(args, algo_name="vias_ppo", callbacks=[Probe("before"), cb, Probe("after")])
+    parsed = np.stack([m for _, m in seen["pending"]])
+    assert [pos for pos, _ in seen["pending"]] == list(range(128))
+    assert 5 <= (~parsed).sum() <= 60  # some answers did not parse (about 10 % of 256)
+    before, after = seen["before"], seen["after"]
+    np.testing.assert_array_equal(after[~parsed], before[~parsed])
+    assert np.all(after[parsed] != before[parsed])
+
+
+def test_the_feedback_shaping_a_buffer_row_is_about_the_state_stored_in_that_row(tmp_path):
+    """f at buffer row pos must be the critic's answer on s_t, the observation SB3 stores at pos, not
+    on s_{t+1}. The row holds s_t normalised with VecNormalize's statistics of the step that returned
+    it, so each step's statistics are recorded and the queried raw states normalised with them."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vias.training import vias_ppo
+    from vias.training.ppo_ned import train as ppo_train
+
+    asked = []
+
+    class Spy:  # the critic, recording the states it is asked about
+        def __init__(self, critic):
+            self.critic = critic
+
+        def evaluate(self, items):
+            asked.append(np.stack([it.observation for it in items]))
+            return self.critic.evaluate(items)
+
+        def __getattr__(self, name):
+            return getattr(self.critic, name)
+
+    stats, seen = [], {}
+
+    class Probe(BaseCallback):
+        def _snapshot(self):
+            env = self.model.get_env()
+            stats.append((env.obs_rms.mean.copy(), env.obs_rms.var.copy(), env.epsilon, env.clip_obs))
+
+        def _on_training_start(self):
+            self._snapshot()  # the statistics that normalised the first observation (after reset)
+
+        def _on_step(self):
+            self._snapshot()
+            return True
+
+        def _on_rollout_end(self):
+            if not seen:
+                seen.update(obs=self.model.rollout_buffer.observations.copy(), pending=[p[0] for p in cb.pending])
+
+    args = Args(task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
+                progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-clean", every_m=2, beta0=1.0, rerun=False)
+    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
+    cb = vias_ppo.AdaptiveShaping(args, Spy(critic), tmp_path)
+    ppo_train(args, algo_name="vias_ppo", callbacks=[cb, Probe()])
+    assert seen["pending"] == list(range(1, 128, 2))  # every second step: calls 2, 4, ... store at rows 1, 3, ...
+    for k, pos in enumerate(seen["pending"]):
+        mean, var, eps, clip = stats[pos]  # row pos was returned by step pos - 1, or by the reset for pos 0
+        expected = np.clip((asked[k] - mean) / np.sqrt(var + eps), -clip, clip).astype(np.float32)
+        np.testing.assert_allclose(seen["obs"][pos], expected, rtol=1e-5, atol=1e-5)

@@ -34,9 +34,10 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from .vias_ppo import Args as VArgs
 from .ned_domain import gamma_c_problem
-from .vias_ppo import f_map_text
+from .ppo_ned import write_json_atomic
+from .vias_ppo import Args as VArgs
+from .vias_ppo import f_map_text, shaping_problem
 
 
 @dataclass
@@ -77,6 +78,8 @@ class Args:
     """the reward both agents learn from: the tasks' dense reward, or success bonus/failure penalty only"""
     norm_reward: bool = VArgs.norm_reward
     """VecNormalize reward scaling, for both agents"""
+    invalid_feedback: Literal["fallback", "skip"] = VArgs.invalid_feedback
+    """VIAS: shape with an unparsed answer's fallback 0 (the issue's rule), or skip that state"""
 
 
 def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
@@ -97,7 +100,19 @@ def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
             common["f_scale"] = a.f_scale
         if a.critic_gamma != VArgs.critic_gamma:
             common["critic_gamma"] = a.critic_gamma
+        if a.invalid_feedback != VArgs.invalid_feedback:
+            common["invalid_feedback"] = a.invalid_feedback
     return common
+
+
+def finished(done: Path) -> dict | None:
+    """A run's final ``result.json``, or None while it is unfinished. Training writes a result.json
+    of its own before ``run_one`` adds the settings; a run stopped in between is unfinished, not a
+    run "made with other settings"."""
+    if not done.exists():
+        return None
+    res = json.loads(done.read_text())
+    return res if "settings" in res else None
 
 
 def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
@@ -107,8 +122,7 @@ def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
     run_dir = Path(a.out) / f"{task}_{agent}_seed{seed}"
     done = run_dir / "result.json"
     settings = run_settings(task, agent, seed, a)
-    if done.exists():
-        old = json.loads(done.read_text())
+    if (old := finished(done)) is not None:
         if old.get("settings") != settings:
             raise RuntimeError(f"{run_dir} was made with other settings ({old.get('settings')}); "
                                "use another --out or delete that run to retrain it")
@@ -129,7 +143,7 @@ def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
         raise ValueError(f"unknown agent {agent!r}")
     res["wall_seconds"] = time.perf_counter() - t0
     res["settings"] = settings
-    done.write_text(json.dumps(res, indent=2, default=float))
+    write_json_atomic(done, res)  # last: its presence with the settings marks the run complete
     return res
 
 
@@ -162,15 +176,29 @@ def complete_seeds(out: Path, task: str, a: Args, other_settings: list[str] | No
         ok = True
         for ag in a.agents:
             done = out / f"{task}_{ag}_seed{s}" / "result.json"
-            if not done.exists():
+            if (res := finished(done)) is None:
                 ok = False
-            elif json.loads(done.read_text()).get("settings") != run_settings(task, ag, s, a):
+            elif res.get("settings") != run_settings(task, ag, s, a):
                 ok = False
                 if other_settings is not None:
                     other_settings.append(done.parent.name)
         if ok:
             seeds.append(s)
     return seeds
+
+
+def run_code_version(run_dir: Path, result: dict) -> str:
+    """The code a run was trained by: its result.json's ``code_version``, else (runs made before
+    result.json recorded it) the ``vias.code_version`` in the run's exported policy, else "not recorded"."""
+    if "code_version" in result:
+        return str(result["code_version"])
+    for onnx_file in sorted(run_dir.glob("*.onnx")):
+        import onnx
+
+        meta = {p.key: p.value for p in onnx.load(str(onnx_file), load_external_data=False).metadata_props}
+        if "vias.code_version" in meta:
+            return meta["vias.code_version"]
+    return "not recorded"
 
 
 SUCCESS_LEVELS = (0.5, 0.9)
@@ -320,16 +348,37 @@ def aggregate(a: Args) -> str:
         shown = ", ".join(name.replace("_", "/") for name in other_settings)  # grab_ppo_seed0 -> grab/ppo/seed0
         lines.append(f"\n**Left out, made with other settings than the ones above:** {shown} "
                      "(rerun with their settings, or use another --out).")
-    walls = [json.loads(p.read_text()).get("wall_seconds", 0.0) for p in out.glob("*/result.json") if p.parent.name not in other_settings]
+    results = {p.parent: r for p in sorted(out.glob("*/result.json")) if p.parent.name not in other_settings and (r := finished(p)) is not None}
+    walls = [r.get("wall_seconds", 0.0) for r in results.values()]
     lines.append(f"\nSum of per-run wall time: {sum(walls) / 60:.1f} min over {len(walls)} runs.")
+    versions: dict[str, int] = {}
+    for run_dir, r in results.items():
+        v = run_code_version(run_dir, r)
+        versions[v] = versions.get(v, 0) + 1
+    if versions:
+        shown = ", ".join(f"{v} ({n} runs)" for v, n in sorted(versions.items()))
+        lines.append(f"\nCode version of the runs (`vias.code_version`): {shown}"
+                     + (" -- **more than one: the runs were trained by different code**." if len(versions) > 1 else "."))
     md = "\n".join(lines) + "\n"
     (out / "fig2.md").write_text(md)
     return md
 
 
+def args_problem(a: Args) -> str | None:
+    """Why these settings cannot make a figure, found before any run starts, not inside a worker
+    or after all the training."""
+    if problem := gamma_c_problem(a.critic_gamma, "--critic-gamma"):
+        return problem
+    if "vias" in a.agents and (problem := shaping_problem(a.f_map, a.reward, a.norm_reward)):
+        return problem
+    if a.curve == "eval" and a.eval_every <= 0:
+        return "--curve eval needs --eval-every N > 0 (the deterministic evaluation grid it plots)"
+    return None
+
+
 def main() -> None:
     a = tyro.cli(Args)
-    if problem := gamma_c_problem(a.critic_gamma, "--critic-gamma"):  # before any run starts, not inside each VIAS worker
+    if problem := args_problem(a):
         raise SystemExit(f"vias-fig2: {problem}")
     Path(a.out).mkdir(parents=True, exist_ok=True)
     if a.aggregate_only:

@@ -207,6 +207,15 @@ CODE_PATHS = ("runtime", "training", "hw_profiles", "models", ":(exclude)models/
 a Put trained from a Grab file records that file by hash)."""
 
 
+def write_json_atomic(path: Path, obj) -> None:
+    """Write ``obj`` as JSON so that a reader (or a resumed job) sees the old file or the whole new
+    one, never a truncated file: to a temporary file beside it, then renamed over it."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    tmp.replace(path)
+
+
 def code_version() -> str:
     """Which code a run was made with: the checkout's commit, with "+changes" when a file under
     ``CODE_PATHS`` differs from it or is new there. ``VIAS_CODE_VERSION`` overrides it (a run from an
@@ -246,7 +255,8 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     run_dir.mkdir(parents=True, exist_ok=True)
     model.save(run_dir / "model.zip")
     venv.save(str(run_dir / "vecnormalize.pkl"))
-    result = {"task": args.task, "algo": algo_name, "seed": args.seed, "timesteps": args.total_timesteps, "train_seconds": round(train_s, 1), "run_dir": str(run_dir)}
+    result = {"task": args.task, "algo": algo_name, "seed": args.seed, "timesteps": args.total_timesteps, "train_seconds": round(train_s, 1),
+              "run_dir": str(run_dir), "code_version": version}
     if args.export:
         from vias.runtime.policy import OnnxPolicy
 
@@ -275,7 +285,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
                                       f"exported ONNX policy, max_ticks {args.max_ticks}" + put_start_text(args))
         export_ppo(model, venv, out, meta)
         result.update({"onnx": str(out), "eval_success_rate": succ, "eval_mean_return": ret})
-    (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+    write_json_atomic(run_dir / "result.json", result)
     print(json.dumps(result, indent=2))
     return result
 

@@ -13,7 +13,9 @@ with feedback we replace the target by
 
 which is the minimiser over V of ``(R - V)^2 + beta * (f_hat - V)^2``: PPO's value loss on R'
 has the same gradient direction as the shaped loss "TD + beta * (f - V)" of the paper, up to the
-constant factor (1 + beta). We chose the shaped *target* over a second loss term because it needs
+constant factor (1 + beta). That holds state by state, so for the whole regression only when every
+state has feedback (``every_m = 1``, the default); with M > 1 the unqueried states keep weight 1
+against the queried states' 1 + beta in the shaped loss, but equal weight here. We chose the shaped *target* over a second loss term because it needs
 only the ``on_rollout_end`` callback hook, leaves SB3's loss, clipping and logging untouched, and
 keeps the advantages (and so the policy gradient of this rollout) exactly PPO's: the critic acts
 on V, as the paper prescribes for GAE, and reaches the policy through better V in later rollouts.
@@ -72,7 +74,7 @@ from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_c
 
 from .ned_domain import GAMMA_C, NedDomain, gamma_c_problem
 from .ppo_ned import Args as PPOArgs
-from .ppo_ned import train
+from .ppo_ned import train, write_json_atomic
 
 
 @dataclass
@@ -93,6 +95,10 @@ class Args(PPOArgs):
     """how f in [0, 1] is mapped onto the return scale (see the module docstring)"""
     f_scale: float = ned.SUCCESS_BONUS
     """--f-map fixed: the return that f = 1 stands for, in raw reward units (default: the success bonus)"""
+    invalid_feedback: Literal["fallback", "skip"] = "fallback"
+    """an answer that did not parse: "fallback" shapes with the fallback value 0 (the issue's rule);
+    "skip" shapes nothing at that state (as the household learners do). A failed request, where
+    no answer came at all, is never feedback"""
     shape_gae: bool = False
     """also use the shaped value estimate V' = (V + beta f_hat) / (1 + beta) of the states with
     feedback inside GAE (advantages recomputed, targets = A' + V'), not only as V's regression target"""
@@ -143,6 +149,16 @@ def linear_beta(args: Args):
         return args.beta0 + (args.beta_min - args.beta0) * done / args.beta_decay_fraction
 
     return schedule
+
+
+def feedback_mask(res, invalid_feedback: str) -> np.ndarray:
+    """Which of a critic result's values are feedback to shape with: every parsed answer; an
+    unparsed answer's fallback only with ``invalid_feedback == "fallback"``; never the fallback of a
+    request that got no answer (a transport failure: an outage is no statement about the state)."""
+    prov = res.provenance
+    if len(prov) != len(res.values):
+        raise ValueError(f"critic result has {len(res.values)} values but {len(prov)} provenance records")
+    return np.array([p.parsed or (invalid_feedback == "fallback" and p.raw_answer is not None) for p in prov], bool)
 
 
 def shaped_target(x: np.ndarray, f_hat: np.ndarray, beta: float) -> np.ndarray:
@@ -196,22 +212,25 @@ class AdaptiveShaping(BaseCallback):
         self.lo = lo if self.lo is None else 0.9 * self.lo + 0.1 * lo
         self.hi = hi if self.hi is None else 0.9 * self.hi + 0.1 * hi
         beta = self.beta(self.model._current_progress_remaining)
-        if self.calibration is not None and self.pending:  # fit on this rollout's unshaped targets first
-            self.calibration.update(np.concatenate([res.values for _, res, _, _ in self.pending]).astype(np.float64),
-                                    np.concatenate([R[pos] for pos, _, _, _ in self.pending]).astype(np.float64))
+        masks = [feedback_mask(res, self.args.invalid_feedback) for _, res, _, _ in self.pending]
+        if self.calibration is not None and any(m.any() for m in masks):  # fit on this rollout's unshaped targets first
+            self.calibration.update(np.concatenate([res.values[m] for (_, res, _, _), m in zip(self.pending, masks)]).astype(np.float64),
+                                    np.concatenate([R[pos][m] for (pos, _, _, _), m in zip(self.pending, masks)]).astype(np.float64))
         fs, f_hats, vs = [], [], []
-        for pos, res, v, step in self.pending:
-            f = res.values.astype(np.float64)
+        for (pos, res, v, step), m in zip(self.pending, masks):
             # the critic log keeps the prompt link (provenance), the learned V at query time and the
-            # rollout's unshaped lambda-return target as the observed return
+            # rollout's unshaped lambda-return target as the observed return (every answer, used or not)
             self.log.write_result(step, res, learned_values=v.tolist(), observed_returns=R[pos].astype(float).tolist())
+            if not m.any():
+                continue
+            f = res.values.astype(np.float64)[m]
             f_hat = self._f_hat(f)
             if beta > 0:
                 shaped = buf.values if self.args.shape_gae else R  # V inside GAE, or V's regression target
-                shaped[pos] = shaped_target(shaped[pos], f_hat, beta)
+                shaped[pos, m] = shaped_target(shaped[pos, m], f_hat, beta)
             fs.append(f)
             f_hats.append(f_hat)
-            vs.append(v)
+            vs.append(v[m])
         if beta > 0 and self.args.shape_gae and self.pending:
             # GAE again with the shaped V of the visited states; SB3 sets returns = advantages + values
             buf.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
@@ -317,7 +336,8 @@ def train_vias(args: Args) -> dict:
         callbacks.insert(0, vi)
     meta = {"vias.critic": critic.backend_name, "vias.critic_simulated": str(critic.backend_name.startswith("simulated:")).lower(),
             "vias.shaping": f"AS on V: every_m={args.every_m}, beta0={args.beta0}, beta_min={args.beta_min}, decay_fraction={args.beta_decay_fraction}, "
-                            f"f_map={f_map_text(args.f_map, args.f_scale)}, shape_gae={args.shape_gae}, critic_gamma={args.critic_gamma}; "
+                            f"f_map={f_map_text(args.f_map, args.f_scale)}, shape_gae={args.shape_gae}, critic_gamma={args.critic_gamma}, "
+                            f"invalid_feedback={args.invalid_feedback}; "
                             f"VI samples={args.vi_samples}"}
     result = train(args, algo_name="vias_ppo", callbacks=callbacks, extra_metadata=meta)
     result["critic"] = critic.backend_name
@@ -325,17 +345,29 @@ def train_vias(args: Args) -> dict:
     if vi is not None:
         result.update(vi.result)
     (run_dir / "critic_history.json").write_text(json.dumps(shaping.history, indent=1))
-    (run_dir / "result.json").write_text(json.dumps(result, indent=2, default=float))
+    write_json_atomic(run_dir / "result.json", result)
     print(critic.summary_table())
     if hasattr(critic, "close"):
         critic.close()
     return result
 
 
+def shaping_problem(f_map: str, reward: str, norm_reward: bool) -> str | None:
+    """Why these settings cannot shape V sensibly, or None. ``--f-map fixed`` divides f by
+    VecNormalize's return scale; with the sparse reward every return is 0 until the first success,
+    that scale collapses (a variance of 1e-7 after 256 updates) and f_hat grows to ~3e4 f, while the
+    normalised rewards it competes with are clipped at 10."""
+    if f_map == "fixed" and reward == "sparse" and norm_reward:
+        return "--f-map fixed with --reward sparse needs --no-norm-reward (the return scale it divides by is ~0 before the first success)"
+    return None
+
+
 def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = tyro.cli(Args)
     if problem := gamma_c_problem(args.critic_gamma, "--critic-gamma"):  # before any run folder is made
+        raise SystemExit(f"vias-train-vias-ppo: {problem}")
+    if problem := shaping_problem(args.f_map, args.reward, args.norm_reward):
         raise SystemExit(f"vias-train-vias-ppo: {problem}")
     train_vias(args)
 

@@ -135,7 +135,8 @@ def test_console_script_demo_end_to_end(tmp_path):
 
 
 def test_audit_of_a_ppo_style_run_without_observed_returns(tmp_path, capsys):
-    """vias_ppo.py logs f and V per step with write(...), never an observed return."""
+    """A log with f and V per record but no observed return (as vias_ppo wrote before it logged the
+    rollout's lambda-return, and as any writer may): the audit still reports f against V."""
     rng = np.random.default_rng(3)
     run = tmp_path / "ppo_run"
     run.mkdir()
