@@ -179,9 +179,10 @@ def test_shape_gae_recomputes_advantages_from_the_shaped_value(tmp_path):
     np.testing.assert_allclose(seen["ret"], adv + v, rtol=1e-5, atol=1e-5)
 
 
-def test_shaping_sets_the_value_targets_of_the_queried_steps_and_no_others(tmp_path):
-    """The default form: R' = (R + beta f_hat) / (1 + beta) at every queried step, f_hat = lo + f (hi - lo)
-    (the affine map onto the rollout's return range); the targets of the other steps are untouched."""
+def _first_rollout_targets(tmp_path, **overrides):
+    """One short VIAS training; the first rollout's value targets just before and just after
+    AdaptiveShaping's rollout end, the (buffer pos, critic result) pairs it shaped with, and the
+    progress value it read beta from."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     from vias.training import vias_ppo
@@ -201,21 +202,29 @@ def test_shaping_sets_the_value_targets_of_the_queried_steps_and_no_others(tmp_p
             if self.key not in seen:
                 seen[self.key] = self.model.rollout_buffer.returns.copy()
                 if self.key == "after":
-                    seen["pending"] = [(pos, res.values.astype(np.float64).copy()) for pos, res, _, _ in cb.pending]
+                    seen["pending"] = [(pos, res) for pos, res, _, _ in cb.pending]
                     seen["progress"] = self.model._current_progress_remaining
 
-    args = Args(task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
-                progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-noisy", every_m=3, beta0=2.0, rerun=False)
+    args = Args(**(dict(task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
+                        progress=False, export=False, run_dir=str(tmp_path / "t"), rerun=False) | overrides))
     critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
     cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
     ppo_train(args, algo_name="vias_ppo", callbacks=[Probe("before"), cb, Probe("after")])
+    return args, cb, seen
+
+
+def test_shaping_sets_the_value_targets_of_the_queried_steps_and_no_others(tmp_path):
+    """The default form: R' = (R + beta f_hat) / (1 + beta) at every queried step, f_hat = lo + f (hi - lo)
+    (the affine map onto the rollout's return range); the targets of the other steps are untouched."""
+    args, cb, seen = _first_rollout_targets(tmp_path, critic="sim-noisy", every_m=3, beta0=2.0)
     before, after = seen["before"], seen["after"]
     beta = linear_beta(args)(seen["progress"])
     assert beta > 1.0
     lo, hi = np.percentile(before, 5), np.percentile(before, 95)  # the first rollout: no running average yet
     assert cb.history[0]["beta"] == pytest.approx(beta)
     queried = np.zeros(before.shape[0], bool)
-    for pos, f in seen["pending"]:
+    for pos, res in seen["pending"]:
+        f = res.values.astype(np.float64)
         np.testing.assert_allclose(after[pos], (before[pos] + beta * (lo + f * (hi - lo))) / (1 + beta), rtol=1e-6, atol=1e-6)
         queried[pos] = True
     assert queried.sum() == 128 // 3  # steps 3, 6, ..., 126 of the first rollout
@@ -360,34 +369,8 @@ def test_feedback_mask_keeps_parsed_answers_and_never_a_failed_request():
 def test_skipped_answers_leave_their_value_targets_alone(tmp_path):
     """--invalid-feedback skip: the targets of states whose answer did not parse are PPO's own; the
     others are shaped as usual. sim-poor answers 10 % of the states with non-numeric text."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    from vias.training import vias_ppo
-    from vias.training.ppo_ned import train as ppo_train
-
-    seen = {}
-
-    class Probe(BaseCallback):
-        def __init__(self, key):
-            super().__init__()
-            self.key = key
-
-        def _on_step(self):
-            return True
-
-        def _on_rollout_end(self):
-            if self.key not in seen:
-                seen[self.key] = self.model.rollout_buffer.returns.copy()
-                if self.key == "after":
-                    seen["pending"] = [(pos, np.array([p.parsed for p in res.provenance])) for pos, res, _, _ in cb.pending]
-
-    args = Args(task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
-                progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-poor", every_m=1, beta0=2.0, rerun=False,
-                invalid_feedback="skip")
-    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
-    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
-    ppo_train(args, algo_name="vias_ppo", callbacks=[Probe("before"), cb, Probe("after")])
-    parsed = np.stack([m for _, m in seen["pending"]])
+    _, _, seen = _first_rollout_targets(tmp_path, critic="sim-poor", every_m=1, beta0=2.0, invalid_feedback="skip")
+    parsed = np.stack([[p.parsed for p in res.provenance] for _, res in seen["pending"]])
     assert [pos for pos, _ in seen["pending"]] == list(range(128))
     assert 5 <= (~parsed).sum() <= 60  # some answers did not parse (about 10 % of 256)
     before, after = seen["before"], seen["after"]
