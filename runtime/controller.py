@@ -173,8 +173,8 @@ class ArmController:
         return tg.q, tg.qd, tg.qdd
 
     def _checked(self, traj: TrajectoryStep, sent: tuple, tick: int, t: float, faults: list[FaultEvent]) -> TrajectoryStep:
-        """The safety check on a set-point about to be sent. A Ruckig refusal is recorded. A set-point
-        outside the joint or velocity limits is recorded and never sent: the generator goes back to
+        """The safety check on a set-point about to be sent. A Ruckig refusal, or a set-point outside
+        the joint or velocity limits, is recorded and nothing of it is sent: the generator goes back to
         the state last sent (``sent``) and plans a jerk-limited stop from there; should that stop's
         first set-point fail the check too, the last set-point is repeated and the generator restarts
         at rest on it: a dead stop, which breaks the acceleration and jerk limits to stay on a checked
@@ -182,17 +182,19 @@ class ArmController:
         Never a stop planned from the state that produced the bad set-point: that
         carries its motion on (measured before this was fixed: with the check's velocity limit cut
         1000x, the "held" arm kept moving 5, 20, 35, 61 mrad over four ticks)."""
-        if not traj.ok:
-            faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
         q_prev = sent[0]
-        kind, detail = self._limit_fault(traj.q, q_prev)
-        if kind is None:
-            return traj
-        faults.append(self.faults.record(tick, t, kind, detail))
+        if traj.ok:
+            kind, detail = self._limit_fault(traj.q, q_prev)
+            if kind is None:
+                return traj
+            faults.append(self.faults.record(tick, t, kind, detail))
+        else:  # a refusal, like a rejected set-point, is followed by a stop planned from the state last sent
+            faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the input"))
         self.tg.restore(*sent)
         stop = self.tg.step(q_prev)
         if not stop.ok:
-            faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the stop after a limit fault"))
+            if traj.ok:  # a refusal of the stop after a refused input is the same fault again
+                faults.append(self.faults.record(tick, t, "trajectory", "Ruckig rejected the stop after a limit fault"))
         elif self._limit_fault(stop.q, q_prev)[0] is None:
             return stop
         speed = float(np.max(np.abs(sent[1])))

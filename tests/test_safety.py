@@ -132,6 +132,45 @@ def test_a_ruckig_refusal_is_a_fault_on_every_path(path):
     np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
 
 
+def _moving_mock_cell(ticks=8):
+    cell = mock_cell()
+    for _ in range(ticks):
+        cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    assert np.abs(cell.ctrl.tg.qd).max() > 0.05
+    return cell
+
+
+def test_a_ruckig_refusal_while_moving_is_followed_by_a_smooth_stop():
+    """Refused while moving at speed: the stop is planned from the state last sent (the arm used to
+    stop dead in one tick, 0.66 rad/s to 0 in 40 ms, recorded only as "trajectory")."""
+    cell = _moving_mock_cell()
+    q_sent, qd_sent = np.array(cell.ctrl.tg.q), np.array(cell.ctrl.tg.qd)
+    real = cell.ctrl.tg.otg
+
+    class RefuseOnce:  # refuses the motion, plans the stop
+        calls = 0
+
+        def update(self, inp, out):
+            RefuseOnce.calls += 1
+            return _RefusingRuckig().update(inp, out) if RefuseOnce.calls == 1 else real.update(inp, out)
+
+    cell.ctrl.tg.otg = RefuseOnce()
+    r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    assert [f.kind for f in r.tick.faults] == ["trajectory"]
+    dt, a_max = cell.ctrl.ctrl_dt, np.array(cell.profile.limits.joint_acc)
+    assert np.all(np.abs(r.tick.traj.qd - qd_sent) <= a_max * dt * (1 + 1e-6))  # decelerating within the limit
+    assert np.abs(r.tick.command.joint_pos - q_sent).max() > 0  # still moving, slower: not a dead stop
+
+
+def test_a_ruckig_refusal_while_moving_with_no_stop_possible_is_a_dead_stop_fault():
+    cell = _moving_mock_cell()
+    q_sent = np.array(cell.ctrl.tg.q)
+    cell.ctrl.tg.otg = _RefusingRuckig()  # the stop is refused too
+    r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    assert [f.kind for f in r.tick.faults] == ["trajectory", "dead_stop"]
+    np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
+
+
 def test_a_rejected_setpoint_while_moving_is_followed_by_a_smooth_stop():
     """Moving at speed when a set-point is rejected: the stop is planned from the state last sent,
     so the command keeps within the acceleration limit instead of stopping dead in one tick."""
