@@ -391,3 +391,70 @@ def test_a_missing_driver_library_is_one_clear_error(monkeypatch):
     monkeypatch.delitem(sys.modules, "vias.runtime.backends.can_drives", raising=False)
     with pytest.raises(BackendError, match=r"backend 'can' needs the Python module 'can', which is not installed"):
         make_backend(load_profile("ned_can_sim"))
+
+
+def test_a_drive_entering_operational_holds_where_it_is_not_at_a_stale_target():
+    """A target latched in one session (sent, never synced) must not move the arm after the next
+    activation: the drive takes its actual position as its target when it is enabled."""
+    b = make_backend(can_profile())
+    b.connect()
+    try:
+        b.activate(0)
+        q0 = b.read(0.0, 0.04).joint_pos
+        b.write(0.04, 0.04, JointCommand(q0 + 0.3, 0.0))  # latched by the drives, no SYNC follows
+        b.deactivate()
+        b.activate(0)
+        q1 = b.read(0.08, 0.04).joint_pos  # the first SYNC after the activation
+        assert np.max(np.abs(q1 - q0)) < 5e-3  # it used to move toward the stale target: ~0.04 rad in one period
+    finally:
+        b.disconnect()
+
+
+def test_a_failed_activation_takes_the_enabled_drives_back_out_of_operational():
+    b = make_backend(can_profile())
+    b.connect()
+    try:
+        peer = b.peer
+        real_nmt = peer._nmt
+
+        def deaf_node_3(n, command):  # node 3 never switches on, so its heartbeat never says OPERATIONAL
+            if not (n == 3 and command == w.NMT_START):
+                real_nmt(n, command)
+
+        peer._nmt = deaf_node_3
+        with pytest.raises(BackendError, match="OPERATIONAL"):
+            b.activate(0)
+        assert not b.is_active
+        assert set(peer.state.values()) == {w.STATE_PRE_OPERATIONAL}  # the other six were left OPERATIONAL before
+    finally:
+        b.disconnect()
+    assert not b.is_connected and not peer._thread.is_alive()
+
+
+def test_a_command_that_does_not_fit_the_wire_sends_nothing(drives):
+    bus = sniffer(drives)
+    try:
+        q = drives.read(0.0, 0.04).joint_pos
+        drain(bus)
+        with pytest.raises(BackendError, match="command not sent"):
+            drives.write(0.04, 0.04, JointCommand(q, float("nan")))
+        assert drain(bus) == []  # no drive got a new target while another kept its old one
+    finally:
+        bus.shutdown()
+    with pytest.raises(w.WireError):
+        w.to_wire(float("inf"))
+
+
+def test_disconnect_closes_the_link_even_if_deactivating_is_interrupted():
+    b = make_backend(can_profile())
+    b.connect()
+    b.activate(0)
+    peer = b.peer
+
+    def interrupted():
+        raise KeyboardInterrupt  # e.g. a second Ctrl-C while waiting for the heartbeats
+
+    b._deactivate = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        b.disconnect()
+    assert not b.is_connected and not b.is_active and b.bus is None and not peer._thread.is_alive()

@@ -107,7 +107,15 @@ class Backend(abc.ABC):
 
     def activate(self, seed: int | None = None) -> None:
         self._require(connected=True)
-        self._activate(seed)
+        try:
+            self._activate(seed)
+        except BaseException:
+            # some drives may have been enabled before the failure: take them all back, best effort
+            try:
+                self._deactivate()
+            except Exception:  # noqa: BLE001 - the activation's own error is the one to report
+                pass
+            raise
         self._active = True
         self._activations += 1
 
@@ -121,16 +129,23 @@ class Backend(abc.ABC):
         return self._write(t, dt, command)
 
     def deactivate(self) -> None:
-        if self._active:
-            self._deactivate()
-        self._active = False
+        try:
+            if self._active:
+                self._deactivate()
+        finally:
+            self._active = False
 
     def disconnect(self) -> None:
-        if self._active:
-            self.deactivate()
-        if self._connected:
-            self._disconnect()
-        self._connected = False
+        """Deactivate if active, then close the link, even if deactivating failed or was interrupted."""
+        try:
+            if self._active:
+                self.deactivate()
+        finally:
+            try:
+                if self._connected:
+                    self._disconnect()
+            finally:
+                self._connected = False
 
     def _require(self, connected: bool = False, active: bool = False) -> None:
         if connected and not self._connected:

@@ -271,7 +271,10 @@ class CanDrives(Backend):
         self._check_fault()
         q = np.minimum(np.maximum(np.asarray(command.joint_pos, float), self.arm_range[:, 0]), self.arm_range[:, 1])
         g = float(min(max(float(command.gripper), self.finger_range[0]), self.finger_range[1]))
-        for i, n in enumerate(o.joint_nodes):
-            self._send(*w.rpdo1(n, float(q[i])))
-        self._send(*w.rpdo1(o.gripper_node, g))
+        try:  # every frame encoded before any is sent: all drives get the new targets, or none does
+            frames = [w.rpdo1(n, float(q[i])) for i, n in enumerate(o.joint_nodes)] + [w.rpdo1(o.gripper_node, g)]
+        except w.WireError as e:
+            raise BackendError(f"CAN {self.where}: command not sent, {e}") from None
+        for frame in frames:
+            self._send(*frame)
         return JointCommand(np.array([w.quantize(x) for x in q]), w.quantize(g))  # what the drives received

@@ -166,6 +166,9 @@ class SimulatedDriveChain:
 
     def _nmt(self, n: int, command: int) -> None:
         if command == w.NMT_START:
+            if self.state[n] != w.STATE_OPERATIONAL:  # enabled, a drive holds where it is (see can_wire)
+                measured = self.plant._measured_command()
+                self.target[n] = float(measured.gripper if n == self.gripper_node else measured.joint_pos[self.joint_nodes.index(n)])
             self.state[n] = w.STATE_OPERATIONAL
         elif command == w.NMT_STOP:
             self.state[n] = w.STATE_STOPPED

@@ -16,6 +16,9 @@ answers it in tests and in the loopback profile (:mod:`.can_sim_drives`). Frames
 Units on the wire: arm joints in micro-radians (and micro-radians per second), the gripper node in
 micrometres of finger opening. Synchronous semantics, as CiA 402 CSP: a drive latches the last
 RPDO1 it received and, on each SYNC, moves toward it over the next period and answers with TPDO1.
+A drive entering OPERATIONAL takes its actual position as its target, as a CiA 402 drive sets its
+position demand to the actual position when operation is enabled: the first SYNC after an
+activation holds the arm where it is, whatever target an earlier session or power-up left.
 The master sends its loop time as a TIME frame before each SYNC. Real drives need not use it;
 the simulated drives advance their plant to it (so a SYNC that only samples, at the same loop time,
 moves nothing). The mapping (which PDO carries what) is this project's fixed mapping, not read by SDO: the drives
@@ -24,11 +27,13 @@ are configured to it, which is how a small fixed-topology arm is usually run.
 Not implemented (prerequisites for real drives, configured on them beforehand): SDO access; the
 CiA 402 power state machine (shutdown -> switch on -> enable operation, and a statusword in a
 TPDO; RPDO1 always carries controlword 0x000F) and the mode of operation (0x6060 = 8, CSP); the
-drives' PDO mapping, heartbeat on every NMT state change, and the SYNC counter (0x1019 = 240).
+drives' PDO mapping, heartbeat on every NMT state change, the SYNC counter (0x1019 = 240), and
+holding the actual position on entering OPERATIONAL (above).
 """
 
 from __future__ import annotations
 
+import math
 import struct
 
 NMT_ID = 0x000
@@ -76,7 +81,10 @@ class WireError(ValueError):
 
 
 def to_wire(x: float) -> int:
-    """SI value -> int32 wire units (rounded to nearest); raises if it does not fit."""
+    """SI value -> int32 wire units (rounded to nearest); raises WireError if it does not fit (NaN
+    and inf included)."""
+    if not math.isfinite(x):
+        raise WireError(f"value {x} does not fit the int32 wire field")
     v = int(round(x * SCALE))
     if not _I32[0] <= v <= _I32[1]:
         raise WireError(f"value {x} does not fit the int32 wire field")
