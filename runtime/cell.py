@@ -15,7 +15,7 @@ import pinocchio as pin
 
 from .backends import make_backend
 from .backends.base import Backend, BackendError, JointCommand, RobotState
-from .config import Profile
+from .config import Profile, ProfileError
 from .controller import ArmController, Stopwatch, TickOutput
 from .kinematics import ArmKinematics
 from .tasks import ned
@@ -34,6 +34,7 @@ class StepResult:
     failed: bool
     state: RobotState
     tick: TickOutput
+    applied: JointCommand  # what the backend applied (after its clipping and, on a bus, the wire's rounding)
 
 
 class NedCell:
@@ -55,13 +56,15 @@ class NedCell:
         oMdes = pin.SE3(self.ctrl.tcp_rotation_for(HOME_TCP), HOME_TCP)
         res = self.kin.solve(oMdes, HOME_SEED, max_iters=500, eps_pos=1e-6, eps_rot=1e-5)
         if not res.success:
-            raise RuntimeError(f"home pose unreachable: residual {res.pos_err:.2e} m, {res.rot_err:.2e} rad")
+            raise ProfileError(f"{self.profile.path or self.profile.name}: the arm model {self.profile.robot.kinematics} cannot reach "
+                               f"the home pose {HOME_TCP.tolist()} (IK residual {res.pos_err:.2e} m, {res.rot_err:.2e} rad)")
         return res.q
 
     def solve_tcp(self, p: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
         res = self.kin.solve(pin.SE3(self.ctrl.tcp_rotation_for(p), p), q_seed, max_iters=300, eps_pos=1e-6, eps_rot=1e-5)
         if not res.success:
-            raise RuntimeError(f"initial TCP position {p} unreachable (residual {res.pos_err:.2e} m)")
+            raise ProfileError(f"{self.profile.path or self.profile.name}: the arm model {self.profile.robot.kinematics} cannot reach "
+                               f"the initial TCP position {p.tolist()} (IK residual {res.pos_err:.2e} m)")
         return res.q
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -190,11 +193,11 @@ class NedCell:
         return self._advance(self.ctrl.hold_tick(self.state, self.t))
 
     def _advance(self, out: TickOutput) -> StepResult:
-        self.backend.write(self.t, self.ctrl_dt, out.command)
+        applied = self.backend.write(self.t, self.ctrl_dt, out.command)
         self.sw.lap("physics")
         self.t += self.ctrl_dt
         self.state = self.backend.read(self.t, self.ctrl_dt)
         obs = self.observe(self.state)
         success, failed, reward = ned.TASKS[self.task].evaluate(obs)
         self.sw.lap("task")
-        return StepResult(obs, reward, success, failed, self.state, out)
+        return StepResult(obs, reward, success, failed, self.state, out, applied)

@@ -43,6 +43,10 @@ def main(argv: list[str] | None = None) -> int:
     from .policy import PolicyError
 
     try:
+        if args.seed is not None and args.seed < 0:
+            raise ProfileError(f"--seed must be >= 0, got {args.seed}")
+        if args.episodes is not None and args.episodes < 1:
+            raise ProfileError(f"--episodes must be at least 1, got {args.episodes}")
         profile = load_profile(args.profile)
         seed = profile.task.seed if args.seed is None else args.seed
         rrd = None

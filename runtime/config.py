@@ -172,7 +172,7 @@ def _build(cls: type, data: dict, prefix: str, src: str) -> Any:
     unknown = sorted(set(data) - set(declared))
     if unknown:
         where = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
-        raise ProfileError(f"{src}: unknown field '{where}' (allowed: {', '.join(declared)})")
+        raise ProfileError(f"{src}: unknown field '{where}' (allowed: {', '.join(declared) or 'none'})")
     kwargs = {}
     for name, f in declared.items():
         where = f"{prefix}.{name}" if prefix else name
@@ -240,9 +240,17 @@ def _semantic_checks(p: Profile, src: str) -> None:
         raise ProfileError(f"{src}: field 'ik.damping' must be positive")
     if ik.max_iters < 1 or ik.eps_pos <= 0 or ik.eps_rot <= 0 or ik.step <= 0 or ik.rot_weight < 0:
         raise ProfileError(f"{src}: field 'ik' needs max_iters >= 1, positive eps_pos, eps_rot and step, and rot_weight >= 0")
+    if not p.task.sequence:
+        raise ProfileError(f"{src}: field 'task.sequence' is empty (list the skills to run, e.g. [\"grab\", \"put\"])")
     for t in p.task.sequence:
         if t not in ("grab", "put"):
             raise ProfileError(f"{src}: field 'task.sequence' has unknown task {t!r} (known: grab, put)")
+    if p.task.seed < 0:
+        raise ProfileError(f"{src}: field 'task.seed' must be >= 0, got {p.task.seed!r}")
+    for name in ("scene", "kinematics"):
+        f = p.resolve(getattr(p.robot, name))
+        if not f.is_file():
+            raise ProfileError(f"{src}: field 'robot.{name}': file not found: {f}")
 
 
 def resolve_profile_path(name_or_path: str) -> Path:

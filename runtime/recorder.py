@@ -1,6 +1,6 @@
 """Rerun logging of a runtime run: everything, on ``tick`` and ``sim_time`` timelines.
 
-Per-tick scalars (joint positions/velocities/commands, TCP and target, policy observation and
+Per-tick scalars (joint positions/velocities, the commands as the backend applied them, TCP and target, policy observation and
 action, IK and trajectory figures) are buffered and sent as columns every ``flush_ticks`` ticks:
 one ``send_columns`` call per entity instead of dozens of ``log`` calls per tick. Camera images,
 the 3-D scene (TCP, target, block, planned TCP path) are rate-limited to ``camera_hz``. Faults
@@ -122,9 +122,9 @@ class RunRecorder:
         o = _OFF
         row[o["joints/position"]] = res.state.joint_pos
         row[o["joints/velocity"]] = res.state.joint_vel
-        row[o["joints/command"]] = out.command.joint_pos
+        row[o["joints/command"]] = res.applied.joint_pos  # as applied: after the backend's clip and rounding
         row[o["gripper/opening"]] = res.state.gripper
-        row[o["gripper/command"]] = out.command.gripper
+        row[o["gripper/command"]] = res.applied.gripper
         row[o["tcp/position"]] = out.tcp_now
         row[o["tcp/target"]] = out.tcp_target
         row[o["policy/observation"]] = obs

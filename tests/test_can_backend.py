@@ -209,7 +209,7 @@ def test_emcy_no_error_error_frames_and_bad_frames(drives):
 def test_no_drives_on_the_bus_is_one_clear_line(tmp_path):
     prof = tmp_path / "can_hw.toml"
     prof.write_text('extends = "ned_can_sim"\n[backend.options]\ndrives = "hardware"\nperception = "static"\n'
-                    'channel = "vias-test-nobody"\nboot_timeout_ms = 100.0\n')
+                    'channel = "vias-test-nobody"\nboot_timeout_ms = 100.0\n[task]\nstart = "home"\n')
     r = subprocess.run([sys.executable, "-m", "vias.runtime.cli", "--profile", str(prof), "--no-log"],
                        capture_output=True, text=True, timeout=300, cwd=REPO_ROOT)
     assert r.returncode == 2
@@ -261,6 +261,11 @@ def test_runtime_over_can_is_paced_deterministic_and_does_what_the_twin_does(tmp
         tb, vb = read_scalars(tmp_path / "b.rrd", e)
         np.testing.assert_array_equal(ta, tb)
         np.testing.assert_array_equal(va, vb)  # lockstep drives: bit-identical through the bus
+    # the command logged is the one the drives received: whole micro-radians after the wire's rounding
+    _, cmd = read_scalars(tmp_path / "a.rrd", "joints/command")
+    np.testing.assert_array_equal(cmd, np.round(cmd * 1e6) / 1e6)
+    _, twin_cmd = read_scalars(tmp_path / "twin.rrd", "joints/command")
+    assert np.any(twin_cmd != np.round(twin_cmd * 1e6) / 1e6)  # the twin applies set-points unrounded
     # the same skills, with the same outcomes, as on the twin. Not the same tick counts: the wire
     # rounds joints to micro-units, and contact amplifies that (measured 17 Dec: 3e-4 rad apart by
     # the end of Grab; Put took 66 ticks over the bus, 68 on the twin; the twin alone, its readings
@@ -298,21 +303,26 @@ def test_a_drive_lost_mid_run_stops_the_loop_and_keeps_the_log(tmp_path, monkeyp
 
 
 def test_real_drives_cannot_reset_the_scene_and_say_so(tmp_path):
-    """Drives already running on the bus (here the simulated chain, started on its own, as powered
-    drives would be) with drives = "hardware": the backend finds them, but a hardware cell has no
-    software scene reset, so the episode stops with one clear line instead of a traceback."""
+    """drives = "hardware" with start = "reset" is refused with the profile, before any bus is opened.
+    Should a cell still be asked for a scene reset, drives already running on the bus (here the
+    simulated chain, started on its own, as powered drives would be) are found, but a hardware cell
+    has no software scene reset: one clear line instead of a traceback, the drives left disabled."""
     from vias.runtime.backends.can_sim_drives import SimulatedDriveChain
-    from vias.runtime.loop import run
+    from vias.runtime.cell import NedCell
 
-    prof = can_profile(drives="hardware", perception="static")
+    with pytest.raises(ProfileError, match="'task.start' = 'reset' needs drives = 'simulated'"):
+        make_backend(can_profile(drives="hardware", perception="static"))
+    prof = _homing_profile(can_profile(drives="hardware", perception="static"))
     chain = SimulatedDriveChain(prof, interface="virtual", channel=prof.backend.options["channel"],
                                 joint_nodes=[1, 2, 3, 4, 5, 6], gripper_node=7, period=0.04)
     chain.start()
     try:
-        b = make_backend(prof)
-        assert not hasattr(b, "set_scene")  # only the simulated chain offers a scene reset
+        cell = NedCell(prof)
+        assert not hasattr(cell.backend, "set_scene")  # only the simulated chain offers a scene reset
+        cell.open(0)
         with pytest.raises(BackendError, match="cannot reset the scene to a task state"):
-            run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "hw.rrd"))
+            cell.reset("grab", np.random.default_rng(0))
+        cell.close()
         assert chain.state == {n: w.STATE_PRE_OPERATIONAL for n in range(1, 8)}  # left disabled
     finally:
         chain.close()

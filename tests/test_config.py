@@ -51,12 +51,21 @@ def test_ned_sim_loads_by_name_and_by_path():
         (lambda s: s.replace("camera_hz = 1.0", "camera_hz = -1.0"), "logging.camera_hz"),
         (lambda s: s.replace('rrd_path = "runs/{profile}_seed{seed}.rrd"', 'rrd_path = "runs/{name}.rrd"'), "logging.rrd_path"),
         (lambda s: s.replace('rrd_path = "runs/{profile}_seed{seed}.rrd"', 'rrd_path = "runs/{seed.x}.rrd"'), "logging.rrd_path"),
+        # found by a review: these ended in a traceback after the backend had been started, or ran nothing
+        (lambda s: s.replace('sequence = ["grab", "put"]', "sequence = []"), "task.sequence"),
+        (lambda s: s.replace("seed = 0", "seed = -1", 1), "task.seed"),
+        (lambda s: s.replace('kinematics = "models/ned/ned2.xml"', 'kinematics = "models/ned/nope.xml"'), "robot.kinematics"),
+        (lambda s: s.replace('scene = "models/ned/scene.xml"', 'scene = "models/ned/nope.xml"'), "robot.scene"),
+        (lambda s: s.replace('type = "mujoco"', 'type = "mujoco"\noptions = { channel = "can0" }'), "backend.options.channel"),
+        (lambda s: s.replace('type = "mujoco"', 'type = "mirror_mock"\noptions = { block = [0.2, 0.0] }'), "backend.options.block"),
     ],
 )
 def test_bad_field_gives_one_line_naming_file_and_field(tmp_path, edit, field):
+    from vias.runtime.backends import make_backend
+
     path = write(tmp_path, edit(base_text()))
     with pytest.raises(ProfileError) as e:
-        load_profile(path)
+        make_backend(load_profile(path))  # a backend's options are its own table, checked when it is made
     msg = str(e.value)
     assert "\n" not in msg
     assert msg.startswith(path)

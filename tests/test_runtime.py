@@ -240,6 +240,9 @@ def test_mirror_mock_profile_runs_the_whole_pipeline(tiny_profile, tmp_path):
         (["--profile", "BAD"], "unknown field 'rates.ctrl_hz'"),
         (["--profile", "MISSING_POLICY"], "policy file not found"),
         (["--profile", "WRONG_POLICY"], "policy is for task 'put', expected 'grab'"),
+        (["--profile", "TINY", "--seed", "-1"], "--seed must be >= 0, got -1"),  # a traceback after activation before
+        (["--profile", "TINY", "--episodes", "0"], "--episodes must be at least 1, got 0"),
+        (["--profile", "UNREACHABLE_HOME"], "cannot reach the home pose"),
     ],
 )
 def test_bad_input_gives_one_clear_line(args, needle, tmp_path, tiny_profile):
@@ -255,6 +258,17 @@ def test_bad_input_gives_one_clear_line(args, needle, tmp_path, tiny_profile):
     elif args[1] == "WRONG_POLICY":
         p = tmp_path / "wrong.toml"
         p.write_text(text.replace(str(tiny_profile.parent / "grab.onnx"), str(tiny_profile.parent / "put.onnx")))
+        args = ["--profile", str(p)]
+    elif args[1] == "TINY":
+        args = ["--profile", str(tiny_profile), *args[2:]]
+    elif args[1] == "UNREACHABLE_HOME":  # an arm model that cannot reach the home pose: every link 1/10 as long
+        import re
+
+        model = (REPO_ROOT / "models/ned/ned2.xml").read_text()
+        small = re.sub(r'pos="([^"]+)"', lambda m: 'pos="' + " ".join(f"{0.1 * float(v):g}" for v in m.group(1).split()) + '"', model)
+        (tmp_path / "small.xml").write_text(small)
+        p = tmp_path / "small.toml"
+        p.write_text(text.replace('kinematics = "models/ned/ned2.xml"', f'kinematics = "{tmp_path / "small.xml"}"'))
         args = ["--profile", str(p)]
     r = cli(*args, "--no-log", "--quiet")
     assert r.returncode == 2

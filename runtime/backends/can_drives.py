@@ -73,6 +73,8 @@ def parse_options(profile) -> CanOptions:
         raise ProfileError(f"{src}: field 'backend.options.perception' must be one of {', '.join(PERCEPTION)}, got {o.perception!r}")
     if o.perception == "simulated" and o.drives != "simulated":
         raise ProfileError(f"{src}: field 'backend.options.perception' = 'simulated' needs drives = 'simulated'")
+    if o.drives == "hardware" and profile.task.start == "reset":
+        raise ProfileError(f"{src}: field 'task.start' = 'reset' needs drives = 'simulated' (real drives cannot reset the scene; use start = 'home')")
     if o.sync_timeout_ms <= 0 or o.boot_timeout_ms <= 0:
         raise ProfileError(f"{src}: field 'backend.options.sync_timeout_ms'/'boot_timeout_ms' must be positive")
     ms = profile.rates.ctrl_dt * 1000.0

@@ -23,6 +23,7 @@ SYNC on (a drive dropping off the bus mid-run; 0 = from the start).
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import can
@@ -50,7 +51,8 @@ class SimulatedDriveChain:
     ) -> None:
         self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
         try:
-            self.plant = MujocoTwin(profile)
+            # the plant is a twin of its own: the profile's backend table is the CAN master's, not the twin's
+            self.plant = MujocoTwin(dataclasses.replace(profile, backend=dataclasses.replace(profile.backend, type="mujoco", options={})))
             self.plant.connect()
             self.plant.activate(None)
         except BaseException:

@@ -8,7 +8,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from dataclasses import dataclass, field
+
+from ..config import ProfileError, parse_table
 from .base import Backend, JointCommand, RobotState
+
+
+@dataclass(frozen=True)
+class MockOptions:
+    """``[backend.options]`` of the mirror mock: the object positions it reports (it has no scene)."""
+
+    block: list[float] = field(default_factory=lambda: [0.25, 0.0, 0.0125])
+    place_point: list[float] = field(default_factory=lambda: [0.22, 0.15, 0.0])
 
 # Published Ned2 joint limits [rad] (see models/ned/); the mock has no model file to read them from.
 NED2_LIMITS_DEG = np.array(
@@ -20,14 +31,18 @@ class MirrorMock(Backend):
     name = "mirror_mock"
     simulated = True
 
+    def __init__(self, profile) -> None:
+        super().__init__(profile)
+        src = profile.path or profile.name
+        self.opts = parse_table(MockOptions, dict(profile.backend.options), "backend.options", src)
+        for name in ("block", "place_point"):
+            if len(getattr(self.opts, name)) != 3:
+                raise ProfileError(f"{src}: field 'backend.options.{name}' must list 3 numbers (x, y, z)")
+
     def _connect(self) -> None:
         self.arm_range = np.deg2rad(NED2_LIMITS_DEG)
         self.finger_range = np.array([0.0, 0.02])
-        opts = self.profile.backend.options
-        self._objects = {
-            "block": np.asarray(opts.get("block", [0.25, 0.0, 0.0125]), float),
-            "place_point": np.asarray(opts.get("place_point", [0.22, 0.15, 0.0]), float),
-        }
+        self._objects = {"block": np.asarray(self.opts.block, float), "place_point": np.asarray(self.opts.place_point, float)}
 
     def _activate(self, seed: int | None) -> None:
         self._q = np.zeros(6)

@@ -7,10 +7,18 @@ set-point linearly from the previous command to the new one, so a 25 Hz command 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
+from ..config import parse_table
 from .base import Backend, BackendError, JointCommand, RobotState
+
+
+@dataclass(frozen=True)
+class TwinOptions:
+    """``[backend.options]`` of the MuJoCo twin: none (the scene and rates come from the profile)."""
 
 ARM_JOINTS = tuple(f"joint_{i}" for i in range(1, 7))
 FINGER_JOINTS = ("finger_left", "finger_right")
@@ -38,6 +46,8 @@ class MujocoTwin(Backend):
 
     def __init__(self, profile) -> None:
         super().__init__(profile)
+        # the twin takes no options: a typo (or a table inherited from another backend) is an error, not ignored
+        parse_table(TwinOptions, dict(profile.backend.options), "backend.options", profile.path or profile.name)
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self._renderer = None
