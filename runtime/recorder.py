@@ -44,6 +44,7 @@ TICK_STREAMS: tuple[tuple[str, int], ...] = (
     ("ik/iterations", 1),
     ("trajectory/setpoint_velocity", 6),
     ("trajectory/time_to_target", 1),
+    ("safety/workspace_clamped", 1),  # 1 where the policy's TCP target was clamped into the workspace box
 )
 
 
@@ -134,6 +135,7 @@ class RunRecorder:
         row[o["policy/action"]] = (a if np.isfinite(a).all() else np.nan_to_num(a, nan=np.nan)) if a.shape == (ACTION_DIM,) else np.nan
         row[o["policy/reward"]] = res.reward
         row[o["task/index"]] = task_index
+        row[o["safety/workspace_clamped"]] = float(out.workspace_clamped)
         row[o["block/position"]] = res.state.objects["block"]
         if out.ik is not None:
             row[o["ik/residual_mm"]] = out.ik.pos_err * 1e3

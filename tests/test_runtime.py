@@ -376,3 +376,27 @@ def test_a_stale_planned_path_is_cleared_in_the_log(tiny_profile, tmp_path):
     columns = [f.name for c in RrdReader(str(tmp_path / "p.rrd")).stream() if c.entity_path == "/world/planned_tcp_path"
                for f in c.to_record_batch().schema]
     assert any("LineStrips3D" in n for n in columns) and any("Clear" in n for n in columns), columns
+
+
+def test_a_target_clamped_into_the_workspace_is_logged_tick_by_tick(tmp_path):
+    """Pushing out of the workspace box along +x: the clamp is on the log, 0 before it bites, 1 after."""
+    from vias.runtime.cell import NedCell
+    from vias.runtime.recorder import RunRecorder
+
+    cell = NedCell(load_profile("ned_sim"))
+    cell.open(0)
+    obs = cell.reset("grab", np.random.default_rng(0))
+    rec = RunRecorder(tmp_path / "w.rrd", recording_id="w", flush_ticks=4)
+    up = np.array([1.0, 0.0, 0.0, 1.0], np.float32)
+    clamped = []
+    for tick in range(40):
+        res = cell.step(up)
+        rec.log_tick(tick, cell.t, obs, up, res, 0)
+        clamped.append(res.tick.workspace_clamped)
+        obs = res.obs
+    rec.close()
+    cell.close()
+    assert not clamped[0] and clamped[-1]  # from x = 0.25 m at the start to the box's edge at 0.36 m
+    ticks, vals = read_scalars(tmp_path / "w.rrd", "safety/workspace_clamped")
+    assert list(ticks) == list(range(40))
+    np.testing.assert_array_equal(vals.ravel(), np.array(clamped, float))
