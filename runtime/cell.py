@@ -166,20 +166,20 @@ class NedCell:
     def begin(self, task: str) -> np.ndarray:
         """Start ``task`` from whatever state the cell is in (e.g. Put right after Grab). The
         controller carries on from what it last sent: the same set-point, velocity and gripper
-        command, so the hand-over neither moves the arm nor eases the grip. Only a controller that
-        has sent nothing yet starts from the measured state."""
+        command, so the hand-over neither moves the arm nor eases the grip. Only after an activation
+        of the drives does it start from the measured state."""
         self.task = task
         self.state = self.backend.read(self.t, self.ctrl_dt)
         self._engage()
         return self.observe(self.state)
 
     def _engage(self) -> None:
-        # drives activated since the controller last sent anything (by open() or on the backend
-        # directly) hold what they read, not that command: the controller assumes nothing it sent
+        """Before a task or homing: the controller carries on from what it last sent, unless the
+        drives were activated since (by open() or on the backend directly). Those hold what they
+        read, not that command, so the controller starts at rest at the measured state."""
         if self._engaged_on != self.backend.activations:
-            self.ctrl.engaged = False
-        self.ctrl.engage(self.state)
-        self._engaged_on = self.backend.activations
+            self.ctrl.reset(self.state, self.ctrl.tick)
+            self._engaged_on = self.backend.activations
 
     def observe(self, state: RobotState) -> np.ndarray:
         tcp, R = self.kin.tcp_pose(state.joint_pos)

@@ -91,7 +91,6 @@ class ArmController:
         self.gripper_closed = 0.0
         self.tick = 0
         self._gripper_cmd = self.gripper_open
-        self.engaged = False  # True once reset() has given the generator a set-point to start from
 
     def _tcp_axes(self) -> tuple[np.ndarray, np.ndarray]:
         """Which TCP-frame axes are the approach (from the tool flange to the TCP) and the heading.
@@ -123,13 +122,6 @@ class ArmController:
         self.tg.reset(state.joint_pos if setpoint is None else setpoint.joint_pos)
         self._gripper_cmd = float(state.gripper if setpoint is None else setpoint.gripper)
         self.tick = tick
-        self.engaged = True
-
-    def engage(self, state: RobotState) -> None:
-        """Before a task or homing: carry on from what was last sent, or, if nothing has been sent
-        since the drives were activated, start at rest at the measured state."""
-        if not self.engaged:
-            self.reset(state, self.tick)
 
     def tcp_rotation_for(self, p: np.ndarray) -> np.ndarray:
         """Gripper down, heading radially away from the base (the hot path: one small matmul)."""
