@@ -35,7 +35,7 @@ import numpy as np
 import tyro
 
 from .ned_domain import gamma_c_problem
-from .ppo_ned import write_json_atomic
+from .files import write_json_atomic
 from .vias_ppo import Args as VArgs
 from .vias_ppo import f_map_text, shaping_problem
 

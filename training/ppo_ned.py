@@ -34,6 +34,7 @@ from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
 from vias.runtime.tasks.env import NedSkillEnv, grab_policy_path
 
 from .export import export_ppo
+from .files import write_json_atomic
 
 
 @dataclass
@@ -205,15 +206,6 @@ def command_line() -> str:
 CODE_PATHS = ("runtime", "training", "hw_profiles", "models", ":(exclude)models/policies", "pyproject.toml", "setup.py")
 """What a trained network depends on. Not models/policies/: training writes its output there (and
 a Put trained from a Grab file records that file by hash)."""
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    """Write ``obj`` as JSON so that a reader (or a resumed job) sees the old file or the whole new
-    one, never a truncated file: to a temporary file beside it, then renamed over it."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=float))
-    tmp.replace(path)
 
 
 def code_version() -> str:

@@ -15,8 +15,9 @@ which is the minimiser over V of ``(R - V)^2 + beta * (f_hat - V)^2``: PPO's val
 has the same gradient direction as the shaped loss "TD + beta * (f - V)" of the paper, up to the
 constant factor (1 + beta). That holds state by state, so for the whole regression only when every
 state has feedback (``every_m = 1``, the default); with M > 1 the unqueried states keep weight 1
-against the queried states' 1 + beta in the shaped loss, but equal weight here. We chose the shaped *target* over a second loss term because it needs
-only the ``on_rollout_end`` callback hook, leaves SB3's loss, clipping and logging untouched, and
+against the queried states' 1 + beta in the shaped loss, but equal weight here.
+We chose the shaped *target* over a second loss term because it needs only the ``on_rollout_end``
+callback hook, leaves SB3's loss, clipping and logging untouched, and
 keeps the advantages (and so the policy gradient of this rollout) exactly PPO's: the critic acts
 on V, as the paper prescribes for GAE, and reaches the policy through better V in later rollouts.
 The regression over many states also averages the critic's per-state noise.
@@ -74,7 +75,8 @@ from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_c
 
 from .ned_domain import GAMMA_C, NedDomain, gamma_c_problem
 from .ppo_ned import Args as PPOArgs
-from .ppo_ned import train, write_json_atomic
+from .files import write_json_atomic
+from .ppo_ned import train
 
 
 @dataclass

@@ -6,9 +6,9 @@ without physics or hardware. Objects stay where the profile's task put them; not
 
 from __future__ import annotations
 
-import numpy as np
-
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from ..config import ProfileError, parse_table
 from .base import Backend, JointCommand, RobotState

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import json
 import random
 import time
 from dataclasses import asdict, dataclass
@@ -46,6 +45,7 @@ import torch
 import torch.nn.functional as F
 
 from vias.training.critic import CriticItem, CriticMode
+from vias.training.files import write_json_atomic
 from vias.training.household.domain import HouseholdDomain
 from vias.training.household.env import HouseholdEnv, Snapshot
 from vias.training.household.world import OK
@@ -499,8 +499,6 @@ def train(args: Args, critic=None, progress=None) -> dict:
             wr = csv.DictWriter(fh, fieldnames=list(curve[0]))
             wr.writeheader()
             wr.writerows(curve)
-        tmp = out / "result.json.tmp"
-        tmp.write_text(json.dumps(result, indent=1))
-        tmp.replace(out / "result.json")  # written last and atomically: its presence marks the run complete
+        write_json_atomic(out / "result.json", result, indent=1)  # last: its presence marks the run complete
     result["model"] = q_net
     return result
