@@ -415,7 +415,9 @@ def test_a_drive_entering_operational_holds_where_it_is_not_at_a_stale_target():
         b.deactivate()
         b.activate(0)
         q1 = b.read(0.08, 0.04).joint_pos  # the first SYNC after the activation
-        assert np.max(np.abs(q1 - q0)) < 5e-3  # it used to move toward the stale target: ~0.04 rad in one period
+        # it used to move toward the stale target: 0.240 rad in one period; now 4.1 mrad, the servo
+        # settling under gravity onto its new target (a throwaway probe of both versions, 17 Dec)
+        assert np.max(np.abs(q1 - q0)) < 5e-3
     finally:
         b.disconnect()
 
