@@ -28,7 +28,15 @@ def test_valid_values(text, value):
     ("", "non-numeric"), ("high", "non-numeric"), ("N/A", "non-numeric"), ("nan", "non-numeric"),
     ("inf", "non-numeric"), ("1.5", "out of range"), ("-0.1", "out of range"), ("70%", "out of range"),
     ("1e999", "out of range"), ("0.3 or maybe 0.6", "ambiguous"), ("between 0 and 1: 0.4", "ambiguous"),
-    ("gpt4 says yes", "non-numeric"),
+    ("gpt4 says yes", "not a plain number"),
+    # a number glued to other characters is refused, never read in part ("1.5x" is not 1, "0.85x" not 0)
+    ("1.5x", "not a plain number"), ("0.85x", "not a plain number"), ("0.9ish", "not a plain number"),
+    ("0.7pts", "not a plain number"), ("0.5e", "not a plain number"), ("A-1.0", "not a plain number"),
+    ("0.3-0.5", "not a plain number"), ("0.5..", "not a plain number"),
+    # a number after a Unicode minus or dash is not read without its sign
+    ("\u22120.3", "not a plain number"), ("\u20140.5", "not a plain number"),
+    # percentages however they are written
+    ("0.5\u00a0%", "percentage"), ("0.5\uff05", "percentage"), ("0.5 percent", "percentage"), ("0.5 per cent", "percentage"),
 ])
 def test_invalid_values(text, reason):
     p = parse_value(text)
@@ -60,7 +68,7 @@ def test_choice_examples():
     assert parse_choice("2", 3).index == 1
     assert parse_choice("2. grab plate (then put it on table 1)", 3).index == 1  # leading number wins
     assert parse_choice("I would pick action 3", 3).index == 2
-    for text, reason in [("grab plate", "non-numeric"), ("4", "outside"), ("0", "outside"), ("1.5", "not an action"),
+    for text, reason in [("grab plate", "non-numeric"), ("4", "outside"), ("0", "outside"), ("1.5", "not an action"), ("2x", "not a plain number"),
                          ("either 1 or 2", "ambiguous")]:
         c = parse_choice(text, 3)
         assert c.index is None and reason in c.reason
@@ -140,6 +148,19 @@ def test_a_parsed_value_is_a_number_written_in_the_answer(text):
        _NON_NUMERIC)
 def test_an_out_of_range_number_is_never_accepted(before, x, after):
     assert not parse_value(f"{before} {x!r} {after}").ok
+
+
+@SETTINGS
+@given(_NON_NUMERIC, st.floats(allow_nan=False, allow_infinity=False).filter(lambda x: not 0.0 <= x <= 1.0),
+       _NON_NUMERIC)
+def test_an_out_of_range_number_glued_to_text_is_never_accepted(before, x, after):
+    """No spaces around the number: the parser must not read a part of it ("1.5x" as 1)."""
+    assert not parse_value(f"{before}{x!r}{after}").ok
+
+
+def test_glued_numbers_in_a_batch_are_invalid_items():
+    out = parse_batch("1: 1.5x\n2: 0.9ish\n3: 0.4", 3)
+    assert [p.value for p in out] == [None, None, 0.4] and all("not a plain number" in p.reason for p in out[:2])
 
 
 @SETTINGS

@@ -2,20 +2,57 @@
 
 The paper's rule (III.A): keep numeric answers in [0, 1], discard anything non-numeric or out of
 range and substitute a fallback. The parser is deliberately strict: an answer with several
-numbers in it ("0.3, maybe 0.6") is ambiguous and discarded rather than guessed at, because a
-wrong value shapes training silently while a fallback is at least counted.
+numbers in it ("0.3, maybe 0.6") is ambiguous and discarded rather than guessed at, and so is
+one with a number glued to other characters ("1.5x", "0.3-0.5"), because a wrong value shapes
+training silently while a fallback is at least counted.
 """
 
 from __future__ import annotations
 
 import math
 import re
+import unicodedata
 from dataclasses import dataclass
 
-_NUMBER = re.compile(
-    r"(?<![0-9A-Za-z_.])[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?(?![0-9A-Za-z_])",
-    re.ASCII,
-)
+# Numbers are read word by word. A word is a run of characters that can belong to a number or
+# stick to one (letters, digits, "_", ".", signs and dashes); a word with a digit in it must be a
+# plain number, optionally ending in a full stop, or the answer is refused. So "1.5x" is never read
+# as 1 (nor "0.85x" as 0), "A-1.0" never as 1.0, and "0.3-0.5" is no value: a regex that skipped
+# the glued characters would read a part of the word, i.e. a number that was never written.
+_WORD = re.compile(r"[0-9A-Za-z_.+\-\u2212\u2013\u2014]+")
+_PLAIN_NUMBER = re.compile(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?", re.ASCII)
+_DIGIT = re.compile(r"[0-9]")
+_PERCENT = ("%", "percent", "per cent")
+
+
+@dataclass(frozen=True)
+class _Number:
+    token: str  # the number as written, without a full stop after it
+    end: int  # where it ends in the text
+
+
+def _numbers(text: str) -> tuple[list[_Number], str | None]:
+    """The plain numbers written in ``text``, and the first word that has a digit in it but is not one."""
+    found = []
+    for m in _WORD.finditer(text):
+        word = m.group(0)
+        if not _DIGIT.search(word):
+            continue
+        body = word[:-1] if word.endswith(".") else word  # a full stop after the number ends a sentence
+        if not _PLAIN_NUMBER.fullmatch(body):
+            return found, word
+        found.append(_Number(body, m.start() + len(body)))
+    return found, None
+
+
+def _is_percent(after: str) -> bool:
+    """Whether the text right after a number makes it a percentage: "%", a full-width "\uff05" or the
+    word, after any whitespace (a no-break space too). NFKC folds those variants; it is applied to
+    this tail only, never to the number itself (it would turn "0.5\u00b2" into "0.52")."""
+    tail = unicodedata.normalize("NFKC", after[:16]).lstrip().lower()
+    return tail.startswith(_PERCENT)
+
+
 # "1: 0.4", "Item 2 = 0.9", "3) 0.1", "4. 0.5", "- 5: 0.2"; a bare "0.7" is not an index line
 # because a period only separates when whitespace follows it.
 _INDEX_LINE = re.compile(
@@ -39,15 +76,17 @@ def parse_value(text: str | None) -> ParsedValue:
     """One value in [0, 1] from free text, or invalid."""
     if text is None:
         return ParsedValue(None, "no answer", "")
-    matches = list(_NUMBER.finditer(text))
-    tokens = [m.group(0) for m in matches]
+    numbers, bad = _numbers(text)
+    if bad is not None:
+        return ParsedValue(None, f"not a plain number: {bad!r}", text)
+    tokens = [n.token for n in numbers]
     if not tokens:
         return ParsedValue(None, "non-numeric answer", text)
     values = {_to_float(t) for t in tokens}
     if len(values) > 1:
         return ParsedValue(None, f"ambiguous answer ({len(tokens)} numbers)", text)
     (value,) = values
-    percent = next((m.group(0) for m in matches if text[m.end():].lstrip(" \t").startswith("%")), None)
+    percent = next((n.token for n in numbers if _is_percent(text[n.end:])), None)
     if percent is not None:
         # "70%" is out of range, and "0.5%" is not 0.5: a percentage is never read as a value.
         return ParsedValue(None, f"out of range [0, 1]: a percentage ({percent}%), not a value", text)
@@ -100,16 +139,18 @@ def parse_choice(text: str | None, n_candidates: int) -> ParsedChoice:
     """
     if text is None:
         return ParsedChoice(None, "no answer")
-    matches = list(_NUMBER.finditer(text))
-    if not matches:
+    numbers, bad = _numbers(text)
+    if bad is not None:
+        return ParsedChoice(None, f"not a plain number: {bad!r}")
+    if not numbers:
         return ParsedChoice(None, "non-numeric answer")
     stripped = text.lstrip(" \t\r\n*#`([")
-    first = matches[0]
-    if len(matches) > 1 and not stripped.startswith(first.group(0)):
-        return ParsedChoice(None, f"ambiguous answer ({len(matches)} numbers)")
-    value = _to_float(first.group(0))
+    first = numbers[0].token
+    if len(numbers) > 1 and not stripped.startswith(first):
+        return ParsedChoice(None, f"ambiguous answer ({len(numbers)} numbers)")
+    value = _to_float(first)
     if not math.isfinite(value) or value != int(value):
-        return ParsedChoice(None, f"not an action number: {first.group(0)}")
+        return ParsedChoice(None, f"not an action number: {first}")
     number = int(value)
     if not 1 <= number <= n_candidates:
         return ParsedChoice(None, f"action number {number} outside 1..{n_candidates}")
