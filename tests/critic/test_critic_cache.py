@@ -428,3 +428,18 @@ def test_a_stale_migration_decision_does_not_rewrite_checksums(tmp_path):
     with CriticCache(path) as c:
         assert c.get_many("openai", "gpt-4o", "v1", [first.prompt])[first.prompt].value == 0.5
         assert c.verify() == 1
+
+
+@pytest.mark.parametrize("version, value, ok", [
+    ("v1+choose", 2.0, True), ("v1+choose", 0.0, True), ("v1+choose", 1.5, False), ("v1+choose", -1.0, False),
+    ("v1+choose", float("nan"), False), ("v1", 2.0, False), ("v1", 0.5, True),
+])
+def test_row_checks_know_chooser_rows_hold_an_index(version, value, ok):
+    from vias.training.critic.cache import check_row
+
+    row = CacheRow.make("simulated:sim-clean", "m", version, "prompt", "3", value)
+    if ok:
+        check_row(row, "here")
+    else:
+        with pytest.raises(CacheError, match="here: value"):
+            check_row(row, "here")

@@ -81,3 +81,20 @@ def test_llm_chooser_request_failure_falls_back(server, domain):
     index, prov = chooser.choose(CorridorState(2), [WEST, EAST])
     assert index == 0 and not prov.parsed and server.hits == 2
     assert chooser.stats()["retries"] == 1 and chooser.stats()["failed_requests"] == 1
+
+
+def test_a_chooser_cache_with_indices_above_1_verifies_exports_and_imports(domain, tmp_path):
+    """A chooser's row stores the chosen index (2 here), not a value in [0, 1]; verify and import
+    used to refuse the whole file for it."""
+    from vias.training.critic import CriticCache
+
+    src, dst, dump = tmp_path / "a.sqlite", tmp_path / "b.sqlite", tmp_path / "dump.jsonl"
+    index, prov = make_action_chooser("sim-clean", domain, cache_path=src).choose(CorridorState(3), [WEST, WEST, EAST])
+    assert index == 2 and prov.parsed
+    with CriticCache(src) as cache:
+        cache.verify()
+        cache.export_jsonl(dump)
+    with CriticCache(dst) as cache:
+        cache.import_jsonl(dump)
+    again, prov2 = make_action_chooser("sim-clean", domain, cache_path=dst).choose(CorridorState(3), [WEST, WEST, EAST])
+    assert (again, prov2.cache_hit) == (2, True)

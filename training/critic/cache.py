@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import sqlite3
 import threading
@@ -108,12 +109,23 @@ def row_checksum(values: tuple) -> str:
     return hashlib.sha256(json.dumps(list(values), ensure_ascii=False).encode("utf-8")).hexdigest()
 
 
+# An action chooser's rows (LLM as policy) carry this suffix on their template version; their value
+# is the chosen action's 0-based index, not a critic value in [0, 1].
+CHOICE_SUFFIX = "+choose"
+
+
 def check_row(row: CacheRow, where: str) -> None:
-    """A row that can be trusted as an answer: value in [0, 1] exactly when parsed, sane counts."""
+    """A row that can be trusted as an answer: value in [0, 1] exactly when parsed (a chooser's row: a
+    non-negative whole action index), sane counts."""
     if row.parsed != (row.value is not None):
         raise CacheError(f"{where}: row is marked parsed={row.parsed} but has value {row.value!r}")
-    if row.value is not None and not (isinstance(row.value, (int, float)) and 0.0 <= float(row.value) <= 1.0):
-        raise CacheError(f"{where}: value {row.value!r} is not a number in [0, 1]")
+    if row.value is not None:
+        number = isinstance(row.value, (int, float)) and not isinstance(row.value, bool) and math.isfinite(row.value)
+        if row.template_version.endswith(CHOICE_SUFFIX):
+            if not (number and row.value >= 0 and float(row.value).is_integer()):
+                raise CacheError(f"{where}: value {row.value!r} is not an action index (a whole number >= 0)")
+        elif not (number and 0.0 <= float(row.value) <= 1.0):
+            raise CacheError(f"{where}: value {row.value!r} is not a number in [0, 1]")
     if row.tokens_in < 0 or row.tokens_out < 0:
         raise CacheError(f"{where}: negative token count")
 

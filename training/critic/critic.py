@@ -30,7 +30,7 @@ from vias.training.critic.base import (
     CriticResult,
     Provenance,
 )
-from vias.training.critic.cache import CacheRow, CriticCache
+from vias.training.critic.cache import CHOICE_SUFFIX, CacheRow, CriticCache
 from vias.training.critic.noise import NoiseModel, draw, format_answer, item_rng, noisy_value
 from vias.training.critic.parsing import ParsedValue, parse_batch, parse_choice
 from vias.training.critic.prompts import ChoicePromptBuilder, PromptBuilder
@@ -39,7 +39,7 @@ from vias.training.critic.templates import TEMPLATE_VERSION
 
 log = logging.getLogger(__name__)
 
-CHOICE_TEMPLATE_VERSION = f"{TEMPLATE_VERSION}+choose"
+CHOICE_TEMPLATE_VERSION = f"{TEMPLATE_VERSION}{CHOICE_SUFFIX}"
 FALLBACK_INDEX = 0
 
 
