@@ -99,6 +99,38 @@ def test_interrupted_evaluate_keeps_only_complete_batches(domain, tmp_path):
     assert critic.cache.count() == 4  # the first batch only
 
 
+def test_a_failing_concurrent_batch_cancels_the_queue_and_keeps_finished_answers(domain, tmp_path):
+    """One batch raising (here a rejected key) must not let the queued batches be sent for nothing:
+    they are cancelled, and the batches that finished, in flight when it raised included, are cached."""
+    import threading
+    import time
+
+    from vias.training.critic.backends import BackendConfigError
+
+    critic = make_critic("sim-clean", domain, CriticMode.V, cache_path=tmp_path / "c.sqlite", batch_size=1,
+                         max_concurrency=2)
+    real = critic.answerer.answer
+    critic.answerer.concurrent = True  # as an LLM answerer is: batches run on the thread pool
+    lock, calls = threading.Lock(), []
+
+    def answer(items, system, user, prompts) -> BatchAnswer:
+        with lock:
+            calls.append(len(items))
+            n = len(calls)
+        if n == 3:
+            raise BackendConfigError("the backend rejected the credentials (HTTP 401)")
+        time.sleep(0.5)  # calls 1 and 2 run together, then 3 (fails at once) beside 4 (in flight)
+        return real(items, system, user, prompts)
+
+    critic.answerer.answer = answer
+    with pytest.raises(BackendConfigError):
+        critic.evaluate(domain.items(CriticMode.V))  # 10 items, so 10 batches
+    # The worker freed by call 3 may start batch 5 before the pool is told to stop; nothing later
+    # runs (before the fix: all 10 were sent)
+    assert len(calls) in (4, 5)
+    assert critic.cache.count() == len(calls) - 1  # every batch that finished is cached (before: 2)
+
+
 @pytest.mark.parametrize("content", [b"this is not a database" * 100, b"SQLite format 3\x00" + b"\xff" * 4000])
 def test_corrupt_file_is_a_clear_error_with_the_path(tmp_path, content):
     path = tmp_path / "broken.sqlite"

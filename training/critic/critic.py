@@ -243,10 +243,7 @@ class PromptCritic(_Accounted):
         batches = [pending[i : i + self.batch_size] for i in range(0, len(pending), self.batch_size)]
         fresh: dict[str, Provenance] = {}
         if len(batches) > 1 and self.answerer.concurrent and self.max_concurrency > 1:
-            with ThreadPoolExecutor(max_workers=min(self.max_concurrency, len(batches))) as pool:
-                futures = [pool.submit(self._run_batch, b) for b in batches]
-                for fut in as_completed(futures):
-                    self._collect(fut.result(), fresh)
+            self._run_concurrently(batches, fresh)
         else:
             for b in batches:
                 self._collect(self._run_batch(b), fresh)
@@ -262,6 +259,29 @@ class PromptCritic(_Accounted):
         self._stats.add(queries=len(items), cache_hits=sum(pr.cache_hit for pr in provs),
                         invalid=sum(not pr.parsed for pr in provs))
         return CriticResult(np.array([pr.value for pr in provs], dtype=np.float32), provs)
+
+    def _run_concurrently(self, batches: list[list[tuple[str, str, CriticItem]]], fresh: dict[str, Provenance]) -> None:
+        """Run the batches on a thread pool. If one of them raises (a rejected key, a cache error) or
+        the caller is interrupted, the batches not yet started are cancelled, never sent, and the
+        answers of those already finished are still cached before the error goes on: nothing that
+        was paid for is thrown away."""
+        pool = ThreadPoolExecutor(max_workers=min(self.max_concurrency, len(batches)))
+        futures = [pool.submit(self._run_batch, b) for b in batches]
+        collected: set[int] = set()
+        try:
+            for fut in as_completed(futures):
+                collected.add(id(fut))
+                self._collect(fut.result(), fresh)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)  # the batches in flight finish; the rest never start
+            for fut in futures:
+                if id(fut) not in collected and not fut.cancelled() and fut.exception() is None:
+                    try:
+                        self._collect(fut.result(), fresh)
+                    except Exception as exc:  # noqa: BLE001 - the first error is the one to raise
+                        log.warning("critic: could not cache a finished batch while stopping: %s", exc)
+            raise
+        pool.shutdown(wait=True)
 
     def _collect(self, result: tuple[dict[str, Provenance], list[CacheRow]], fresh: dict[str, Provenance]) -> None:
         provs, rows = result
