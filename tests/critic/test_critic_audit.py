@@ -84,7 +84,9 @@ def test_cost_and_cache_efficiency_per_backend(tmp_path):
         log.write(4, 0.5, backend="openai:my-local-model", tokens_in=50, tokens_out=5)
     rep = audit_path(path)
     gpt = rep.per_backend["openai:gpt-4o"]
-    assert gpt["cost_usd"] == pytest.approx((4000 * 2.50 + 400 * 10.0) / 1e6)
+    # records 0 and 2 are cache hits: their token counts were paid for once, when first answered
+    assert (gpt["tokens_in"], gpt["tokens_out"]) == (2000, 200)
+    assert gpt["cost_usd"] == pytest.approx((2000 * 2.50 + 200 * 10.0) / 1e6)
     assert (gpt["records"], gpt["cache_hits"], gpt["invalid"]) == (4, 2, 1)
     assert rep.per_backend["openai:my-local-model"]["cost_known"] == 0.0
     assert rep.cache_hit_fraction == pytest.approx(2 / 5) and rep.parsed_fraction == pytest.approx(4 / 5)

@@ -7,7 +7,8 @@ Reads a critic log (see :mod:`vias.training.critic.log`) and reports
 * calibration: 10 equal-width bins of ``f`` over [0, 1], with the count, the mean ``f`` and the
   mean observed return in each;
 * validity and cache efficiency: parsed and cache-hit fractions;
-* tokens and estimated cost per backend (prices from the estimate table in accounting.py).
+* tokens paid for and estimated cost per backend (prices from the estimate table in accounting.py);
+  a cache hit costs nothing, so its record's token counts are not added.
 """
 
 from __future__ import annotations
@@ -115,11 +116,13 @@ def audit_records(records: list[dict[str, Any]]) -> AuditReport:
     per_backend: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
     for r in records:
         d = per_backend[str(r.get("backend", ""))]
+        hit = bool(r.get("cache_hit", False))
         d["records"] += 1
-        d["cache_hits"] += bool(r.get("cache_hit", False))
+        d["cache_hits"] += hit
         d["invalid"] += not bool(r.get("parsed", True))
-        d["tokens_in"] += int(r.get("tokens_in", 0) or 0)
-        d["tokens_out"] += int(r.get("tokens_out", 0) or 0)
+        if not hit:  # a hit's record repeats the stored answer's token counts, which were paid for once, earlier
+            d["tokens_in"] += int(r.get("tokens_in", 0) or 0)
+            d["tokens_out"] += int(r.get("tokens_out", 0) or 0)
     total = 0.0
     for backend, d in per_backend.items():
         price = _backend_price(backend)
