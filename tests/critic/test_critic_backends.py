@@ -7,6 +7,7 @@ retry policy at work.
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 
@@ -64,18 +65,29 @@ def test_request_is_the_logged_prompt_at_temperature_zero(provider, server, doma
         assert req.body["max_tokens"] == 24 + 12  # a custom base_url: the widely supported name
     elif provider == "gemini":
         assert req.body["generationConfig"]["temperature"] == 0 and "topK" not in req.body["generationConfig"]
-    else:  # a model after the Claude 3 family: no sampling parameter is sent (see the next test)
-        assert "temperature" not in req.body and "top_k" not in req.body
+    else:
+        assert req.body["temperature"] == 0 and "top_k" not in req.body
 
 
-@pytest.mark.parametrize("model, temperature", [("claude-3-5-sonnet-latest", 0), ("claude-3-5-haiku-20241022", 0),
-                                                ("claude-sonnet-4-5", None)])
-def test_anthropic_claude_3_family_gets_temperature_zero_and_no_top_k(model, temperature, server, domain):
+@pytest.mark.parametrize("model", ["claude-3-5-sonnet-latest", "claude-3-5-haiku-20241022", "claude-sonnet-4-5"])
+def test_anthropic_models_get_temperature_zero_and_no_top_k(model, server, domain):
     critic = make_critic(f"anthropic:{model}", domain, CriticMode.V, base_url=server.base_url("anthropic"), **FAST)
     assert critic.evaluate(domain.items(CriticMode.V)[:2]).provenance[0].parsed
     (req,) = server.requests
-    assert req.body["model"] == model and req.body.get("temperature") == temperature
+    assert req.body["model"] == model and req.body["temperature"] == 0
     assert "top_k" not in req.body and "top_p" not in req.body
+
+
+def test_an_anthropic_model_that_refuses_temperature_is_asked_again_without_it(server, domain, caplog):
+    refusal = json.dumps({"type": "error", "error": {"type": "invalid_request_error",
+                                                      "message": "temperature: not supported for this model"}})
+    server.script = [Reply(status=400, raw_body=refusal.encode())]
+    critic = make_critic("anthropic:claude-next", domain, CriticMode.V, base_url=server.base_url("anthropic"), **FAST)
+    items = domain.items(CriticMode.V)
+    assert critic.evaluate(items[:1]).provenance[0].parsed
+    assert critic.evaluate(items[1:2]).provenance[0].parsed
+    assert [r.body.get("temperature") for r in server.requests] == [0, None, None]  # refused once, then never sent
+    assert any("refuses a temperature" in r.getMessage() for r in caplog.records)
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)
@@ -191,6 +203,90 @@ def test_rejected_key_is_a_clear_error_not_a_fallback(provider, server, domain):
     with pytest.raises(BackendConfigError, match="credentials"):
         critic.evaluate(domain.items(CriticMode.V)[:1])
     assert server.hits == 1
+
+
+@pytest.mark.parametrize("provider, status, body", [
+    # what the real APIs send: Gemini rejects a bad key with 400, OpenAI reports no quota as a 429
+    ("gemini", 400, {"error": {"code": 400, "message": "API key not valid. Please pass a valid API key.",
+                               "status": "INVALID_ARGUMENT", "details": [
+                                   {"@type": "type.googleapis.com/google.rpc.ErrorInfo", "reason": "API_KEY_INVALID"}]}}),
+    ("openai", 429, {"error": {"message": "You exceeded your current quota.", "type": "insufficient_quota",
+                               "code": "insufficient_quota"}}),
+])
+def test_errors_no_retry_can_fix_are_clear_errors_not_fallbacks(provider, status, body, server, domain):
+    server.default = Reply(status=status, raw_body=json.dumps(body).encode())
+    critic = critic_for(provider, server, domain)
+    with pytest.raises(BackendConfigError, match="API key|quota"):
+        critic.evaluate(domain.items(CriticMode.V)[:1])
+    assert server.hits == 1  # not retried
+
+
+def test_gemini_retry_delay_in_the_error_body_is_honoured(server, domain):
+    body = {"error": {"code": 429, "message": "Resource has been exhausted", "status": "RESOURCE_EXHAUSTED",
+                      "details": [{"@type": "type.googleapis.com/google.rpc.RetryInfo", "retryDelay": "0.15s"}]}}
+    server.script = [Reply(status=429, raw_body=json.dumps(body).encode())]
+    critic = critic_for("gemini", server, domain)
+    t0 = time.perf_counter()
+    assert critic.evaluate(domain.items(CriticMode.V)[:1]).provenance[0].parsed
+    assert time.perf_counter() - t0 >= 0.15 and server.hits == 2  # the backoff alone waits ~0.01 s (cap 0.2 s)
+
+
+@pytest.mark.parametrize("model, budget, extra", [("gemini-2.5-flash", 0, 0), ("gemini-2.5-pro", 128, 128),
+                                                  ("gemini-2.0-flash", None, 0)])
+def test_gemini_thinking_is_off_or_budgeted_and_its_tokens_are_counted(model, budget, extra, server, domain):
+    def reply(req):
+        text = server.perfect_answer(req.user)
+        return Reply(raw_body=json.dumps({
+            "candidates": [{"content": {"role": "model", "parts": [{"text": text}]}, "finishReason": "STOP"}],
+            "usageMetadata": {"promptTokenCount": 100, "candidatesTokenCount": 10, "thoughtsTokenCount": 40,
+                              "totalTokenCount": 150}}).encode())
+
+    server.default = reply
+    critic = make_critic(f"gemini:{model}", domain, CriticMode.V, base_url=server.base_url("gemini"), **FAST)
+    assert critic.evaluate(domain.items(CriticMode.V)[:1]).provenance[0].parsed
+    (req,) = server.requests
+    gen = req.body["generationConfig"]
+    assert gen["maxOutputTokens"] == 24 + 12 + extra
+    thinking = gen.get("thinkingConfig", {})  # this SDK writes the field as thinking_budget; proto JSON takes both
+    assert thinking.get("thinkingBudget", thinking.get("thinking_budget")) == budget
+    assert critic.stats()["tokens_out"] == 50  # thinking tokens are billed as output
+
+
+def test_a_gemini_answer_cut_off_before_any_text_is_a_failed_request_not_cached(server, domain, tmp_path):
+    cut = {"candidates": [{"content": {"role": "model", "parts": []}, "finishReason": "MAX_TOKENS"}],
+           "usageMetadata": {"promptTokenCount": 100, "thoughtsTokenCount": 36, "totalTokenCount": 136}}
+    server.default = Reply(raw_body=json.dumps(cut).encode())
+    critic = critic_for("gemini", server, domain, cache_path=tmp_path / "c.sqlite")
+    prov = critic.evaluate(domain.items(CriticMode.V)[:1]).provenance[0]
+    assert not prov.parsed and "cut off" in prov.reason
+    assert critic.cache.count() == 0  # asked again next time, not stored as a non-numeric answer
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_a_backend_whose_first_requests_all_fail_stops_the_run(provider, server, domain):
+    """E.g. a model that refuses temperature 0 with a 400 on every request: training on nothing but
+    fallback values would be silent garbage, so after the first FAIL_FAST_AFTER failures it stops."""
+    from vias.training.critic.critic import LLMAnswerer
+
+    server.default = Reply(status=400)
+    critic = critic_for(provider, server, domain, batch_size=1, max_concurrency=1)
+    items = domain.items(CriticMode.V)
+    assert len(items) > LLMAnswerer.FAIL_FAST_AFTER
+    with pytest.raises(BackendConfigError, match="none succeeded"):
+        critic.evaluate(items)
+    assert server.hits == LLMAnswerer.FAIL_FAST_AFTER
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_failures_after_a_success_still_fall_back(provider, server, domain):
+    from vias.training.critic.critic import LLMAnswerer
+
+    server.script = [Reply()]  # one good answer, then only failures
+    server.default = Reply(status=400)
+    critic = critic_for(provider, server, domain, batch_size=1, max_concurrency=1)
+    items = domain.items(CriticMode.V)[: LLMAnswerer.FAIL_FAST_AFTER + 2]
+    res = critic.evaluate(items)
+    assert res.provenance[0].parsed and not any(p.parsed for p in res.provenance[1:])
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import random
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -20,7 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vias.training.critic.accounting import CriticStats
-from vias.training.critic.backends import ChatBackend, RequestFailed
+from vias.training.critic.backends import BackendConfigError, ChatBackend, RequestFailed
 from vias.training.critic.base import (
     FALLBACK_VALUE,
     ConfusableDomain,
@@ -109,9 +110,17 @@ class LLMAnswerer:
 
     concurrent = True
 
+    # If this many requests in a row fail before any has succeeded, the backend is taken to be
+    # misconfigured (a model that refuses temperature 0, an error not recognised as a rejected key)
+    # and the run stops, instead of training on nothing but fallback values.
+    FAIL_FAST_AFTER = 8
+
     def __init__(self, backend: ChatBackend, policy: RetryPolicy, stats: CriticStats, seed: int,
                  max_tokens_base: int = 24, max_tokens_per_item: int = 12):
         self.backend, self.policy, self.stats, self.seed = backend, policy, stats, int(seed)
+        self._lock = threading.Lock()
+        self._any_success = False
+        self._failures_before_success = 0
         # A custom endpoint (a local vLLM / Ollama server, a proxy) is another backend for the
         # cache: a local model served under the name "gpt-4o" must not answer for the real one.
         endpoint = getattr(backend, "endpoint", None)
@@ -136,11 +145,21 @@ class LLMAnswerer:
         except (RetriesExhausted, RequestFailed) as exc:
             dt = time.perf_counter() - t0
             self.stats.add(failed_requests=1, latency_s=dt)
+            with self._lock:
+                if not self._any_success:
+                    self._failures_before_success += 1
+                first_n = 0 if self._any_success else self._failures_before_success
+            if first_n >= self.FAIL_FAST_AFTER:
+                raise BackendConfigError(
+                    f"critic {self.backend.provider}:{self.backend.model}: the first {first_n} requests all failed "
+                    f"and none succeeded, so the configuration looks wrong (last: {exc})") from exc
             # Visible, not fatal: the items fall back and training goes on; the count is in stats().
             log.warning("critic %s:%s request failed, its items get the fallback: %s",
                         self.backend.provider, self.backend.model, exc)
             return BatchAnswer(None, latency_s=dt, failure=f"request failed: {exc}")
         dt = time.perf_counter() - t0
+        with self._lock:
+            self._any_success = True
         self.stats.add(tokens_in=c.tokens_in, tokens_out=c.tokens_out, latency_s=dt)
         return BatchAnswer(c.text, c.tokens_in, c.tokens_out, dt)
 

@@ -103,14 +103,28 @@ def parse_retry_after(headers) -> float | None:
         return None
 
 
-def classify_status(status: int | None, message: str, headers=None) -> Exception:
-    """The exception kind for an HTTP error status."""
+# Errors that no retry or later request can fix, whatever status they come with: Gemini rejects a
+# bad key with HTTP 400 (INVALID_ARGUMENT, reason API_KEY_INVALID), not 401; OpenAI reports an
+# exhausted quota as HTTP 429 with code "insufficient_quota", not as a rate limit to wait out.
+CONFIG_ERROR_MARKERS = {
+    "API_KEY_INVALID": "the backend rejected the API key",
+    "API key not valid": "the backend rejected the API key",
+    "insufficient_quota": "the account has no quota left",
+}
+
+
+def classify_status(status: int | None, message: str, headers=None, retry_after_s: float | None = None) -> Exception:
+    """The exception kind for an HTTP error status (``retry_after_s``: a wait the error body asked for)."""
+    for marker, what in CONFIG_ERROR_MARKERS.items():
+        if marker in message:
+            return BackendConfigError(f"{what} (HTTP {status}): {message}")
     if status in (401, 403):
         return BackendConfigError(f"the backend rejected the credentials (HTTP {status}): {message}")
     if status == 404:
         return BackendConfigError(f"the backend does not know this model or endpoint (HTTP 404): {message}")
     if status in (408, 409, 429) or (status is not None and status >= 500):
-        return TransientError(f"HTTP {status}: {message}", parse_retry_after(headers))
+        hint = parse_retry_after(headers)
+        return TransientError(f"HTTP {status}: {message}", hint if hint is not None else retry_after_s)
     return RequestFailed(f"HTTP {status}: {message}")
 
 

@@ -2,13 +2,16 @@
 
 anthropic >= 1.0 removed ``temperature``, ``top_p`` and ``top_k`` from ``messages.create``; its
 migration guide says to pass them through ``extra_body``, and the API still accepts them on models
-that support sampling options. The paper asks for temperature 0 and no top-k, so for the Claude 3
-family (3, 3.5, 3.7: the family the paper's era used) ``temperature: 0`` is sent in the body and
-``top_k`` never is. Newer models may reject sampling parameters, so for them none is sent; repeat
-queries are then made deterministic by the cache.
+that support sampling options. The paper asks for temperature 0 and no top-k, so every request
+sends ``temperature: 0`` in the body and never ``top_k``. A model that refuses the parameter
+(HTTP 400 naming it) is asked again without it, once, and from then on this backend sends no
+sampling parameter and logs a warning: its answers then use the model's default sampling, and
+only the cache makes repeats identical.
 """
 
 from __future__ import annotations
+
+import logging
 
 from vias.training.critic.backends import (
     BackendOptions,
@@ -21,12 +24,7 @@ from vias.training.critic.backends import (
 )
 
 
-# Model-name prefixes that take a sampling temperature; they get temperature 0 (and no top_k).
-TEMPERATURE_ZERO_PREFIXES = ("claude-3",)
-
-
-def sampling_body(model: str) -> dict[str, float]:
-    return {"temperature": 0} if model.startswith(TEMPERATURE_ZERO_PREFIXES) else {}
+log = logging.getLogger(__name__)
 
 
 class AnthropicBackend:
@@ -40,8 +38,21 @@ class AnthropicBackend:
         api_key = resolve_key(spec, options.api_key, ("ANTHROPIC_API_KEY",))
         kwargs = {"base_url": options.base_url} if options.base_url else {}
         self._client = anthropic.Anthropic(api_key=api_key, timeout=options.timeout_s, max_retries=0, **kwargs)
+        self.sends_temperature = True  # until the API refuses the parameter for this model
 
     def complete(self, system: str, user: str, *, max_tokens: int) -> Completion:
+        sent = self.sends_temperature
+        try:
+            return self._complete(system, user, max_tokens, sent)
+        except RequestFailed as exc:
+            if not (sent and "temperature" in str(exc).lower()):
+                raise
+            self.sends_temperature = False
+            log.warning("critic anthropic:%s refuses a temperature (%s); sending no sampling parameter from now on, "
+                        "so answers use the model's default sampling", self.model, exc)
+            return self._complete(system, user, max_tokens, False)
+
+    def _complete(self, system: str, user: str, max_tokens: int, temperature_zero: bool) -> Completion:
         anthropic = self._anthropic
         try:
             r = self._client.messages.create(
@@ -49,7 +60,7 @@ class AnthropicBackend:
                 max_tokens=max_tokens,
                 system=system,
                 messages=[{"role": "user", "content": user}],
-                **({"extra_body": body} if (body := sampling_body(self.model)) else {}),
+                **({"extra_body": {"temperature": 0}} if temperature_zero else {}),
             )
         except anthropic.APIStatusError as exc:
             raise classify_status(exc.status_code, str(exc), exc.response.headers) from exc

@@ -35,12 +35,16 @@ class GeminiBackend:
     def complete(self, system: str, user: str, *, max_tokens: int) -> Completion:
         errors, types = self._errors, self._types
         # temperature 0; top_k is left unset, i.e. not used for sampling.
-        config = types.GenerateContentConfig(system_instruction=system, temperature=0.0, max_output_tokens=max_tokens)
+        budget, extra = thinking_budget(self.model)
+        config = types.GenerateContentConfig(
+            system_instruction=system, temperature=0.0, max_output_tokens=max_tokens + extra,
+            thinking_config=None if budget is None else types.ThinkingConfig(thinking_budget=budget))
         try:
             r = self._client.models.generate_content(model=self.model, contents=user, config=config)
         except errors.APIError as exc:
             headers = getattr(getattr(exc, "response", None), "headers", None)
-            raise classify_status(getattr(exc, "code", None), str(exc), headers) from exc
+            raise classify_status(getattr(exc, "code", None), str(exc), headers,
+                                  retry_delay_s(getattr(exc, "details", None))) from exc
         except Exception as exc:
             # google-genai surfaces transport problems as its HTTP library's exceptions.
             if _is_transport_error(exc):
@@ -53,10 +57,51 @@ class GeminiBackend:
         try:
             u = r.usage_metadata
             tokens_in = int(getattr(u, "prompt_token_count", 0) or 0) if u else 0
-            tokens_out = int(getattr(u, "candidates_token_count", 0) or 0) if u else 0
+            # thinking tokens are billed as output
+            tokens_out = (int(getattr(u, "candidates_token_count", 0) or 0) + int(getattr(u, "thoughts_token_count", 0) or 0)) if u else 0
         except (AttributeError, TypeError, ValueError) as exc:
             raise RequestFailed(f"malformed generateContent response: {type(exc).__name__}: {exc}") from exc
+        if not text.strip() and _finish_reason(r) == "MAX_TOKENS":
+            # cut off before any answer (e.g. spent on thinking): not an answer to cache as "non-numeric"
+            raise RequestFailed(f"the answer was cut off at max_output_tokens={max_tokens + extra} before any text")
         return Completion(text, tokens_in, tokens_out)
+
+
+# Gemini 2.5 models think before they answer, and thinking tokens count against max_output_tokens:
+# with the critic's small limit (24 + 12 per item) a thinking model can spend it all and answer
+# nothing. Flash models can turn thinking off (budget 0); 2.5 Pro cannot, so it gets the smallest
+# budget it takes (128) on top of the answer's limit.
+THINKING_BUDGETS = (("2.5-flash", 0, 0), ("2.5-pro", 128, 128))
+
+
+def thinking_budget(model: str) -> tuple[int | None, int]:
+    """(thinking budget to send or None for models without thinking, extra output tokens to allow)."""
+    for part, budget, extra in THINKING_BUDGETS:
+        if part in model:
+            return budget, extra
+    return None, 0
+
+
+def retry_delay_s(details) -> float | None:
+    """The wait a Gemini 429 asks for: ``error.details[]`` RetryInfo ``retryDelay`` ("37s"), if any."""
+    try:
+        items = (details or {}).get("error", {}).get("details", []) if isinstance(details, dict) else []
+        for d in items:
+            if str(d.get("@type", "")).endswith("RetryInfo"):
+                delay = str(d.get("retryDelay", "")).strip()
+                if delay.endswith("s"):
+                    return max(0.0, float(delay[:-1]))
+    except (AttributeError, TypeError, ValueError):
+        return None
+    return None
+
+
+def _finish_reason(r) -> str:
+    try:
+        reason = r.candidates[0].finish_reason
+    except (AttributeError, IndexError, TypeError):
+        return ""
+    return str(getattr(reason, "name", reason) or "")
 
 
 def _is_transport_error(exc: Exception) -> bool:

@@ -48,7 +48,8 @@ class OpenAIBackend:
                 **self._limit(max_tokens),
             )
         except openai.APIStatusError as exc:
-            raise classify_status(exc.status_code, str(exc), exc.response.headers) from exc
+            code = getattr(exc, "code", None)  # the body's error code, e.g. "insufficient_quota"; not in str(exc)
+            raise classify_status(exc.status_code, f"{exc} (code {code})" if code else str(exc), exc.response.headers) from exc
         except openai.APIConnectionError as exc:  # includes APITimeoutError
             raise TransientError(f"{type(exc).__name__}: {exc}") from exc
         except (openai.APIError, ValueError) as exc:  # e.g. a body that is not the expected JSON
