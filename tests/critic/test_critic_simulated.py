@@ -42,6 +42,17 @@ def test_bias_and_quantisation_are_exact_without_noise(domain):
     np.testing.assert_allclose(res.values, expected, atol=1e-6)
 
 
+@pytest.mark.parametrize("step", [0.025, 0.0004, 0.05])
+def test_answers_are_written_with_the_decimals_their_quantisation_needs(step):
+    """Writing 0.125 as "0.12" undid a step of 0.025 (195 of these 400 answers were off the grid)."""
+    domain = CorridorDomain(n_cells=400)
+    res = make_critic("simulated", domain, CriticMode.V, sigma=0.05, quant_step=step, seed=3).evaluate(
+        domain.items(CriticMode.V))
+    k = np.asarray(res.values, dtype=float) / step
+    np.testing.assert_allclose(k, np.round(k), atol=1e-3)
+    assert len(np.unique(res.values)) > 10
+
+
 def test_gaussian_noise_has_the_configured_spread():
     items = BIG.items(CriticMode.V)[50:350]  # values well inside (0, 1): clipping does not bias
     true = truth(BIG, items, CriticMode.V)

@@ -88,18 +88,30 @@ def draw(noise: NoiseModel, rng: np.random.Generator) -> NoisyDraw:
     )
 
 
+def answer_decimals(quant_step: float) -> int:
+    """Decimals an answer is written with: enough to write every multiple of ``quant_step`` exactly
+    (0.025 needs 3, so a step of 0.025 is not undone by writing 0.125 as "0.12"), at least 2, and
+    3 without quantisation; at most 6."""
+    if quant_step <= 0:
+        return 3
+    for d in range(2, 7):
+        scaled = quant_step * 10**d
+        if abs(scaled - round(scaled)) < 1e-9 * max(1.0, scaled):
+            return d
+    return 6
+
+
 def noisy_value(noise: NoiseModel, base_value: float, d: NoisyDraw) -> float:
     v = float(base_value) + noise.bias + noise.sigma * d.gaussian
     v = min(1.0, max(0.0, v))
     if noise.quant_step > 0:
         v = round(v / noise.quant_step) * noise.quant_step
         v = min(1.0, max(0.0, v))
-    return round(v, 3)
+    return round(v, max(3, answer_decimals(noise.quant_step)))
 
 
 def format_answer(noise: NoiseModel, value: float, d: NoisyDraw) -> str:
     """The text a simulated critic "says" for one item."""
     if d.invalid:
         return INVALID_ANSWERS[d.invalid_choice]
-    decimals = 2 if noise.quant_step >= 0.01 else 3
-    return f"{value:.{decimals}f}"
+    return f"{value:.{answer_decimals(noise.quant_step)}f}"
