@@ -9,6 +9,13 @@ block, descend, close, lift for Grab; carry over the point, lower, open for Put)
 the simulator state: block, TCP and placement positions and the grasp. In this domain the
 observation carries that state, so the value is a function of the observation. A dropped block
 (Put failed) is worth 0, a finished task 1.
+
+A known simplification (found by a review on 17 Dec, left as is so that the committed VIAS runs and
+the shipped Put policy stay reproducible): a Put state whose block was let go close to the point,
+inside the drop radius but outside the success radius, is valued as if the block were still held
+there. The re-grasp a scripted controller would need first is not counted, so the simulated
+critic overvalues letting go near the point (e.g. 3 cm off: 0.9^4 = 0.66, the value of holding
+the block right above the point).
 """
 
 from __future__ import annotations
