@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+import vias.training.household.train as T
+from vias.training.household.domain import HouseholdDomain
 from vias.training.household.train import AGENTS, Args, train
 
 TINY = dict(total_steps=300, learning_starts=50, eval_every=100, eval_episodes=2, final_eval_episodes=3,
@@ -101,8 +103,7 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
     assert len(again["curve"]) == len(first["curve"]) > 0
     assert again["curve"] == [dict(r, wall_s=s["wall_s"]) for r, s in zip(first["curve"], again["curve"])]
     # LLM-as-policy on the same grid: simulated choosers and the VIAS run's policy, same episodes
-    p4 = _cli("llm-policy", "--out", str(tmp_path / "res"), "--seeds", "1", "--tasks", "setup_table",
-              "--episodes", "3", cwd=tmp_path)
+    p4 = _cli("llm-policy", *common, "--episodes", "3", cwd=tmp_path)  # the grid's settings: it checks them
     assert p4.returncode == 0, p4.stderr[-3000:]
     rows = (tmp_path / "res" / "llm_policy" / "llm_policy.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 and "SIMULATED" in (tmp_path / "res" / "llm_policy" / "llm_policy.md").read_text()
@@ -170,8 +171,90 @@ def test_cli_train_and_export_torch_ort_agree(tmp_path):
     shutil.rmtree(out)
 
 
-def test_loop_breaking_is_training_exploration_only():
+def _watch_envs(monkeypatch, on_step):
+    """Replace train's HouseholdEnv by one that calls ``on_step(env, obs, action, next_snapshot)`` on
+    every step; returns the list of envs train() makes ([training env, evaluation env] per run)."""
+    envs = []
+
+    class Env(T.HouseholdEnv):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            envs.append(self)
+
+        def reset(self, **kw):
+            self.obs_now, info = super().reset(**kw)
+            return self.obs_now, info
+
+        def step(self, action):
+            before, obs = self.last_snapshot, self.obs_now
+            out = super().step(action)
+            on_step(self, obs, before, int(action), self.last_snapshot)
+            self.obs_now = out[0]
+            return out
+
+    monkeypatch.setattr(T, "HouseholdEnv", Env)
+    return envs
+
+
+def test_loop_breaking_is_training_exploration_only(monkeypatch):
+    """Training breaks loops (the agent deviates from its greedy action); evaluation never does:
+    every evaluation step (curve and final episodes) is the greedy action of the network as it is."""
+    nets = []
+    real_make = T.make_tdqn
+    monkeypatch.setattr(T, "make_tdqn", lambda *a, **k: nets.append(real_make(*a, **k)) or nets[-1])
+    seen = {"eval_steps": 0, "eval_not_greedy": 0}
+
+    def on_step(env, obs, before, action, after):
+        if env is envs[-1]:  # the evaluation env of the run in progress
+            seen["eval_steps"] += 1
+            seen["eval_not_greedy"] += action != T.greedy_action(nets[-1], obs["tokens"], obs["action_mask"])
+
+    envs = _watch_envs(monkeypatch, on_step)
     on = train(_tiny(agent="vias_no_as", task="prepare_food", explore_repeats=True))
+    assert on["train_loop_breaks"] > 0
+    assert seen["eval_steps"] > 0 and seen["eval_not_greedy"] == 0
     off = train(_tiny(agent="vias_no_as", task="prepare_food", explore_repeats=False))
-    assert on["train_loop_breaks"] > 0 and off["train_loop_breaks"] == 0
-    # (evaluation cannot break loops: train.evaluate takes the network and the env, not the Args)
+    assert off["train_loop_breaks"] == 0
+
+
+class _RecordingCritic:
+    def __init__(self, critic):
+        self.critic, self.calls, self.backend_name = critic, [], critic.backend_name
+
+    def evaluate(self, items):
+        self.calls.append(list(items))
+        return self.critic.evaluate(items)
+
+    def stats(self):
+        return self.critic.stats()
+
+
+@pytest.mark.parametrize("agent", [a for a in AGENTS if a != "tdqn"])
+def test_critic_is_asked_exactly_where_its_answer_is_used(agent, exact_critic, monkeypatch):
+    """During learning the critic gets the transition of every M-th step and no other: for the AS agents
+    and R Shaping (V of o and o') the whole run, for Q Shaping only inside its window, for VIAS w/o AS
+    never (its only request is D0's)."""
+    steps = []  # (snapshot, action, next snapshot) of every training step
+
+    def on_step(env, obs, before, action, after):
+        if env is envs[0]:
+            steps.append((before, action, after))
+
+    envs = _watch_envs(monkeypatch, on_step)
+    args = _tiny(agent=agent, task="setup_table", as_every=3, total_steps=300, qshape_fraction=0.4)
+    critic = _RecordingCritic(exact_critic(HouseholdDomain("setup_table", gamma=args.gamma), T.critic_mode(agent)))
+    train(args, critic=critic)
+    assert len(steps) == 300
+    calls = critic.calls
+    if T.uses_vi(agent):
+        assert len(calls[0]) == args.d0_size
+        calls = calls[1:]
+    asked = [it for c in calls for it in c]
+    end = {"qshape": 120, "vias_no_as": 0}.get(agent, 301)  # qshape: steps < 0.4 * 300
+    want_steps = [s for s in range(3, end, 3)]
+    if agent == "rshape":  # V mode: the potentials of o and o', in pairs
+        want = [(x, None) for s in want_steps for x in (steps[s - 1][0], steps[s - 1][2])]
+    else:
+        want = [(steps[s - 1][0], steps[s - 1][1]) for s in want_steps]
+    assert [(it.observation, it.action) for it in asked] == want
+    assert all(len(c) <= args.critic_batch * (2 if agent == "rshape" else 1) for c in calls)

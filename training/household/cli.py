@@ -12,19 +12,23 @@
 Experiments are resumable: rerun the same command and completed runs are skipped. Outputs go under
 ``--out`` (default results/household). The default critic ``sim-noisy`` is SIMULATED (privileged
 planner values plus noise), not an LLM.
+
+A setting no run can use (``--as-every 0``, an unknown ``--tasks`` name, ``--set`` of an unknown
+key, of a run's identity (seed, task, agent, critic, out, critic_cache) or of a value of the wrong
+type) is a one-line ``vias-household: error: ...`` and exit status 2, before anything runs.
 """
 
 from __future__ import annotations
 
-import ast
 import json
+import sys
 from dataclasses import dataclass, field
 from typing import Annotated
 
 import tyro
 
-from vias.training.household.experiments import Grid, fig3, fig4, llm_policy, ratio_experiment, table2
-from vias.training.household.train import Args, train
+from vias.training.household.experiments import Grid, fig3, fig4, llm_policy, parse_overrides, ratio_experiment, table2
+from vias.training.household.train import Args, ArgsError, train
 from vias.training.household.world import TASKS
 
 
@@ -44,18 +48,13 @@ class ExperimentArgs:
     steps_scale: float = 1.0
     """multiply each task's environment-step budget"""
     set: tuple[str, ...] = ()
-    """extra train Args for every run, as key=value (e.g. --set eval_episodes=5 beta0=0.5)"""
+    """extra train Args for every run, as key=value, read by the field's type (e.g. --set eval_episodes=5
+    beta0=0.5 double_dqn=true); seed, task, agent, critic, out and critic_cache are the grid's"""
     force: bool = False
     """rerun runs that are already complete"""
 
     def grid(self) -> Grid:
-        overrides = {}
-        for kv in self.set:
-            k, _, v = kv.partition("=")
-            try:
-                overrides[k] = ast.literal_eval(v)
-            except (ValueError, SyntaxError):
-                overrides[k] = v
+        overrides = parse_overrides(self.set)
         return Grid(out=self.out, tasks=tuple(self.tasks), seeds=self.seeds, seed_start=self.seed_start, critic=self.critic,
                     workers=self.workers, steps_scale=self.steps_scale, overrides=overrides, force=self.force)
 
@@ -98,27 +97,32 @@ class BenchArgs:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cmd = tyro.extras.subcommand_cli_from_dict(
-        {
-            "train": Args,
-            "fig3": ExperimentArgs,
-            "fig4": ExperimentArgs,
-            "ratio": RatioArgs,
-            "table2": Table2Args,
-            "llm-policy": PolicyArgs,
-            "export": ExportArgs,
-            "bench": BenchArgs,
-        },
-        args=argv,
-        description=__doc__,
-        prog="vias-household",
-    )
-    _dispatch(cmd, argv)
+    try:
+        cmd = tyro.extras.subcommand_cli_from_dict(
+            {
+                "train": Args,
+                "fig3": ExperimentArgs,
+                "fig4": ExperimentArgs,
+                "ratio": RatioArgs,
+                "table2": Table2Args,
+                "llm-policy": PolicyArgs,
+                "export": ExportArgs,
+                "bench": BenchArgs,
+            },
+            args=argv,
+            description=__doc__,
+            prog="vias-household",
+        )
+        _dispatch(cmd, argv)
+    except ArgsError as exc:  # a setting no run can use (Args / Grid checks): one line, like argparse
+        print(f"vias-household: error: {exc}", file=sys.stderr)
+        sys.exit(2)
 
 
 def _dispatch(cmd, argv) -> None:
     name = _subcommand(argv)
     if isinstance(cmd, Args):
+        cmd.check()
         res = train(cmd, progress=lambda s, n: print(f"step {s}/{n}", flush=True))
         res.pop("model")
         print(json.dumps({k: v for k, v in res.items() if k not in ("curve", "args")}, indent=1))
@@ -141,8 +145,6 @@ def _dispatch(cmd, argv) -> None:
 
 
 def _subcommand(argv) -> str:
-    import sys  # noqa: PLC0415
-
     args = sys.argv[1:] if argv is None else argv
     return next((a for a in args if not a.startswith("-")), "")
 

@@ -14,17 +14,21 @@ simulator state, passed through the noise model of vias.training.critic. It is n
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import time
+import types
+import typing
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 
-from vias.training.household.train import Args, steps_to
+from vias.training.files import write_text_atomic
+from vias.training.household.train import Args, ArgsError, steps_to
 from vias.training.household.world import TASKS
 
 TASK_TITLES = {"setup_table": "Setup Table", "prepare_food": "Prepare Food", "turn_on_tv": "Turn on TV"}
@@ -39,6 +43,8 @@ REAL_BACKENDS = {  # used in Table II only when the key is in the environment
     "ANTHROPIC_API_KEY": "anthropic:claude-3-5-sonnet-latest",
 }
 SIM_CRITICS = ("sim-clean", "sim-noisy", "sim-poor")
+# Args fields that name a run (its folder and what it is labelled): the grid sets them, never an override
+IDENTITY_KEYS = ("seed", "task", "agent", "critic", "out", "critic_cache")
 
 
 @dataclass
@@ -56,6 +62,10 @@ class Grid:
     """extra Args fields for every run (e.g. {"eval_episodes": 2})"""
     force: bool = False
 
+    def __post_init__(self) -> None:
+        if problem := grid_problem(self):
+            raise ArgsError(problem)
+
     @property
     def seed_list(self) -> range:
         return range(self.seed_start, self.seed_start + self.seeds)
@@ -68,6 +78,106 @@ class Grid:
     @property
     def seeds_text(self) -> str:
         return f"{self.seeds} seeds" + ("" if self.seed_start == 0 else f" ({self.seed_start}-{self.seed_start + self.seeds - 1})")
+
+
+def grid_problem(g: Grid) -> str | None:
+    """The first setting of the grid no experiment can use, as a one-line message (None: all usable)."""
+    if not g.tasks:
+        return "no task given (tasks: " + ", ".join(TASKS) + ")"
+    if bad := [t for t in g.tasks if t not in TASK_STEPS]:
+        return f"unknown task {bad[0]!r} (tasks: {', '.join(TASKS)})"
+    if g.seeds < 1:
+        return f"seeds must be >= 1, got {g.seeds}"
+    if g.seed_start < 0:
+        return f"seed_start must be >= 0, got {g.seed_start}"
+    if g.workers < 1:
+        return f"workers must be >= 1, got {g.workers}"
+    if not g.steps_scale > 0:
+        return f"steps_scale must be > 0, got {g.steps_scale}"
+    return overrides_problem(g.overrides)
+
+
+def overrides_problem(overrides: dict) -> str | None:
+    known = {f.name for f in fields(Args)}
+    for k in overrides:
+        if k in IDENTITY_KEYS:
+            return (f"{k} cannot be overridden: the grid sets it for every run (it names the run's folder); "
+                    "use the experiment's own options (--seeds, --seed-start, --tasks, --critic, --out)")
+        if k not in known:
+            return f"unknown train setting {k!r} (see vias-household train --help; names use underscores)"
+    return None
+
+
+_TRUE, _FALSE = ("true", "1", "yes"), ("false", "0", "no")
+
+
+def _convert(name: str, text: str, tp):
+    """``text`` as a value of the annotation ``tp`` (raises ValueError with a one-line message)."""
+    origin, targs = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in targs and text.strip().lower() in ("none", "null"):
+            return None
+        rest = [t for t in targs if t is not type(None)]
+        errors = []
+        for t in rest:
+            try:
+                return _convert(name, text, t)
+            except ValueError as exc:
+                errors.append(str(exc))
+        raise ValueError(errors[0] if len(errors) == 1 else f"{name}: cannot read {text!r} as any of {tp}")
+    if origin is typing.Literal:
+        for choice in targs:
+            if text == str(choice):
+                return choice
+        raise ValueError(f"{name} must be one of {', '.join(map(str, targs))}, got {text!r}")
+    if origin is tuple:
+        parts = [x for x in text.split(",") if x.strip()] if text.strip() else []
+        inner = targs[:1] if len(targs) == 2 and targs[1] is Ellipsis else targs
+        if len(targs) != 2 or targs[1] is not Ellipsis:
+            if len(parts) != len(inner):
+                raise ValueError(f"{name} needs {len(inner)} comma-separated values, got {text!r}")
+            return tuple(_convert(name, x.strip(), t) for x, t in zip(parts, inner))
+        return tuple(_convert(name, x.strip(), inner[0]) for x in parts)
+    if tp is bool:
+        low = text.strip().lower()
+        if low in _TRUE:
+            return True
+        if low in _FALSE:
+            return False
+        raise ValueError(f"{name} must be true or false (or yes/no, 1/0), got {text!r}")
+    if tp is int:
+        try:
+            return int(text.strip())
+        except ValueError:
+            raise ValueError(f"{name} must be an integer, got {text!r}") from None
+    if tp is float:
+        try:
+            return float(text.strip())
+        except ValueError:
+            raise ValueError(f"{name} must be a number, got {text!r}") from None
+    if tp is str:
+        return text
+    raise ValueError(f"{name}: settings of type {tp} cannot be given with --set")
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict:
+    """``--set key=value ...`` as Args overrides, each value read by its field's declared type (bool:
+    true/false, yes/no, 1/0 in any case). Raises ArgsError (one line) on a malformed pair, an unknown
+    or identity key, or a value of the wrong type."""
+    hints = typing.get_type_hints(Args)
+    out = {}
+    for kv in pairs:
+        k, eq, v = kv.partition("=")
+        k = k.strip()
+        if not eq or not k:
+            raise ArgsError(f"--set expects key=value, got {kv!r}")
+        if problem := overrides_problem({k: v}):
+            raise ArgsError(f"--set {problem}")
+        try:
+            out[k] = _convert(k, v, hints[k])
+        except ValueError as exc:
+            raise ArgsError(f"--set {exc}") from None
+    return out
 
 
 def critic_dirname(spec: str) -> str:
@@ -83,7 +193,9 @@ def run_args(grid: Grid, critic: str, task: str, agent: str, seed: int) -> Args:
     args = Args(task=task, agent=agent, seed=seed, total_steps=steps, critic=critic,
                 critic_cache=str(Path(grid.out) / "critic_cache.sqlite"),
                 out=str(run_dir(grid, critic, task, agent, seed)))
-    return replace(args, **grid.overrides)
+    args = replace(args, **grid.overrides)
+    args.check()
+    return args
 
 
 def _run_one(args_dict: dict) -> dict:
@@ -164,13 +276,29 @@ def curves_table(results: list[dict], key: Callable[[dict], str]) -> dict[tuple[
     return out
 
 
+def _write_csv_atomic(path: Path, rows: Sequence[Sequence]) -> None:
+    """csv.writer's bytes (\\r\\n line ends) for ``rows``, written atomically (temp file + os.replace)."""
+    buf = io.StringIO(newline="")
+    csv.writer(buf).writerows(rows)
+    write_text_atomic(path, buf.getvalue(), newline="")
+
+
+def _savefig_atomic(fig, path: Path, **kw) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        fig.savefig(tmp, format=path.suffix.lstrip("."), **kw)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_curves_csv(path: Path, table: dict) -> None:
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["task", "agent", "step", "success_mean", "success_std", "n_seeds"])
-        for (task, label), t in table.items():
-            for i, s in enumerate(t["steps"]):
-                w.writerow([task, label, s, f"{t['mean'][i]:.4f}", f"{t['std'][i]:.4f}", t["n"]])
+    rows: list[list] = [["task", "agent", "step", "success_mean", "success_std", "n_seeds"]]
+    for (task, label), t in table.items():
+        for i, s in enumerate(t["steps"]):
+            rows.append([task, label, s, f"{t['mean'][i]:.4f}", f"{t['std'][i]:.4f}", t["n"]])
+    _write_csv_atomic(path, rows)
 
 
 def plot_curves(path: Path, table: dict, labels: Sequence[str], title: str, note: str) -> None:
@@ -198,7 +326,7 @@ def plot_curves(path: Path, table: dict, labels: Sequence[str], title: str, note
     fig.suptitle(title, fontsize=11)
     fig.text(0.5, 0.005, note, ha="center", fontsize=7.5, style="italic")
     fig.tight_layout(rect=(0, 0.04, 1, 0.96))
-    fig.savefig(path, dpi=120)
+    _savefig_atomic(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -284,7 +412,7 @@ def curve_experiment(name: str, grid: Grid, agents: Sequence[str], baseline: str
     run_s = sum(r["wall_s"] for r in results)
     md += (f"\nWall time of this invocation: {wall:.0f} s with {grid.workers} worker(s) "
            f"(sum of run wall times: {run_s:.0f} s; runs already complete were not rerun).\n")
-    (out / f"{name}.md").write_text(md)
+    write_text_atomic(out / f"{name}.md", md)
     print(md)
     return {"table": table, "wall_s": wall, "results": results}
 
@@ -308,6 +436,8 @@ def ratio_experiment(grid: Grid, mult: float = 3.0, all_tasks: bool = False) -> 
     ``<out>/ratio/runs``; the VIAS runs are Fig 3's (trained here if missing). Tasks on which VIAS's mean
     curve never reaches 0.9 admit no ratio: TDQN is not run there (unless ``all_tasks``) and the row says so.
     """
+    if not mult > 0:
+        raise ArgsError(f"mult must be > 0, got {mult}")
     vias_jobs = [(grid.critic, task, "vias", s) for task in grid.tasks for s in grid.seed_list]
     long_grid = replace(grid, out=str(Path(grid.out) / "ratio"), steps_scale=grid.steps_scale * mult)
     t0 = time.perf_counter()
@@ -333,13 +463,11 @@ def ratio_experiment(grid: Grid, mult: float = 3.0, all_tasks: bool = False) -> 
         row = {"task": task, "vias_steps": v["mean_curve_steps_to_0.9"], "vias_budget": v["steps"][-1],
                "tdqn_steps": b["mean_curve_steps_to_0.9"] if b else None, "tdqn_budget": b["steps"][-1] if b else None}
         rows.append(row | step_ratio(row["vias_steps"], row["tdqn_steps"], row["tdqn_budget"]))
-    with (out / "ratio.csv").open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["task", "vias_steps_to_0.9", "vias_budget", "tdqn_steps_to_0.9", "tdqn_budget", "ratio",
-                    "ratio_is_upper_bound", "target_met"])
-        for r in rows:
-            w.writerow([r["task"], r["vias_steps"], r["vias_budget"], r["tdqn_steps"], r["tdqn_budget"],
-                        "" if r["ratio"] is None else f"{r['ratio']:.4f}", r["bound"], r["met"]])
+    _write_csv_atomic(out / "ratio.csv", [
+        ["task", "vias_steps_to_0.9", "vias_budget", "tdqn_steps_to_0.9", "tdqn_budget", "ratio",
+         "ratio_is_upper_bound", "target_met"],
+        *([r["task"], r["vias_steps"], r["vias_budget"], r["tdqn_steps"], r["tdqn_budget"],
+           "" if r["ratio"] is None else f"{r['ratio']:.4f}", r["bound"], r["met"]] for r in rows)])
     md = curves_markdown(table, labels, None, note)
     md += ("\nSteps to 0.9 success on the mean curve (target: VIAS needs <= 1/3 of TDQN's steps). A bound means "
            "TDQN never reached 0.9 within its budget, so its steps are larger than the budget and the true ratio "
@@ -354,7 +482,7 @@ def ratio_experiment(grid: Grid, mult: float = 3.0, all_tasks: bool = False) -> 
     run_s = sum(r["wall_s"] for r in tdqn_res)
     md += (f"\nWall time of this invocation: {wall:.0f} s with {grid.workers} worker(s) (TDQN runs: {run_s:.0f} s "
            "summed; runs already complete, including Fig 3's VIAS runs, were not rerun).\n")
-    (out / "ratio.md").write_text(md)
+    write_text_atomic(out / "ratio.md", md)
     print(md)
     return {"table": table, "rows": rows, "wall_s": wall}
 
@@ -376,11 +504,9 @@ def table2(grid: Grid, critics: Sequence[str] | None = None) -> dict:
         by.setdefault((task, c), []).append(r.get("final_success_100", r["final_success"]))
     out = grid.folder("table2")
     out.mkdir(parents=True, exist_ok=True)
-    with (out / "table2.csv").open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["task", "critic", "simulated", "success_mean", "success_std", "n_seeds"])
-        for (task, c), v in by.items():
-            w.writerow([task, c, c.startswith("sim"), f"{np.mean(v):.4f}", f"{np.std(v):.4f}", len(v)])
+    _write_csv_atomic(out / "table2.csv", [
+        ["task", "critic", "simulated", "success_mean", "success_std", "n_seeds"],
+        *([task, c, c.startswith("sim"), f"{np.mean(v):.4f}", f"{np.std(v):.4f}", len(v)] for (task, c), v in by.items())])
     head = " | ".join(f"`{c}`" + (" (SIMULATED)" if c.startswith("sim") else "") for c in critics)
     lines = ["Final success rate of VIAS (greedy, 100 evaluation episodes at the end of training), mean ± std over "
              f"{grid.seeds_text}. Every `sim-*` column is a SIMULATED critic (planner values from privileged "
@@ -392,7 +518,7 @@ def table2(grid: Grid, critics: Sequence[str] | None = None) -> dict:
         cells = [f"{np.mean(by[(task, c)]):.2f} ± {np.std(by[(task, c)]):.2f}" for c in critics]
         lines.append(f"| {TASK_TITLES[task]} | " + " | ".join(cells) + " |")
     md = "\n".join(lines) + f"\n\nWall time of this invocation: {time.perf_counter() - t0:.0f} s.\n"
-    (out / "table2.md").write_text(md)
+    write_text_atomic(out / "table2.md", md)
     _plot_table2(out / "table2.png", by, grid.tasks, critics)
     print(md)
     return {"by": by}
@@ -417,7 +543,7 @@ def _plot_table2(path: Path, by: dict, tasks: Sequence[str], critics: Sequence[s
     ax.set_title("Table II: VIAS under different critics (sim-* are SIMULATED, not LLMs)", fontsize=9)
     ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _savefig_atomic(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -427,7 +553,8 @@ POLICY_SEED_BASE = 2_000_000
 
 def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None = None) -> dict:
     """The critic backend prompted to pick the action directly vs the VIAS-trained TDQN policy
-    (the seed-k VIAS runs of Fig 3), on the same ``episodes`` episodes per task."""
+    (the seed-k VIAS runs of Fig 3), on the same ``episodes`` episodes per task. Only complete runs
+    (result.json) count; one made with other settings than this grid's is refused (SystemExit)."""
     import torch  # noqa: PLC0415
 
     from vias.training.critic import make_action_chooser  # noqa: PLC0415
@@ -436,7 +563,22 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
     from vias.training.household.train import greedy_action, seed_everything  # noqa: PLC0415
     from vias.training.tdqn import make_tdqn  # noqa: PLC0415
 
+    if episodes < 1:
+        raise ArgsError(f"episodes must be >= 1, got {episodes}")
     specs = list(choosers or dict.fromkeys([grid.critic, "sim-clean"]))
+    # the VIAS policies: complete Fig 3 runs (result.json written last) made with this grid's settings
+    policies = {task: [] for task in grid.tasks}
+    for task in grid.tasks:
+        for seed in grid.seed_list:
+            args = run_args(grid, grid.critic, task, "vias", seed)
+            done = Path(args.out) / "result.json"
+            if not done.exists():
+                continue  # not trained, or not finished: not a policy to compare
+            res = json.loads(done.read_text())
+            if not _same_config(res["args"], asdict(args)):
+                raise SystemExit(f"{done} was made with other settings; pass the settings it was trained with "
+                                 "(--steps-scale, --set) or another --out")
+            policies[task].append((Path(args.out) / "model.pt", res["args"]["hidden"]))
     seed_everything(0)
     rows = []
     for task in grid.tasks:
@@ -464,12 +606,9 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
         # VIAS-trained policies, one per available seed
         vstats = {"success": [], "steps": [], "oscillation": 0}
         n_models = 0
-        for seed in grid.seed_list:
-            path = run_dir(grid, grid.critic, task, "vias", seed) / "model.pt"
-            if not path.exists():
-                continue
+        for path, hidden in policies[task]:
             n_models += 1
-            q = make_tdqn(env.world, env.tokenizer, json.loads((path.parent / "result.json").read_text())["args"]["hidden"])
+            q = make_tdqn(env.world, env.tokenizer, hidden)
             q.load_state_dict(torch.load(path, weights_only=True))
             q.eval()
             for i in range(episodes):
@@ -487,10 +626,11 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
             rows.append(_policy_row(task, f"VIAS-trained TDQN ({n_models} seeds)", vstats))
     out = grid.folder("llm_policy")
     out.mkdir(parents=True, exist_ok=True)
-    with (out / "llm_policy.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    write_text_atomic(out / "llm_policy.csv", buf.getvalue(), newline="")
     notes = " ".join(critic_note(spec).replace("Critic:", "Chooser:") for spec in specs)
     lines = [notes + " A simulated chooser takes the argmax of the simulated critic's (noisy) Q values over the "
              "valid actions; it has no memory of earlier steps. The VIAS-trained policies are the Fig 3 VIAS runs "
@@ -503,7 +643,7 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
         lines.append(f"| {TASK_TITLES[r['task']]} | {r['policy']} | {r['success_rate']:.2f} | {r['avg_steps']:.1f} ± "
                      f"{r['std_steps']:.1f} | {r['avg_steps_success']} | {r['oscillating_failures']} |")
     md = "\n".join(lines) + "\n"
-    (out / "llm_policy.md").write_text(md)
+    write_text_atomic(out / "llm_policy.md", md)
     _plot_policy(out / "llm_policy.png", rows)
     print(md)
     return {"rows": rows}
@@ -547,5 +687,5 @@ def _plot_policy(path: Path, rows: list[dict]) -> None:
     axes[0].legend(fontsize=7, loc="lower left")
     fig.suptitle("LLM-as-policy (SIMULATED choosers, not LLMs) vs VIAS-trained policy", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _savefig_atomic(fig, path, dpi=120)
     plt.close(fig)

@@ -22,7 +22,9 @@ stores (o, a, r, o', f) and the loss is
     mean((y - Q(o, a))^2) + beta_t * mean_{f known}((f - Q(o, a))^2),   y = r + gamma * max_a' Q_target(o', a')
 
 the least-squares form of the paper's update Q <- Q + alpha * TD + beta * (f - Q), with beta_t
-decaying (``beta_schedule``).
+decaying (``beta_schedule``). The critic is asked during learning only where the answer is used
+(``queries_critic``): every M steps for the AS agents and R Shaping, only inside its window for Q
+Shaping, never for VI-only.
 
 The critic is whatever ``--critic`` names; the experiment defaults are SIMULATED critics
 (privileged planner values plus seeded noise, see vias.training.critic), not an LLM.
@@ -48,7 +50,7 @@ from vias.training.critic import CriticItem, CriticMode
 from vias.training.files import write_json_atomic
 from vias.training.household.domain import HouseholdDomain
 from vias.training.household.env import HouseholdEnv, Snapshot
-from vias.training.household.world import OK
+from vias.training.household.world import OK, TASKS
 from vias.training.tdqn import ReplayBuffer, beta_schedule, linear_schedule, make_tdqn, masked_q
 
 AGENTS = ("tdqn", "rshape", "qshape", "vias", "vias_no_as", "vias_no_vi")
@@ -56,6 +58,10 @@ Agent = Literal["tdqn", "rshape", "qshape", "vias", "vias_no_as", "vias_no_vi"]
 Task = Literal["setup_table", "prepare_food", "turn_on_tv"]
 EVAL_SEED_BASE = 1_000_000  # evaluation episodes are the same for every agent and run seed
 FINAL_SEED_BASE = 3_000_000  # the 100 final-evaluation episodes (not the curve's, not LLM-as-policy's)
+
+
+class ArgsError(ValueError):
+    """A setting no run can use (a zero period, an empty evaluation, an unknown task, ...)."""
 
 
 @dataclass
@@ -95,11 +101,12 @@ class Args:
     exploration_fraction: float = 0.3
     """fraction of total_steps over which epsilon decays linearly"""
     explore_repeats: bool = True
-    """training only: when the greedy action was already taken from the same observation in this
-    episode (the agent is going round in a loop), take a random other valid action instead"""
+    """training only: when the greedy action was already taken from the same simulator snapshot in
+    this episode (the agent is going round in a loop), take a random other valid action instead"""
     repeat_key: Literal["observation", "situation"] = "observation"
-    """what counts as the same observation for loop breaking: the whole observation, or the
-    observation without its "Last action" line (the same situation reached by another move)"""
+    """what counts as the same for loop breaking: "observation" is the full Snapshot (goal, whole world
+    state, last action and its outcome; finer than the observation text, which shows only the agent's
+    room), "situation" the goal and world state alone (the same state reached by another move)"""
     subgoal_reward: float = 0.0
     """extra reward per newly satisfied goal predicate (0: sparse reward, 1 only at the goal)"""
     max_grad_norm: float = 10.0
@@ -128,7 +135,8 @@ class Args:
 
     # AS
     as_every: int = 2
-    """M: query the critic about the executed action every M environment steps (all critic agents)"""
+    """M: query the critic about the executed action every M environment steps (AS agents and R Shaping;
+    Q Shaping inside its window only; VI-only agents never, see queries_critic)"""
     beta0: float = 1.0
     beta_schedule: Literal["exp", "linear", "const"] = "exp"
     beta_half_life: int = 4000
@@ -147,6 +155,39 @@ class Args:
     critic_batch: int = 16
     """critic items per request"""
 
+    def check(self) -> None:
+        """Raise ArgsError (one line) for settings a run cannot use. train() calls it before touching
+        any file; the CLI and the experiment grids call it before anything runs. (Not a __post_init__:
+        tyro would turn its error into a box of its own instead of the CLI's one-line error.)"""
+        if problem := args_problem(self):
+            raise ArgsError(problem)
+
+
+def args_problem(a: Args) -> str | None:
+    """The first setting of ``a`` that a run cannot use, as a one-line message (None: all usable)."""
+    if a.task not in TASKS:
+        return f"unknown task {a.task!r} (tasks: {', '.join(TASKS)})"
+    if a.agent not in AGENTS:
+        return f"unknown agent {a.agent!r} (agents: {', '.join(AGENTS)})"
+    if a.repeat_key not in ("observation", "situation"):
+        return f"repeat_key must be observation or situation, not {a.repeat_key!r}"
+    if a.beta_schedule not in ("exp", "linear", "const"):
+        return f"beta_schedule must be exp, linear or const, not {a.beta_schedule!r}"
+    positive = ["as_every", "train_freq", "eval_every", "target_update", "eval_episodes", "final_eval_episodes",
+                "batch_size", "buffer_size", "n_step", "critic_batch", "hidden", "beta_half_life", "beta_duration"]
+    if uses_vi(a.agent):
+        positive += ["d0_size", "d0_actions_per_obs", "vi_batch_size"]
+    for name in positive:
+        if getattr(a, name) < 1:
+            why = f" for agent {a.agent} (it uses VI)" if name in ("d0_size", "d0_actions_per_obs", "vi_batch_size") else ""
+            return f"{name} must be >= 1{why}, got {getattr(a, name)}"
+    for name in ("total_steps", "learning_starts", "vi_updates"):
+        if getattr(a, name) < 0:
+            return f"{name} must be >= 0, got {getattr(a, name)}"
+    if not 0.0 <= a.vi_holdout < 1.0:
+        return f"vi_holdout must be in [0, 1), got {a.vi_holdout}"
+    return None
+
 
 def uses_vi(agent: str) -> bool:
     return agent in ("vias", "vias_no_as")
@@ -160,6 +201,25 @@ def critic_mode(agent: str) -> CriticMode | None:
     if agent == "tdqn":
         return None
     return CriticMode.V if agent == "rshape" else CriticMode.Q
+
+
+def queries_critic(args: Args, step: int) -> bool:
+    """Whether the transition of environment step ``step`` goes to the critic: every M steps, and only
+    for the agents that use its answer then (AS agents and R Shaping throughout, Q Shaping while its
+    term is on; VI-only agents never, their critic is D0's). A transition of step s is only ever
+    sampled at steps >= s, so skipping the others changes nothing the agent learns."""
+    if step % args.as_every:
+        return False
+    if uses_as(args.agent) or args.agent == "rshape":
+        return True
+    if args.agent == "qshape":
+        return qshape_on(args, step)
+    return False
+
+
+def qshape_on(args: Args, step: int) -> bool:
+    """Q Shaping's term is in the loss at this step (its early-learning window)."""
+    return step < args.qshape_fraction * args.total_steps
 
 
 def seed_everything(seed: int) -> None:
@@ -332,12 +392,16 @@ def train(args: Args, critic=None, progress=None) -> dict:
     ``critic`` replaces ``make_critic(args.critic, ...)`` (tests pass a small double); ``progress``
     is called with (step, total) after every evaluation.
     """
+    args.check()  # before any file is touched
     t_start = time.perf_counter()
     seed_everything(args.seed)
     rng = np.random.default_rng([args.seed, 1])
     out = Path(args.out) if args.out else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
+        # first: the folder is complete only once this run writes its own result.json (last, below), so
+        # an interrupted rerun over a complete folder never leaves the old one beside this run's files
+        (out / "result.json").unlink(missing_ok=True)
 
     env = HouseholdEnv(args.task, subgoal_reward=args.subgoal_reward)
     eval_env = HouseholdEnv(args.task, tokenizer=env.tokenizer)
@@ -442,7 +506,7 @@ def train(args: Args, critic=None, progress=None) -> dict:
         next_obs, reward, term, trunc, _ = env.step(action)
         slot = rb.add(obs["tokens"], action, reward, next_obs["tokens"], term, next_obs["action_mask"],
                       boundary=term or trunc)
-        if mode is not None and step % args.as_every == 0:
+        if mode is not None and queries_critic(args, step):
             nxt = CriticItem(env.last_snapshot) if mode is CriticMode.V else None
             pending.append((slot, CriticItem(snap) if mode is CriticMode.V else CriticItem(snap, action), nxt))
             if len(pending) >= args.critic_batch:
@@ -464,7 +528,7 @@ def train(args: Args, critic=None, progress=None) -> dict:
             loss = F.mse_loss(q_sa, y)
             if uses_as(args.agent):
                 loss = loss + as_loss(q_sa, b["f"], beta_now(step))
-            elif args.agent == "qshape" and step < args.qshape_fraction * args.total_steps:
+            elif args.agent == "qshape" and qshape_on(args, step):
                 label = torch.where(torch.isnan(b["f"]), b["f"], (b["f"] >= args.qshape_threshold).float())
                 loss = loss + as_loss(q_sa, label, args.qshape_beta)
             optimizer.zero_grad()
@@ -477,6 +541,8 @@ def train(args: Args, critic=None, progress=None) -> dict:
             flush(step)
             record(step)
     flush(args.total_steps)
+    if curve[-1]["step"] < args.total_steps:  # total_steps not a multiple of eval_every: the curve ends at the end
+        record(args.total_steps)
     final_success, final_steps = evaluate(q_net, eval_env, args.final_eval_episodes, seed_base=FINAL_SEED_BASE)
 
     stats = critic.stats() if critic is not None else {}

@@ -20,8 +20,12 @@ def beta_schedule(kind: str, beta0: float, t: int, *, half_life: int = 5000, dur
     const:  beta0
     """
     if kind == "exp":
+        if half_life <= 0:
+            raise ValueError(f"beta half-life must be > 0 environment steps, got {half_life}")
         return beta0 * math.pow(0.5, t / half_life)
     if kind == "linear":
+        if duration <= 0:
+            raise ValueError(f"beta duration must be > 0 environment steps, got {duration}")
         return beta0 * max(0.0, 1.0 - t / duration)
     if kind == "const":
         return beta0
