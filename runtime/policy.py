@@ -73,9 +73,13 @@ class OnnxPolicy:
         if missing:
             raise PolicyError(f"{self.path}: missing metadata {', '.join(missing)}")
         self.task = meta["vias.task"]
-        self.obs_layout = tuple((str(n), int(k)) for n, k in json.loads(meta["vias.obs_layout"]))
-        self.obs_dim = int(meta["vias.obs_dim"])
-        self.action_dim = int(meta["vias.action_dim"])
+        try:
+            self.obs_layout = tuple((str(n), int(k)) for n, k in json.loads(meta["vias.obs_layout"]))
+            self.obs_dim = int(meta["vias.obs_dim"])
+            self.action_dim = int(meta["vias.action_dim"])
+        except (ValueError, TypeError) as e:  # json.JSONDecodeError is a ValueError
+            raise PolicyError(f"{self.path}: malformed metadata (obs_layout must be a JSON list of [name, size], "
+                              f"obs_dim and action_dim integers): {type(e).__name__}: {e}") from None
         self.action_semantics = meta["vias.action_semantics"]
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         if [i.name for i in inputs] != ["obs"]:
@@ -117,6 +121,8 @@ class OnnxPolicy:
             raise PolicyError(f"{self.path}: action semantics '{self.action_semantics}' differ from the runtime's '{expect.action_semantics}'")
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
+        if np.shape(obs) != self._buf.shape[1:]:  # assigning would broadcast a scalar or [1] to every input
+            raise PolicyError(f"{self.path}: observation of shape {np.shape(obs)}, expected ({self.obs_dim},)")
         self._buf[0] = obs
         if self._binding is None:
             return self.session.run(["actions"], {"obs": self._buf})[0][0]

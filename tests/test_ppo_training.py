@@ -162,6 +162,15 @@ def test_policy_validation_refuses_mismatches(two_runs, tmp_path):
     short_layout = json.dumps([list(x) for x in OBS_LAYOUT[:-1]])  # 22 of the 23 entries
     with pytest.raises(PolicyError, match="obs_layout sums to 22, not obs_dim 23"):
         OnnxPolicy(edited("layout.onnx", meta_set("vias.obs_layout", short_layout)))
+    # malformed metadata is a PolicyError (one line in the CLI), not a JSONDecodeError / TypeError / ValueError
+    for i, (key, value) in enumerate([("vias.obs_layout", "not json"), ("vias.obs_layout", "[1, 2]"), ("vias.obs_dim", "23.0")]):
+        with pytest.raises(PolicyError, match="malformed metadata"):
+            OnnxPolicy(edited(f"malformed{i}.onnx", meta_set(key, value)))
+    # an observation of the wrong shape is refused, not broadcast to every input
+    pol = OnnxPolicy(a["onnx"])
+    for bad in (np.zeros(1, np.float32), np.zeros(22, np.float32), np.float32(0.0), np.zeros((1, 23), np.float32)):
+        with pytest.raises(PolicyError, match="observation of shape"):
+            pol(bad)
 
 
 def test_bound_policy_call_is_session_run_bit_for_bit(two_runs):
@@ -194,3 +203,60 @@ def test_evaluate_scores_known_policies(task):
     ret_idle, succ_idle = evaluate(lambda obs: idle, dataclasses.replace(args, max_ticks=40), episodes=2, seed0=100)
     assert succ_ok == 1.0 and succ_idle == 0.0
     assert ret_ok > ret_idle
+
+
+def test_a_file_is_evaluated_before_it_replaces_the_previous_one(tmp_path, monkeypatch):
+    """An interrupted evaluation used to leave a new file without its evaluation metadata in place of
+    the shipped one. The file is now staged and evaluated in the run folder first."""
+    import vias.training.ppo_ned as ppo_ned
+
+    args = dataclasses.replace(tiny(tmp_path, "x"), total_timesteps=200)  # not a multiple of the 128-step rollout
+    previous = b"the shipped policy"
+    (tmp_path / "x.onnx").write_bytes(previous)
+    seen = {}
+
+    def interrupted(policy, *a, **kw):
+        seen.update(policy.metadata)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ppo_ned, "evaluate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(args)
+    assert (tmp_path / "x.onnx").read_bytes() == previous  # untouched
+    assert not list(tmp_path.glob("*.tmp"))
+    assert not (tmp_path / "x" / "result.json").exists()
+    # SB3 finishes whole rollouts: 200 asked for, 256 run; the file records both
+    assert (seen["vias.total_timesteps"], seen["vias.timesteps_run"]) == ("200", "256")
+
+
+def test_a_failed_export_leaves_the_previous_file(two_runs, tmp_path, monkeypatch):
+    from vias.training import export
+
+    tmp, a, _ = two_runs
+    model = PPO.load(f"{a['run_dir']}/model.zip", device="cpu")
+    vn = VecNormalize.load(f"{a['run_dir']}/vecnormalize.pkl", _env())
+    out = tmp_path / "p.onnx"
+    out.write_bytes(b"old")
+
+    def broken(m):
+        raise onnx.checker.ValidationError("broken graph")
+
+    monkeypatch.setattr(export.onnx.checker, "check_model", broken)
+    with pytest.raises(onnx.checker.ValidationError):
+        export.export_ppo(model, vn, out, {"vias.task": "grab"})
+    assert out.read_bytes() == b"old" and not list(tmp_path.glob("*.tmp"))
+
+
+def test_command_line_of_a_module_launch_is_a_runnable_command(monkeypatch):
+    import sys
+    import types
+
+    from vias.training.ppo_ned import command_line
+
+    main = types.ModuleType("__main__")
+    main.__spec__ = types.SimpleNamespace(name="vias.training.ppo_ned")
+    monkeypatch.setitem(sys.modules, "__main__", main)
+    monkeypatch.setattr(sys, "argv", ["/work/main/training/ppo_ned.py", "--task", "put"])
+    assert command_line().endswith("-m vias.training.ppo_ned --task put")
+    monkeypatch.setattr(sys, "argv", ["/usr/bin/vias-train-ppo", "--seed", "1"])
+    assert command_line() == "vias-train-ppo --seed 1"

@@ -11,4 +11,7 @@ from vias.training.household.bench import main
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--steps", type=int, default=100_000)
-    main(p.parse_args().steps)
+    steps = p.parse_args().steps
+    if steps < 1:
+        p.error("--steps must be >= 1")
+    main(steps)

@@ -333,6 +333,8 @@ def main() -> None:
                     help="only the control loop, the bare mj_step loop and the training env (what tools/bench_compare.py times)")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     args = ap.parse_args()
+    if args.episodes < 1:
+        ap.error("--episodes must be >= 1")
     figures: dict[str, float] = {}
 
     from vias.runtime.config import load_profile
@@ -355,7 +357,8 @@ def main() -> None:
     print(f"median tick (policy tick start to start): {res['tick_median_us']:.1f} us  (target <= 400 us)")
     print(f"tick (wall time / ticks, whole loop): {tick_us:.1f} us  -> real-time factor {ctrl_dt * 1e6 / tick_us:.1f}x at {1 / ctrl_dt:.0f} Hz")
     bare = bench_bare_physics(profile)
-    print(f"bare mj_step loop ({profile.n_substeps} steps/tick): {bare:.1f} us/tick -> tick / bare = {tick_us / bare:.2f}x")
+    print(f"bare mj_step loop ({profile.n_substeps} steps/tick): {bare:.1f} us/tick -> wall time per tick / bare = {tick_us / bare:.2f}x, "
+          f"median tick / bare = {res['tick_median_us'] / bare:.2f}x")
     env_us = bench_env(profile)
     print(f"training env (Gymnasium Grab, random actions, no logging): {env_us:.1f} us/step = {1e6 / env_us:.0f} steps/s; "
           f"env step / bare = {env_us / bare:.2f}x")

@@ -39,7 +39,10 @@ def streams(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
     if not path.exists():
         raise SystemExit(f"rrd_digest: {path}: no such file")
-    return {name: read_scalars(path, name) for name in scalar_entities(path)}
+    try:
+        return {name: read_scalars(path, name) for name in scalar_entities(path)}
+    except (RuntimeError, OSError, ValueError) as e:  # rerun's reader raises RuntimeError for a file that is not an .rrd
+        raise SystemExit(f"rrd_digest: {path}: not a readable Rerun recording ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
 
 
 def digest(ticks: np.ndarray, vals: np.ndarray) -> str:

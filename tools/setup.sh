@@ -5,9 +5,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)
+APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 python3-venv)
+installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'ok installed'; }  # not "deinstall ... config-files"
 missing=()
-for p in "${APT_PKGS[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+for p in "${APT_PKGS[@]}"; do installed "$p" || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then
   echo "[setup] installing system packages: ${missing[*]}"
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
@@ -15,9 +16,15 @@ if [ ${#missing[@]} -gt 0 ]; then
 fi
 
 PY=${PYTHON:-python3}
-if [ ! -x .venv/bin/python ]; then
+if ! "$PY" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null; then
+  echo "[setup] error: VIAS needs Python 3.11 (pyproject requires-python); $PY is $("$PY" --version 2>&1 | head -n1). Set PYTHON=/path/to/python3.11" >&2
+  exit 2
+fi
+if [ ! -x .venv/bin/python ] || ! .venv/bin/python -m pip --version >/dev/null 2>&1; then
+  # also when an earlier attempt left a .venv without pip (python3-venv was missing then)
   echo "[setup] creating .venv"
-  "$PY" -m venv .venv
+  "$PY" -m venv --clear .venv
+  rm -f .venv/.vias-setup-stamp
 fi
 stamp=.venv/.vias-setup-stamp
 want=$(cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1)

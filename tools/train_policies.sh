@@ -13,9 +13,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash tools/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
-.venv/bin/vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 &
-.venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 &
-wait
-.venv/bin/vias-train-vias-ppo --task put --total-timesteps 500000 --seed 0 --put-start after_policy_grab &
-.venv/bin/vias-train-ppo --task put --total-timesteps 300000 --seed 0 &
-wait
+# `wait PID` returns that job's status, so set -e stops the script when a training fails (a bare
+# `wait` returns 0 whatever the jobs did: the VIAS Put would train from a Grab file that failed)
+.venv/bin/vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 & a=$!
+.venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 & b=$!
+wait "$a"; wait "$b"
+.venv/bin/vias-train-vias-ppo --task put --total-timesteps 500000 --seed 0 --put-start after_policy_grab & a=$!
+.venv/bin/vias-train-ppo --task put --total-timesteps 300000 --seed 0 & b=$!
+wait "$a"; wait "$b"

@@ -9,6 +9,7 @@ about exactly that trap). The action is the Gaussian mean: the deterministic pol
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from pathlib import Path
 
@@ -34,9 +35,23 @@ class ExportablePolicy(nn.Module):
 
 
 def export_ppo(model, vecnorm, path: str | Path, metadata: dict[str, object]) -> Path:
-    """Write ``path`` (.onnx) with ``metadata`` (values JSON-encoded unless str) as metadata_props."""
+    """Write ``path`` (.onnx) with ``metadata`` (values JSON-encoded unless str) as metadata_props.
+
+    The file is built beside ``path`` and renamed over it when complete, so a reader (the runtime,
+    a running training's Put env) sees the old file or the whole new one, never a half-written one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        _write_onnx(model, vecnorm, tmp, metadata)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _write_onnx(model, vecnorm, path: Path, metadata: dict[str, object]) -> None:
     if vecnorm is not None and vecnorm.norm_obs:
         mean, var, clip = vecnorm.obs_rms.mean, vecnorm.obs_rms.var, vecnorm.clip_obs
         eps = vecnorm.epsilon
@@ -57,7 +72,6 @@ def export_ppo(model, vecnorm, path: str | Path, metadata: dict[str, object]) ->
         entry.key, entry.value = k, v if isinstance(v, str) else json.dumps(v)
     onnx.checker.check_model(m)
     onnx.save(m, str(path))
-    return path
 
 
 def _export(module: nn.Module, dummy: torch.Tensor, path: Path) -> None:

@@ -10,6 +10,7 @@ the same environment (this is the success rate recorded in the file's metadata).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import shlex
@@ -34,7 +35,7 @@ from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
 from vias.runtime.tasks.env import NedSkillEnv, grab_policy_path
 
 from .export import export_ppo
-from .files import write_json_atomic
+from .files import write_json_atomic, write_text_atomic
 
 
 @dataclass
@@ -131,11 +132,13 @@ class EvalCurve(BaseCallback):
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
+    """Rewritten at every curve point, so written atomically: an interrupt leaves the last whole file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    write_text_atomic(path, buf.getvalue(), newline="")
 
 
 def evaluate(act, args: Args, episodes: int, seed0: int) -> tuple[float, float]:
@@ -197,9 +200,18 @@ def build_ppo(args: Args, venv, algo_cls=PPO, **extra) -> PPO:
 
 
 def command_line() -> str:
-    """How this process was started, with a console script named by its name rather than its path."""
+    """How this process was started, with a console script named by its name rather than its path,
+    and a ``python -m module`` launch as that (its argv[0] is the module's file, which cannot be run
+    as a script: the package's relative imports fail)."""
     prog = Path(sys.argv[0]).name
-    head = prog if prog.startswith("vias-") else shlex.join([Path(sys.executable).name, *sys.argv[:1]])
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if prog.startswith("vias-"):
+        head = prog
+    elif spec is not None and spec.name:
+        module = spec.name.removesuffix(".__main__")
+        head = shlex.join([Path(sys.executable).name, "-m", module])
+    else:
+        head = shlex.join([Path(sys.executable).name, *sys.argv[:1]])
     return " ".join([head, *(shlex.quote(a) for a in sys.argv[1:])])
 
 
@@ -238,6 +250,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     version = code_version()  # the code as training starts (HEAD may move during a long run)
     run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_{algo_name}_seed{args.seed}")
     out = Path(args.out or REPO_ROOT / "models" / "policies" / f"{args.task}_{algo_name}.onnx")
+    put_start = put_start_text(args)  # hashes the Grab file the envs load now, not the file there at the end
     venv = VecNormalize(make_env(args), norm_obs=True, norm_reward=args.norm_reward, clip_obs=10.0, gamma=args.gamma)
     model = build_ppo(args, venv, algo_cls, **algo_kwargs)
     curve = EvalCurve(args, run_dir / "curve.csv")
@@ -247,7 +260,9 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     run_dir.mkdir(parents=True, exist_ok=True)
     model.save(run_dir / "model.zip")
     venv.save(str(run_dir / "vecnormalize.pkl"))
-    result = {"task": args.task, "algo": algo_name, "seed": args.seed, "timesteps": args.total_timesteps, "train_seconds": round(train_s, 1),
+    # SB3 finishes whole rollouts (n_steps * n_envs), so the steps run can exceed the budget asked for
+    result = {"task": args.task, "algo": algo_name, "seed": args.seed, "timesteps": args.total_timesteps,
+              "timesteps_run": int(model.num_timesteps), "train_seconds": round(train_s, 1),
               "run_dir": str(run_dir), "code_version": version}
     if args.export:
         from vias.runtime.policy import OnnxPolicy
@@ -265,17 +280,22 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
             "vias.code_version": version,
             "vias.seed": str(args.seed),
             "vias.total_timesteps": str(args.total_timesteps),
+            "vias.timesteps_run": str(model.num_timesteps),
             "vias.args": asdict(args),
             **(extra_metadata or {}),
         }
-        export_ppo(model, venv, out, meta)
-        policy = OnnxPolicy(out)
+        # The file is evaluated before it goes to ``out``: staged in the run folder, so an interrupted
+        # or failed evaluation leaves the previous ``out`` (a shipped policy) as it was, never a new
+        # file without its evaluation metadata.
+        staged = export_ppo(model, venv, run_dir / "policy_unevaluated.onnx", meta)
+        policy = OnnxPolicy(staged)
         ret, succ = evaluate(policy, args, args.final_eval_episodes, seed0=10_000)
         meta["vias.eval_success_rate"] = f"{succ:.3f}"
         meta["vias.eval_mean_return"] = f"{ret:.3f}"
         meta["vias.eval_protocol"] = (f"{args.final_eval_episodes} randomized episodes, seeds 10000..{10000 + args.final_eval_episodes - 1}, "
-                                      f"exported ONNX policy, max_ticks {args.max_ticks}" + put_start_text(args))
+                                      f"exported ONNX policy, max_ticks {args.max_ticks}" + put_start)
         export_ppo(model, venv, out, meta)
+        staged.unlink(missing_ok=True)
         result.update({"onnx": str(out), "eval_success_rate": succ, "eval_mean_return": ret})
     write_json_atomic(run_dir / "result.json", result)
     print(json.dumps(result, indent=2))
