@@ -18,6 +18,9 @@ SETTINGS = settings(max_examples=200, deadline=None, derandomize=True)
 @pytest.mark.parametrize("text, value", [
     ("0.7", 0.7), (" 0.70\n", 0.7), ("Value: 0.25", 0.25), ("1", 1.0), ("0", 0.0), ("1.0", 1.0),
     (".5", 0.5), ("0.7.", 0.7), ("The value is 0.42.", 0.42), ("5e-1", 0.5), ("**0.9**", 0.9),
+    # a dash that separates, trailing dots, names and ordinals with digits in them
+    ("0.7...", 0.7), ("0.7\u2014the robot is next to the block", 0.7), ("0.7-ish", 0.7), ("0.7 (the 2nd best)", 0.7),
+    ("s1: 0.5", 0.5), ("v_1 = 0.7", 0.7), ("GPT-4 says 0.7", 0.7), ("V=0.5", 0.5),
 ])
 def test_valid_values(text, value):
     p = parse_value(text)
@@ -28,13 +31,14 @@ def test_valid_values(text, value):
     ("", "non-numeric"), ("high", "non-numeric"), ("N/A", "non-numeric"), ("nan", "non-numeric"),
     ("inf", "non-numeric"), ("1.5", "out of range"), ("-0.1", "out of range"), ("70%", "out of range"),
     ("1e999", "out of range"), ("0.3 or maybe 0.6", "ambiguous"), ("between 0 and 1: 0.4", "ambiguous"),
-    ("gpt4 says yes", "not a plain number"),
+    ("gpt4 says yes", "non-numeric"), ("A-1.0", "non-numeric"),
     # a number glued to other characters is refused, never read in part ("1.5x" is not 1, "0.85x" not 0)
     ("1.5x", "not a plain number"), ("0.85x", "not a plain number"), ("0.9ish", "not a plain number"),
-    ("0.7pts", "not a plain number"), ("0.5e", "not a plain number"), ("A-1.0", "not a plain number"),
-    ("0.3-0.5", "not a plain number"), ("0.5..", "not a plain number"),
+    ("0.7pts", "not a plain number"), ("0.5e", "not a plain number"), ("0.5\u00e9", "not a plain number"),
+    ("0.3-0.5", "not a plain number"), ("0.3\u20130.5", "not a plain number"),
     # a number after a Unicode minus or dash is not read without its sign
-    ("\u22120.3", "not a plain number"), ("\u20140.5", "not a plain number"),
+    ("\u22120.3", "not a plain number"), ("\u20140.5", "not a plain number"), ("\u20100.3", "not a plain number"),
+    ("\uff0d0.3", "not a plain number"),
     # percentages however they are written
     ("0.5\u00a0%", "percentage"), ("0.5\uff05", "percentage"), ("0.5 percent", "percentage"), ("0.5 per cent", "percentage"),
 ])
@@ -68,6 +72,7 @@ def test_choice_examples():
     assert parse_choice("2", 3).index == 1
     assert parse_choice("2. grab plate (then put it on table 1)", 3).index == 1  # leading number wins
     assert parse_choice("I would pick action 3", 3).index == 2
+    assert parse_choice("2. grab plate (the 1st one)", 3).index == 1  # what follows the leading number is not scanned
     for text, reason in [("grab plate", "non-numeric"), ("4", "outside"), ("0", "outside"), ("1.5", "not an action"), ("2x", "not a plain number"),
                          ("either 1 or 2", "ambiguous")]:
         c = parse_choice(text, 3)
@@ -130,7 +135,7 @@ def test_percentages_are_never_read_as_values():
     assert str(parse_value("-0").value) == "0.0"
 
 
-_NON_NUMERIC = st.text(alphabet=st.characters(blacklist_categories=("Nd",), blacklist_characters=".+-%eE"), max_size=30)
+_NON_NUMERIC = st.text(alphabet=st.characters(blacklist_categories=("Nd",), blacklist_characters=".+-%eE\uff05\ufe6a"), max_size=30)
 
 
 @SETTINGS

@@ -14,31 +14,39 @@ import re
 import unicodedata
 from dataclasses import dataclass
 
-# Numbers are read word by word. A word is a run of characters that can belong to a number or
-# stick to one (letters, digits, "_", ".", signs and dashes); a word with a digit in it must be a
-# plain number, optionally ending in a full stop, or the answer is refused. So "1.5x" is never read
-# as 1 (nor "0.85x" as 0), "A-1.0" never as 1.0, and "0.3-0.5" is no value: a regex that skipped
-# the glued characters would read a part of the word, i.e. a number that was never written.
-_WORD = re.compile(r"[0-9A-Za-z_.+\-\u2212\u2013\u2014]+")
+# Numbers are read word by word. A word is a run of letters, digits and underscores of any script
+# and ".", with a sign or dash inside it only where a digit or "." follows ("0.3-0.5", "1e-1",
+# "\u22120.3"; in "0.7-ish" or "0.7\u2014the robot" the dash separates). A word that starts with a
+# letter or "_" is a name ("s1", "GPT-4", "v_1") and an ordinal ("2nd") is not a value: both are
+# skipped. Any other word with a digit in it must be a plain number, optionally followed by full
+# stops ("0.7.", "0.7..."), or the answer is refused. So "1.5x" is never read as 1 (nor "0.85x" as
+# 0), "0.3-0.5" is no value and a number after a Unicode minus or dash keeps its sign: a regex that
+# skipped the glued characters would read a part of the word, i.e. a number that was never written.
+_SIGNS = "+\\-\u2010\u2011\u2012\u2013\u2014\u2015\u2212\ufe63\uff0d"
+_WORD = re.compile(rf"(?:[\w.]|[{_SIGNS}](?=[0-9.]))+")
 _PLAIN_NUMBER = re.compile(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?", re.ASCII)
+_ORDINAL = re.compile(r"[0-9]+(?:st|nd|rd|th)", re.ASCII | re.IGNORECASE)
 _DIGIT = re.compile(r"[0-9]")
 _PERCENT = ("%", "percent", "per cent")
+# parse_choice's "leading number wins": an integer at the start, not the front of "2.5" or "2x"
+_LEADING_INT = re.compile(r"([0-9]+)(?!\w|\.[0-9])")
 
 
 @dataclass(frozen=True)
 class _Number:
-    token: str  # the number as written, without a full stop after it
+    token: str  # the number as written, without the full stops after it
     end: int  # where it ends in the text
 
 
 def _numbers(text: str) -> tuple[list[_Number], str | None]:
-    """The plain numbers written in ``text``, and the first word that has a digit in it but is not one."""
+    """The plain numbers written in ``text``, and the first word that has a digit in it but is
+    neither a plain number, a name nor an ordinal (None when there is none)."""
     found = []
     for m in _WORD.finditer(text):
         word = m.group(0)
-        if not _DIGIT.search(word):
+        if not _DIGIT.search(word) or word[0].isalpha() or word[0] == "_" or _ORDINAL.fullmatch(word):
             continue
-        body = word[:-1] if word.endswith(".") else word  # a full stop after the number ends a sentence
+        body = word.rstrip(".")  # full stops after the number end a sentence ("0.7.", "0.7...")
         if not _PLAIN_NUMBER.fullmatch(body):
             return found, word
         found.append(_Number(body, m.start() + len(body)))
@@ -139,19 +147,24 @@ def parse_choice(text: str | None, n_candidates: int) -> ParsedChoice:
     """
     if text is None:
         return ParsedChoice(None, "no answer")
+    lead = _LEADING_INT.match(text.lstrip(" \t\r\n*#`(["))
+    if lead:  # the answer starts with the number: what follows is the model's comment on it
+        return _choice(int(lead.group(1)), n_candidates)
     numbers, bad = _numbers(text)
     if bad is not None:
         return ParsedChoice(None, f"not a plain number: {bad!r}")
     if not numbers:
         return ParsedChoice(None, "non-numeric answer")
-    stripped = text.lstrip(" \t\r\n*#`([")
-    first = numbers[0].token
-    if len(numbers) > 1 and not stripped.startswith(first):
+    if len(numbers) > 1:
         return ParsedChoice(None, f"ambiguous answer ({len(numbers)} numbers)")
+    first = numbers[0].token
     value = _to_float(first)
     if not math.isfinite(value) or value != int(value):
         return ParsedChoice(None, f"not an action number: {first}")
-    number = int(value)
+    return _choice(int(value), n_candidates)
+
+
+def _choice(number: int, n_candidates: int) -> ParsedChoice:
     if not 1 <= number <= n_candidates:
         return ParsedChoice(None, f"action number {number} outside 1..{n_candidates}")
     return ParsedChoice(number - 1)
