@@ -14,7 +14,9 @@ cd "$(dirname "$0")/.."
 bash tools/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 # `wait PID` returns that job's status, so set -e stops the script when a training fails (a bare
-# `wait` returns 0 whatever the jobs did: the VIAS Put would train from a Grab file that failed)
+# `wait` returns 0 whatever the jobs did: the VIAS Put would train from a Grab file that failed);
+# the trap stops the other job of the pair then, so no training is left writing behind a rerun
+trap 'kill $(jobs -p) 2>/dev/null || true' EXIT
 .venv/bin/vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 & a=$!
 .venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 & b=$!
 wait "$a"; wait "$b"

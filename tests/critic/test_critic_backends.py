@@ -260,6 +260,7 @@ def test_a_gemini_answer_cut_off_before_any_text_is_a_failed_request_not_cached(
     prov = critic.evaluate(domain.items(CriticMode.V)[:1]).provenance[0]
     assert not prov.parsed and "cut off" in prov.reason
     assert critic.cache.count() == 0  # asked again next time, not stored as a non-numeric answer
+    assert (critic.stats()["tokens_in"], critic.stats()["tokens_out"]) == (100, 36)  # billed all the same
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)

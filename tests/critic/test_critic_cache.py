@@ -117,18 +117,18 @@ def test_a_failing_concurrent_batch_cancels_the_queue_and_keeps_finished_answers
         with lock:
             calls.append(len(items))
             n = len(calls)
-        if n == 3:
+        if n == 1:
             raise BackendConfigError("the backend rejected the credentials (HTTP 401)")
-        time.sleep(0.5)  # calls 1 and 2 run together, then 3 (fails at once) beside 4 (in flight)
+        time.sleep(1.0)  # call 1 fails at once beside call 2, which is in flight
         return real(items, system, user, prompts)
 
     critic.answerer.answer = answer
     with pytest.raises(BackendConfigError):
         critic.evaluate(domain.items(CriticMode.V))  # 10 items, so 10 batches
-    # The worker freed by call 3 may start batch 5 before the pool is told to stop; nothing later
-    # runs (before the fix: all 10 were sent)
-    assert len(calls) in (4, 5)
-    assert critic.cache.count() == len(calls) - 1  # every batch that finished is cached (before: 2)
+    # The worker freed by call 1 may start batch 3 before the pool is told to stop; the rest never
+    # run unless the main thread stalls for a second (before the fix: all 10 were sent)
+    assert len(calls) <= 4
+    assert critic.cache.count() == len(calls) - 1  # every batch that finished is cached
 
 
 @pytest.mark.parametrize("content", [b"this is not a database" * 100, b"SQLite format 3\x00" + b"\xff" * 4000])

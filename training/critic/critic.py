@@ -144,7 +144,8 @@ class LLMAnswerer:
                                   self.policy, rng, on_attempt=on_attempt)
         except (RetriesExhausted, RequestFailed) as exc:
             dt = time.perf_counter() - t0
-            self.stats.add(failed_requests=1, latency_s=dt)
+            self.stats.add(failed_requests=1, latency_s=dt, tokens_in=getattr(exc, "tokens_in", 0),
+                           tokens_out=getattr(exc, "tokens_out", 0))
             with self._lock:
                 if not self._any_success:
                     self._failures_before_success += 1
@@ -291,10 +292,13 @@ class PromptCritic(_Accounted):
             for fut in as_completed(futures):
                 collected.add(id(fut))
                 self._collect(fut.result(), fresh)
-        except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)  # the batches in flight finish; the rest never start
+        except BaseException as exc:
+            # The batches not started are cancelled. On an error the ones in flight are waited for and
+            # cached; on Ctrl-C they are not waited for (a request can take its timeout and retries,
+            # minutes), so only those already finished are cached.
+            pool.shutdown(wait=not isinstance(exc, KeyboardInterrupt), cancel_futures=True)
             for fut in futures:
-                if id(fut) not in collected and not fut.cancelled() and fut.exception() is None:
+                if id(fut) not in collected and fut.done() and not fut.cancelled() and fut.exception() is None:
                     try:
                         self._collect(fut.result(), fresh)
                     except Exception as exc:  # noqa: BLE001 - the first error is the one to raise

@@ -29,7 +29,13 @@ class TransientError(Exception):
 
 
 class RequestFailed(Exception):
-    """Not worth retrying (e.g. 400 Bad Request); the request's items get the fallback."""
+    """Not worth retrying (e.g. 400 Bad Request); the request's items get the fallback. Tokens the
+    request was billed for anyway (an answer cut off before any text) are counted from
+    ``tokens_in`` / ``tokens_out``."""
+
+    def __init__(self, message: str, tokens_in: int = 0, tokens_out: int = 0):
+        super().__init__(message)
+        self.tokens_in, self.tokens_out = int(tokens_in), int(tokens_out)
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ class AnthropicBackend:
         try:
             return self._complete(system, user, max_tokens, sent)
         except RequestFailed as exc:
-            if not (sent and "temperature" in str(exc).lower()):
+            if not (sent and str(exc).startswith("HTTP 400") and "temperature" in str(exc).lower()):
                 raise
             self.sends_temperature = False
             log.warning("critic anthropic:%s refuses a temperature (%s); sending no sampling parameter from now on, "

@@ -63,7 +63,8 @@ class GeminiBackend:
             raise RequestFailed(f"malformed generateContent response: {type(exc).__name__}: {exc}") from exc
         if not text.strip() and _finish_reason(r) == "MAX_TOKENS":
             # cut off before any answer (e.g. spent on thinking): not an answer to cache as "non-numeric"
-            raise RequestFailed(f"the answer was cut off at max_output_tokens={max_tokens + extra} before any text")
+            raise RequestFailed(f"the answer was cut off at max_output_tokens={max_tokens + extra} before any text",
+                                tokens_in, tokens_out)  # billed all the same
         return Completion(text, tokens_in, tokens_out)
 
 
