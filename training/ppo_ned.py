@@ -258,8 +258,11 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     model.learn(total_timesteps=args.total_timesteps, callback=CallbackList([*callbacks, curve]), progress_bar=False)
     train_s = time.perf_counter() - t0
     run_dir.mkdir(parents=True, exist_ok=True)
-    model.save(run_dir / "model.zip")
-    venv.save(str(run_dir / "vecnormalize.pkl"))
+    # written beside and renamed over, so an interrupt leaves an earlier run's files whole, not cut off
+    model.save(run_dir / "model.tmp.zip")
+    os.replace(run_dir / "model.tmp.zip", run_dir / "model.zip")
+    venv.save(str(run_dir / "vecnormalize.pkl.tmp"))
+    os.replace(run_dir / "vecnormalize.pkl.tmp", run_dir / "vecnormalize.pkl")
     # SB3 finishes whole rollouts (n_steps * n_envs), so the steps run can exceed the budget asked for
     result = {"task": args.task, "algo": algo_name, "seed": args.seed, "timesteps": args.total_timesteps,
               "timesteps_run": int(model.num_timesteps), "train_seconds": round(train_s, 1),
