@@ -182,3 +182,17 @@ def test_the_summary_says_when_the_runs_were_trained_by_different_code(tmp_path)
     onnx.save(m, str(tmp_path / "put_ppo_seed0" / "put_ppo.onnx"))
     md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path)))
     assert "Code version of the runs (`vias.code_version`): abc123 (2 runs)." in md
+
+
+def test_wall_time_and_code_version_count_only_the_runs_aggregated(tmp_path):
+    """A one-seed summary over an --out that holds more seeds sums that seed's runs only."""
+    from vias.training.fig2 import Args, aggregate
+
+    for seed in (0, 1, 2):
+        for agent in ("ppo", "vias"):
+            _fake_run(tmp_path, "put", agent, [0.0] * 20, seed=seed)
+    md = aggregate(Args(tasks=("put",), seeds=1, seed_start=1, out=str(tmp_path)))
+    assert "Sum of per-run wall time: 0.0 min over 2 runs." in md
+    assert "Code version of the runs (`vias.code_version`): not recorded (2 runs)." in md
+    md = aggregate(Args(tasks=("put",), seeds=3, out=str(tmp_path)))
+    assert "over 6 runs." in md

@@ -282,10 +282,12 @@ def aggregate(a: Args) -> str:
                  "| steps to half of PPO's gain | ratio there |")
     lines.append("|---|---|---|---|---|---|---|---|---|")
     other_settings: list[str] = []
+    aggregated: list[Path] = []  # the run folders this summary is made of
     for ti, task in enumerate(a.tasks):
         ax = axes[0, ti]
         curves = {}
         seeds = complete_seeds(out, task, a, other_settings)
+        aggregated += [out / f"{task}_{agent}_seed{s}" for s in seeds for agent in a.agents]
         for agent in a.agents:
             per_seed = [load_curve(out / f"{task}_{agent}_seed{s}" / curve_file(a)) for s in seeds]
             if not per_seed:
@@ -348,7 +350,8 @@ def aggregate(a: Args) -> str:
         shown = ", ".join(name.replace("_", "/") for name in other_settings)  # grab_ppo_seed0 -> grab/ppo/seed0
         lines.append(f"\n**Left out, made with other settings than the ones above:** {shown} "
                      "(rerun with their settings, or use another --out).")
-    results = {p.parent: r for p in sorted(out.glob("*/result.json")) if p.parent.name not in other_settings and (r := finished(p)) is not None}
+    # only the runs aggregated above: other seeds or tasks in the same --out are not this summary's
+    results = {d: finished(d / "result.json") for d in sorted(aggregated)}
     walls = [r.get("wall_seconds", 0.0) for r in results.values()]
     lines.append(f"\nSum of per-run wall time: {sum(walls) / 60:.1f} min over {len(walls)} runs.")
     versions: dict[str, int] = {}
