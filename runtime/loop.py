@@ -96,9 +96,12 @@ class Pacer:
     set-point planned and speed-checked for ``ctrl_dt`` but sent ~0 ms after the last, asking the
     drives for more than the velocity limit."""
 
-    def __init__(self, ctrl_dt: float) -> None:
+    def __init__(self, ctrl_dt: float, clock=time.monotonic, sleep=time.sleep) -> None:
+        # clock and sleep are the real ones except in tests, which drive the schedule with a fake
+        # clock so that its logic is checked exactly, whatever else the machine is doing
         self.ctrl_dt = ctrl_dt
-        self.start = time.monotonic()
+        self._clock, self._sleep = clock, sleep
+        self.start = clock()
         self.k = 0
         self.misses = 0
         self.lateness: list[float] = []
@@ -106,14 +109,14 @@ class Pacer:
     def wait(self) -> None:
         self.k += 1
         deadline = self.start + self.k * self.ctrl_dt
-        now = time.monotonic()
+        now = self._clock()
         if now > deadline:
             self.misses += 1
             self.lateness.append(now - deadline)
             self.start = now - self.k * self.ctrl_dt  # the next tick is due one period from now
         else:
-            time.sleep(deadline - now)
-            self.lateness.append(max(0.0, time.monotonic() - deadline))
+            self._sleep(deadline - now)
+            self.lateness.append(max(0.0, self._clock() - deadline))
 
 
 def policy_provenance(policy: OnnxPolicy) -> str:

@@ -299,28 +299,50 @@ def test_sigint_flushes_and_closes_the_log(tiny_profile, tmp_path):
     np.testing.assert_array_equal(ticks, np.arange(len(ticks)))  # nothing lost before the interrupt
 
 
+class _FakeClock:
+    """A monotonic clock that only moves when the pacer sleeps or the test says work took time."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        assert s >= 0.0
+        self.t += s
+
+
 def test_pacer_counts_deadline_misses():
+    """The schedule's logic on a fake clock (exact, whatever the machine's load): one stall of five
+    periods is one miss, and the ticks after it are a period apart again, not sent back to back to
+    catch up on the old grid."""
     import time
 
     from vias.runtime.loop import Pacer
 
-    p = Pacer(0.02)
+    clock = _FakeClock()
+    p = Pacer(0.02, clock=clock, sleep=clock.sleep)
     stamps = []
     for k in range(8):
+        clock.t += 0.004  # the tick's own work
         if k == 2:
-            time.sleep(0.1)  # overrun by five periods
+            clock.t += 0.1  # a stall: five periods
         p.wait()
-        stamps.append(time.monotonic())
-    assert p.misses == 1 and len(p.lateness) == 8 and max(p.lateness) > 0.06  # one stall, one miss
-    # after the stall the ticks are a period apart again, not sent back to back to catch up
-    gaps = np.diff(stamps[2:])
-    assert gaps.min() > 0.015, gaps
-    # on time: no miss, and the ticks really are paced (a pacer that never sleeps fails this)
+        stamps.append(clock.t)
+    assert p.misses == 1 and len(p.lateness) == 8
+    # tick 3's deadline was 0.06 s in; the stall ended it at 0.144 s: 0.084 s late, the only late tick
+    assert p.lateness[2] == pytest.approx(0.084, abs=1e-9)
+    assert max(p.lateness[:2] + p.lateness[3:]) < 1e-9
+    gaps = np.diff(stamps)
+    assert gaps == pytest.approx([0.02, 0.104, 0.02, 0.02, 0.02, 0.02, 0.02], abs=1e-9), gaps
+    # with the real clock, on time: the ticks really are paced (a pacer that never sleeps fails
+    # this; a sleep can only run long, so a loaded machine cannot fail it)
     p = Pacer(0.05)
     t0 = time.monotonic()
     for _ in range(5):
         p.wait()
-    assert p.misses == 0 and time.monotonic() - t0 >= 5 * 0.05 - 1e-3
+    assert time.monotonic() - t0 >= 5 * 0.05 - 1e-3
 
 
 def test_cli_ned_sim_with_shipped_policies_is_deterministic(tmp_path):
