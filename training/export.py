@@ -9,7 +9,6 @@ about exactly that trap). The action is the Gaussian mean: the deterministic pol
 from __future__ import annotations
 
 import json
-import os
 import warnings
 from pathlib import Path
 
@@ -17,6 +16,8 @@ import numpy as np
 import onnx
 import torch
 from torch import nn
+
+from .files import replacing
 
 
 class ExportablePolicy(nn.Module):
@@ -41,13 +42,8 @@ def export_ppo(model, vecnorm, path: str | Path, metadata: dict[str, object]) ->
     a running training's Put env) sees the old file or the whole new one, never a half-written one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
+    with replacing(path) as tmp:
         _write_onnx(model, vecnorm, tmp, metadata)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -4,30 +4,36 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
-def write_text_atomic(path: Path, text: str, newline: str | None = None) -> None:
-    """Write ``text`` so that a reader sees the old file or the whole new one, never a truncated or
-    half-written file: to a temporary file beside it (same folder, so the rename stays on one file
-    system), then renamed over it with os.replace. ``newline`` is open()'s (``""`` writes the text's
-    line endings as they are, as csv needs)."""
+@contextmanager
+def replacing(path: Path, tmp_name: str | None = None) -> Iterator[Path]:
+    """A temporary path beside ``path`` (same folder, so the rename stays on one file system) for the
+    caller to write; on a clean exit it is renamed over ``path`` with os.replace, so a reader sees
+    the old file or the whole new one, never a truncated one; on any exception it is removed.
+    ``tmp_name`` names it where a writer insists on a suffix (SB3's save appends ".zip")."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(tmp_name or path.name + ".tmp")
     try:
-        with open(tmp, "w", newline=newline) as fh:
-            fh.write(text)
+        yield tmp
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
 
 
+def write_text_atomic(path: Path, text: str, newline: str | None = None) -> None:
+    """Write ``text`` through :func:`replacing`. ``newline`` is open()'s (``""`` writes the text's
+    line endings as they are, as csv needs)."""
+    with replacing(path) as tmp, open(tmp, "w", newline=newline) as fh:
+        fh.write(text)
+
+
 def write_json_atomic(path: Path, obj, indent: int = 2) -> None:
-    """Write ``obj`` as JSON so that a reader (or a resumed job) sees the old file or the whole new
-    one, never a truncated file: to a temporary file beside it, then renamed over it. A run's
-    result.json is written this way, last, so that its presence marks the run complete."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=indent, default=float))
-    tmp.replace(path)
+    """Write ``obj`` as JSON through :func:`replacing`, so that a reader (or a resumed job) never sees
+    a truncated file. A run's result.json is written this way, last, so that its presence marks the
+    run complete."""
+    write_text_atomic(path, json.dumps(obj, indent=indent, default=float))

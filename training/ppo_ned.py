@@ -35,7 +35,7 @@ from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
 from vias.runtime.tasks.env import NedSkillEnv, grab_policy_path
 
 from .export import export_ppo
-from .files import write_json_atomic, write_text_atomic
+from .files import replacing, write_json_atomic, write_text_atomic
 
 
 @dataclass
@@ -259,10 +259,10 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     train_s = time.perf_counter() - t0
     run_dir.mkdir(parents=True, exist_ok=True)
     # written beside and renamed over, so an interrupt leaves an earlier run's files whole, not cut off
-    model.save(run_dir / "model.tmp.zip")
-    os.replace(run_dir / "model.tmp.zip", run_dir / "model.zip")
-    venv.save(str(run_dir / "vecnormalize.pkl.tmp"))
-    os.replace(run_dir / "vecnormalize.pkl.tmp", run_dir / "vecnormalize.pkl")
+    with replacing(run_dir / "model.zip", "model.tmp.zip") as tmp:
+        model.save(tmp)
+    with replacing(run_dir / "vecnormalize.pkl") as tmp:
+        venv.save(str(tmp))
     # SB3 finishes whole rollouts (n_steps * n_envs), so the steps run can exceed the budget asked for
     result = {"task": args.task, "algo": algo_name, "seed": args.seed, "timesteps": args.total_timesteps,
               "timesteps_run": int(model.num_timesteps), "train_seconds": round(train_s, 1),

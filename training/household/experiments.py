@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vias.training.files import write_text_atomic
+from vias.training.files import replacing, write_text_atomic
 from vias.training.household.train import Args, ArgsError, steps_to
 from vias.training.household.world import TASKS
 
@@ -284,13 +284,8 @@ def _write_csv_atomic(path: Path, rows: Sequence[Sequence]) -> None:
 
 
 def _savefig_atomic(fig, path: Path, **kw) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
+    with replacing(path) as tmp:
         fig.savefig(tmp, format=path.suffix.lstrip("."), **kw)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def write_curves_csv(path: Path, table: dict) -> None:
