@@ -105,6 +105,11 @@ def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
     return common
 
 
+def run_path(out: Path, task: str, agent: str, seed: int) -> Path:
+    """The folder of one run under ``--out``: what resuming and aggregation look for."""
+    return out / f"{task}_{agent}_seed{seed}"
+
+
 def finished(done: Path) -> dict | None:
     """A run's final ``result.json``, or None while it is unfinished. Training writes a result.json
     of its own before ``run_one`` adds the settings; a run stopped in between is unfinished, not a
@@ -119,7 +124,7 @@ def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    run_dir = Path(a.out) / f"{task}_{agent}_seed{seed}"
+    run_dir = run_path(Path(a.out), task, agent, seed)
     done = run_dir / "result.json"
     settings = run_settings(task, agent, seed, a)
     if (old := finished(done)) is not None:
@@ -175,7 +180,7 @@ def complete_seeds(out: Path, task: str, a: Args, other_settings: list[str] | No
     for s in seed_range(a):
         ok = True
         for ag in a.agents:
-            done = out / f"{task}_{ag}_seed{s}" / "result.json"
+            done = run_path(out, task, ag, s) / "result.json"
             if (res := finished(done)) is None:
                 ok = False
             elif res.get("settings") != run_settings(task, ag, s, a):
@@ -210,7 +215,7 @@ def success_curves(out: Path, task: str, agents: tuple[str, ...], seeds: list[in
     finished training episodes summed over seeds."""
     curves = {}
     for agent in agents:
-        per_seed = [read_columns(out / f"{task}_{agent}_seed{s}" / "train_curve.csv") for s in seeds]
+        per_seed = [read_columns(run_path(out, task, agent, s) / "train_curve.csv") for s in seeds]
         if not per_seed:
             continue
         n = min(len(c["timesteps"]) for c in per_seed)
@@ -287,9 +292,9 @@ def aggregate(a: Args) -> str:
         ax = axes[0, ti]
         curves = {}
         seeds = complete_seeds(out, task, a, other_settings)
-        aggregated += [out / f"{task}_{agent}_seed{s}" for s in seeds for agent in a.agents]
+        aggregated += [run_path(out, task, agent, s) for s in seeds for agent in a.agents]
         for agent in a.agents:
-            per_seed = [load_curve(out / f"{task}_{agent}_seed{s}" / curve_file(a)) for s in seeds]
+            per_seed = [load_curve(run_path(out, task, agent, s) / curve_file(a)) for s in seeds]
             if not per_seed:
                 continue
             n = min(len(c[0]) for c in per_seed)
@@ -315,7 +320,7 @@ def aggregate(a: Args) -> str:
             half = float(sm_p[0]) + 0.5 * (level - float(sm_p[0]))
             for agent, (steps, ys) in curves.items():
                 cells = [_reach_cells(steps, ys.mean(0), steps_p, ys_p.mean(0), lv, k, agent == "ppo") for lv in (level, half)]
-                succ = [float(json.loads((out / f"{task}_{agent}_seed{s}" / "result.json").read_text()).get("eval_success_rate", float("nan")))
+                succ = [float(json.loads((run_path(out, task, agent, s) / "result.json").read_text()).get("eval_success_rate", float("nan")))
                         for s in seeds]
                 lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | "
                              f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]} |")
