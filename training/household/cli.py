@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
 def _dispatch(cmd, argv) -> None:
     name = _subcommand(argv)
     if isinstance(cmd, Args):
-        cmd.check()
+        # train() checks the settings before anything else (ArgsError, caught in main)
         res = train(cmd, progress=lambda s, n: print(f"step {s}/{n}", flush=True))
         res.pop("model")
         print(json.dumps({k: v for k, v in res.items() if k not in ("curve", "args")}, indent=1))
