@@ -196,3 +196,13 @@ def test_wall_time_and_code_version_count_only_the_runs_aggregated(tmp_path):
     assert "Code version of the runs (`vias.code_version`): not recorded (2 runs)." in md
     md = aggregate(Args(tasks=("put",), seeds=3, out=str(tmp_path)))
     assert "over 6 runs." in md
+
+
+def test_an_aggregation_without_ppo_still_reports_each_agents_return_and_success(tmp_path):
+    """``--agents vias`` alone (e.g. VIAS under another critic, PPO's runs being unchanged by it) has
+    no PPO level to reach, but its final return and final-policy success belong in the table."""
+    from vias.training.fig2 import Args, aggregate
+
+    _fake_run(tmp_path, "put", "vias", [0.0] * 10 + [1.0] * 10, args=Args(agents=("vias",)))
+    md = aggregate(Args(tasks=("put",), agents=("vias",), seeds=1, out=str(tmp_path)))
+    assert "| put | vias | 1 | 10.00 +- 0.00 | 1.00 | - | - | - | - |" in md

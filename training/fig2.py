@@ -311,19 +311,23 @@ def aggregate(a: Args) -> str:
         ax.set_ylabel("mean accumulated episode reward")
         ax.grid(alpha=0.3)
         ax.legend()
+        k = a.smooth_points
         if "ppo" in curves:
             steps_p, ys_p = curves["ppo"]
-            k = a.smooth_points
             sm_p = smooth(ys_p.mean(0), k)
             level = float(sm_p[-1])  # PPO's final mean return, smoothed over the last points
             # a second, less end-sensitive level: half-way from PPO's first smoothed point to its final one
             half = float(sm_p[0]) + 0.5 * (level - float(sm_p[0]))
-            for agent, (steps, ys) in curves.items():
+        for agent, (steps, ys) in curves.items():
+            if "ppo" in curves:
                 cells = [_reach_cells(steps, ys.mean(0), steps_p, ys_p.mean(0), lv, k, agent == "ppo") for lv in (level, half)]
-                succ = [float(json.loads((run_path(out, task, agent, s) / "result.json").read_text()).get("eval_success_rate", float("nan")))
-                        for s in seeds]
-                lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | "
-                             f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]} |")
+                reach = f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]}"
+            else:  # PPO not in this aggregation: no level to reach, but the agent's own figures still count
+                reach = "- | - | - | -"
+            succ = [float(json.loads((run_path(out, task, agent, s) / "result.json").read_text()).get("eval_success_rate", float("nan")))
+                    for s in seeds]
+            lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | "
+                         f"{reach} |")
         if a.curve == "train":
             s_curves = success_curves(out, task, a.agents, seeds)
             success_rows += success_lines(s_curves, task, a.smooth_points)
