@@ -206,3 +206,22 @@ def test_an_aggregation_without_ppo_still_reports_each_agents_return_and_success
     _fake_run(tmp_path, "put", "vias", [0.0] * 10 + [1.0] * 10, args=Args(agents=("vias",)))
     md = aggregate(Args(tasks=("put",), agents=("vias",), seeds=1, out=str(tmp_path)))
     assert "| put | vias | 1 | 10.00 +- 0.00 | 1.00 | - | - | - | - |" in md
+
+
+def test_plot_curves_overlays_groups_and_prints_their_figures(tmp_path):
+    """tools/plot_curves.py: known curves in, known table rows and a PNG out; bad input is one line."""
+    for seed in (0, 1):
+        _fake_run(tmp_path / "a", "put", "vias", [0.0] * 10 + [1.0] * 10, seed=seed)
+        _fake_run(tmp_path / "b", "put", "vias", [0.0] * 20, seed=seed)
+    tool = [sys.executable, str(REPO_ROOT / "tools" / "plot_curves.py")]
+    png = tmp_path / "cmp.png"
+    r = subprocess.run([*tool, "--out", str(png), f"good={tmp_path}/a/*/train_curve.csv", f"flat={tmp_path}/b/*/train_curve.csv"],
+                       capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr
+    assert f"| good | 2 | 200 / 400 | 10.00 | 1.00 | {15 * 1024} | {19 * 1024} |" in r.stdout
+    assert "| flat | 2 | 0 / 400 | 0.00 | 0.00 | never (> 20480) | never (> 20480) |" in r.stdout
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for bad, says in ((["--out", str(png), f"x={tmp_path}/none*"], "no file matches"), (["--out", str(png), "nolabel"], "LABEL=GLOB"),
+                      (["--out", str(tmp_path / "x.jpg"), f"x={tmp_path}/a/*/train_curve.csv"], ".png")):
+        r = subprocess.run([*tool, *bad], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+        assert r.returncode != 0 and says in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -1,0 +1,110 @@
+#!/usr/bin/env python
+"""Overlay the training curves of several groups of runs, e.g. one agent under two critics.
+
+    .venv/bin/python tools/plot_curves.py --out compare.png [--title T] [--smooth-points 10] \\
+        "VIAS, sim-noisy=training/results/fig2_sparse_pilot/put_seed*_450k_handover_vias_train_curve.csv" \\
+        "VIAS, sim-poor=runs/poor/out/put_vias_seed*/train_curve.csv"
+
+Each group is LABEL=GLOB over ``train_curve.csv`` files as PPO and VIAS-PPO write them (columns
+timesteps, mean_return, success_rate, episodes); one file is one seed. The figure has two panels,
+mean accumulated episode reward and training success, each with the group's seed-mean curve
+(trailing moving average, as in vias-fig2's summary) over thin per-seed curves. A table of the
+same figures is printed: seeds, successful / finished training episodes, final smoothed return and
+success, and the steps at which the smoothed seed-mean success first reaches 0.5 and 0.9.
+
+vias-fig2 compares agents within one set of settings; this compares any runs, so it checks nothing
+about their settings: the labels are the reader's only guide, and the caller's responsibility.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from vias.training.fig2 import SUCCESS_LEVELS, read_columns, smooth, steps_cell, steps_to_reach
+from vias.training.files import replacing
+
+
+def load_group(pattern: str) -> tuple[list[Path], np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """(files, steps [n], returns [seeds, n], success [seeds, n], successful, finished episodes),
+    cut to the shortest curve of the group."""
+    files = sorted(Path(p) for p in glob.glob(pattern))
+    if not files:
+        raise SystemExit(f"plot_curves: no file matches {pattern!r}")
+    cols = []
+    for f in files:
+        c = read_columns(f)
+        missing = {"timesteps", "mean_return", "success_rate", "episodes"} - set(c)
+        if missing:
+            raise SystemExit(f"plot_curves: {f} is not a train_curve.csv (no column {', '.join(sorted(missing))})")
+        if not len(c["timesteps"]):
+            raise SystemExit(f"plot_curves: {f} has no rows")
+        cols.append(c)
+    n = min(len(c["timesteps"]) for c in cols)
+    steps = cols[0]["timesteps"][:n]
+    won = sum(int(np.rint(c["success_rate"] * c["episodes"]).sum()) for c in cols)
+    total = sum(int(c["episodes"].sum()) for c in cols)
+    return (files, steps, np.stack([c["mean_return"][:n] for c in cols]), np.stack([c["success_rate"][:n] for c in cols]),
+            won, total)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("groups", nargs="+", help="LABEL=GLOB of train_curve.csv files, one file a seed")
+    ap.add_argument("--out", required=True, help="PNG to write")
+    ap.add_argument("--title", default="training curves")
+    ap.add_argument("--smooth-points", type=int, default=10)
+    a = ap.parse_args(argv)
+    if a.smooth_points < 1:
+        ap.error("--smooth-points must be >= 1")
+    if Path(a.out).suffix.lower() != ".png":
+        ap.error(f"--out must name a .png file, got {a.out!r}")
+    groups = []
+    for g in a.groups:
+        label, sep, pattern = g.partition("=")
+        if not sep or not label or not pattern:
+            ap.error(f"a group is LABEL=GLOB, got {g!r}")
+        groups.append((label, load_group(pattern)))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = a.smooth_points
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    print(f"| group | seeds | successful / finished training episodes | final return | final training success | "
+          + " | ".join(f"steps to success {lv}" for lv in SUCCESS_LEVELS) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(SUCCESS_LEVELS))
+    for i, (label, (files, steps, ret, succ, won, total)) in enumerate(groups):
+        color = f"C{i}"
+        for ax, ys in ((axes[0], ret), (axes[1], succ)):
+            for y in ys:
+                ax.plot(steps, smooth(y, k), color=color, alpha=0.25, lw=0.8)
+            ax.plot(steps, smooth(ys.mean(0), k), color=color, lw=2, label=f"{label} (n={len(files)})")
+        rate = succ.mean(0)
+        reach = [steps_cell(steps_to_reach(steps, rate, lv, k), steps) for lv in SUCCESS_LEVELS]
+        print(f"| {label} | {len(files)} | {won:,} / {total:,} | {smooth(ret.mean(0), k)[-1]:.2f} | {smooth(rate, k)[-1]:.2f} | "
+              + " | ".join(reach) + " |")
+    axes[0].set_ylabel("mean accumulated episode reward")
+    axes[1].set_ylabel("training success rate")
+    axes[1].set_ylim(-0.02, 1.02)
+    for ax in axes:
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"{a.title} ({k}-point moving average; thin: single seeds)")
+    fig.tight_layout()
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(out) as tmp:  # a reader sees the old figure or the whole new one
+        fig.savefig(tmp, format="png", dpi=120)
+    print(f"\nwrote {out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
