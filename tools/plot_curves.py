@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vias.training.fig2 import SUCCESS_LEVELS, read_columns, smooth, steps_cell, steps_to_reach
+from vias.training.fig2 import SUCCESS_LEVELS, read_columns, smooth, stack_seeds, steps_cell, steps_to_reach
 from vias.training.files import replacing
 
 
@@ -44,12 +44,8 @@ def load_group(pattern: str) -> tuple[list[Path], np.ndarray, np.ndarray, np.nda
         if not len(c["timesteps"]):
             raise SystemExit(f"plot_curves: {f} has no rows")
         cols.append(c)
-    n = min(len(c["timesteps"]) for c in cols)
-    steps = cols[0]["timesteps"][:n]
-    won = sum(int(np.rint(c["success_rate"] * c["episodes"]).sum()) for c in cols)
-    total = sum(int(c["episodes"].sum()) for c in cols)
-    return (files, steps, np.stack([c["mean_return"][:n] for c in cols]), np.stack([c["success_rate"][:n] for c in cols]),
-            won, total)
+    steps, stacked, won, total = stack_seeds(cols, "mean_return", "success_rate")
+    return files, steps, stacked["mean_return"], stacked["success_rate"], won, total
 
 
 def main(argv: list[str] | None = None) -> None:

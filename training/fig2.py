@@ -216,13 +216,20 @@ def success_curves(out: Path, task: str, agents: tuple[str, ...], seeds: list[in
     curves = {}
     for agent in agents:
         per_seed = [read_columns(run_path(out, task, agent, s) / "train_curve.csv") for s in seeds]
-        if not per_seed:
-            continue
-        n = min(len(c["timesteps"]) for c in per_seed)
-        curves[agent] = (per_seed[0]["timesteps"][:n].astype(int), np.stack([c["success_rate"][:n] for c in per_seed]),
-                         sum(int(np.rint(c["success_rate"] * c["episodes"]).sum()) for c in per_seed),
-                         sum(int(c["episodes"].sum()) for c in per_seed))
+        if per_seed:
+            steps, stacked, won, total = stack_seeds(per_seed, "success_rate")
+            curves[agent] = (steps, stacked["success_rate"], won, total)
     return curves
+
+
+def stack_seeds(per_seed: list[dict[str, np.ndarray]], *columns: str) -> tuple[np.ndarray, dict[str, np.ndarray], int, int]:
+    """Train curves of several seeds (:func:`read_columns` of each ``train_curve.csv``) cut to the
+    shortest: (steps, each of ``columns`` as [seeds, points], successful and finished training
+    episodes summed over the seeds, from every row)."""
+    n = min(len(c["timesteps"]) for c in per_seed)
+    return (per_seed[0]["timesteps"][:n].astype(int), {name: np.stack([c[name][:n] for c in per_seed]) for name in columns},
+            sum(int(np.rint(c["success_rate"] * c["episodes"]).sum()) for c in per_seed),
+            sum(int(c["episodes"].sum()) for c in per_seed))
 
 
 def success_lines(curves: dict, task: str, k: int) -> list[str]:
