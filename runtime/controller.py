@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from .backends.base import JointCommand, RobotState
+from .backends.base import BackendError, JointCommand, RobotState
 from .config import Profile
 from .kinematics import ArmKinematics, IKResult, down_heading_frame
 from .safety import FaultEvent, FaultLog, check_setpoint, clamp_workspace, validate_action
@@ -30,6 +30,7 @@ from .trajectory import JointTrajectoryGenerator, TrajectoryStep
 
 ACTION_DIM = 4
 ACTION_SEMANTICS = "tcp_delta_xyz_base_frame[3]*ee_step_m + gripper[1](>0 close); range [-1,1]"
+START_LIMIT_TOL = 0.005  # [rad] a measured start this far past a joint limit is clamped onto it; further is refused
 
 
 class Stopwatch:
@@ -81,6 +82,7 @@ class ArmController:
         self.ws_min = np.array(lim.workspace_min)
         self.ws_max = np.array(lim.workspace_max)
         self.faults = FaultLog()
+        self._pending: list[FaultEvent] = []  # recorded outside a tick (a clamped start), reported with the next one
         self.sw = stopwatch or Stopwatch(False)
         self.approach_axis, self.heading_axis = self._tcp_axes()
         a, h = self.approach_axis, self.heading_axis
@@ -118,10 +120,40 @@ class ArmController:
         """Start at rest at ``setpoint``, the command the joints are holding (e.g. a scene just set),
         or, without one, at the measured state (first contact with a cell whose command is unknown).
         Not between skills: a set-point sent is continued from, never replaced by the measured
-        joints, which lag it by the servo's tracking error (6.6 mrad after Grab on the twin)."""
-        self.tg.reset(state.joint_pos if setpoint is None else setpoint.joint_pos)
+        joints, which lag it by the servo's tracking error (6.6 mrad after Grab on the twin).
+
+        A measured start must lie within the joint limits: every set-point is checked against them,
+        so from outside no motion could pass the check, and a hold would repeat the unchecked start.
+        Up to ``START_LIMIT_TOL`` past a limit (encoder round-off, a joint resting on its stop) the
+        start is clamped onto the limit and a ``start_clamped`` fault goes out with the next tick;
+        further out it raises :class:`BackendError` and nothing is sent."""
+        if setpoint is None:
+            q = self._measured_start(state.joint_pos, tick, state.t)
+        else:
+            q = setpoint.joint_pos
+        self.tg.reset(q)
         self._gripper_cmd = float(state.gripper if setpoint is None else setpoint.gripper)
         self.tick = tick
+
+    def _measured_start(self, q: np.ndarray, tick: int, t: float) -> np.ndarray:
+        lo, hi = self.kin.q_min, self.kin.q_max
+        past = np.maximum(lo - q, q - hi)  # > 0: outside, by that much
+        j = int(np.argmax(past))
+        if past[j] > START_LIMIT_TOL:
+            raise BackendError(f"joint_{j + 1} is measured at {q[j]:.4f} rad, {past[j]:.4f} rad outside its limits "
+                               f"[{lo[j]:.4f}, {hi[j]:.4f}]: the controller does not start a motion from outside the joint "
+                               f"limits; bring the joint back into its range (e.g. with the drive's own tools) and start again")
+        if past[j] > 0.0:
+            inside = np.minimum(np.maximum(q, lo), hi)
+            for i in np.flatnonzero(past > 0.0):
+                self._pending.append(self.faults.record(tick, t, "start_clamped", f"joint_{i + 1} measured {past[i] * 1e3:.2f} mrad "
+                                                        f"outside its limits at the start; started from the limit {inside[i]:.4f} rad"))
+            return inside
+        return q
+
+    def _take_pending(self) -> list[FaultEvent]:
+        out, self._pending = self._pending, []
+        return out
 
     def tcp_rotation_for(self, p: np.ndarray) -> np.ndarray:
         """Gripper down, heading radially away from the base (the hot path: one small matmul)."""
@@ -153,7 +185,7 @@ class ArmController:
         tcp_now = self.kin.tcp_position(state.joint_pos)
         sent = self._sent()
         traj = self.tg.step(np.minimum(np.maximum(np.asarray(q_goal, float), self.kin.q_min), self.kin.q_max))
-        faults: list[FaultEvent] = []
+        faults: list[FaultEvent] = self._take_pending()
         traj = self._checked(traj, sent, tick, t, faults)
         self._gripper_toward(self.gripper_open)
         return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
@@ -214,14 +246,14 @@ class ArmController:
         tick = self.tick
         self.tick += 1
         tcp_now = self.kin.tcp_position(state.joint_pos)
-        faults: list[FaultEvent] = []
+        faults: list[FaultEvent] = self._take_pending()
         traj = self._checked_hold(tick, t, faults)
         return TickOutput(JointCommand(traj.q, self._gripper_cmd), tcp_now.copy(), tcp_now, None, traj, faults)
 
     # -- one control tick ---------------------------------------------------------------------
     def step(self, state: RobotState, action: np.ndarray, t: float) -> TickOutput:
         ik_cfg = self.profile.ik
-        faults: list[FaultEvent] = []
+        faults: list[FaultEvent] = self._take_pending()
         tick = self.tick
         self.tick += 1
         self.sw.start()

@@ -245,3 +245,48 @@ def test_drives_activated_again_on_the_backend_itself_are_not_driven_from_the_ol
     r = cell.hold()
     cell.begin("put")
     np.testing.assert_allclose(cell.hold().tick.command.joint_pos, r.tick.command.joint_pos, rtol=0, atol=1e-9)
+
+
+def _activated_with_joint_at(cell, joint: int, q_joint: float):
+    """The twin activated again (as after a power cycle) and its joint ``joint`` put at ``q_joint``."""
+    import mujoco
+
+    tw = cell.backend
+    tw.deactivate()
+    tw.activate(0)
+    tw.data.qpos[tw.arm_qadr[joint]] = q_joint
+    mujoco.mj_forward(tw.model, tw.data)
+
+
+def test_a_measured_start_outside_the_joint_limits_is_refused_before_anything_is_sent():
+    """Every set-point is checked against the joint limits, so a start measured outside them could
+    never move, and a hold would repeat that unchecked start (found by a review: the CAN backend
+    then clipped it onto the limit in one tick). Such a start is one clear error; nothing is sent."""
+    from vias.runtime.backends import BackendError
+    from vias.runtime.config import load_profile
+
+    cell = NedCell(load_profile("ned_sim"))
+    cell.open(0)
+    lo = cell.kin.q_min[1]
+    _activated_with_joint_at(cell, 1, lo - 0.05)
+    ctrl_before = cell.backend.data.ctrl.copy()
+    with pytest.raises(BackendError, match=r"joint_2 is measured at .* 0\.0500 rad outside its limits .* does not start a motion"):
+        cell.begin("grab")
+    np.testing.assert_array_equal(cell.backend.data.ctrl, ctrl_before)
+
+
+def test_a_measured_start_just_past_a_limit_starts_from_the_limit_and_says_so():
+    from vias.runtime.config import load_profile
+    from vias.runtime.controller import START_LIMIT_TOL
+
+    cell = NedCell(load_profile("ned_sim"))
+    cell.open(0)
+    hi = cell.kin.q_max[2]
+    _activated_with_joint_at(cell, 2, hi + 0.5 * START_LIMIT_TOL)
+    cell.begin("grab")
+    assert cell.ctrl.tg.q[2] == hi  # the set-point starts on the limit, not past it
+    r = cell.hold()
+    assert [f.kind for f in r.tick.faults] == ["start_clamped"] and "joint_3" in r.tick.faults[0].detail
+    assert np.all(r.tick.command.joint_pos <= cell.kin.q_max) and np.all(r.tick.command.joint_pos >= cell.kin.q_min)
+    assert cell.hold().tick.faults == []  # reported once
+    assert cell.ctrl.faults.counts() == {"start_clamped": 1}
