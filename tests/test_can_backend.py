@@ -3,6 +3,7 @@ answered by the simulated drive chain (MuJoCo plant), plus wire-format and fault
 
 import dataclasses
 import itertools
+import re
 import subprocess
 import sys
 
@@ -233,10 +234,14 @@ def test_the_can_backend_needs_a_whole_millisecond_period():
         ({"drives": "hardware", "perception": "simulated"}, "perception' = 'simulated' needs drives = 'simulated'"),
         ({"joint_nodes": [1, 2, 3, 4, 5, 7]}, "must be distinct node ids"),
         ({"sync_timeout_ms": "fast"}, "'backend.options.sync_timeout_ms' must be a number"),
+        ({"block": [0.25]}, "'backend.options.block' must list 3 finite numbers (x, y, z), got [0.25]"),
+        ({"place_point": [0.2, 0.1]}, "'backend.options.place_point' must list 3 finite numbers"),
+        ({"place_point": [0.2, 0.1, float("nan")]}, "'backend.options.place_point[2]' must be a finite number, got nan"),
+        ({"bitrate": -5}, "'backend.options.bitrate' must be positive, got -5"),
     ],
 )
 def test_bad_options_fail_before_any_bus_is_opened(options, needle):
-    with pytest.raises(ProfileError, match=needle.replace("(", r"\(").replace(")", r"\)")) as e:
+    with pytest.raises(ProfileError, match=re.escape(needle)) as e:
         make_backend(can_profile(**options))
     assert "\n" not in str(e.value) and "ned_can_sim.toml" in str(e.value)
 

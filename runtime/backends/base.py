@@ -48,6 +48,17 @@ class JointCommand:
     gripper: float  # finger opening set-point [m]
 
 
+def check_points(opts, names: tuple[str, ...], src: str) -> None:
+    """Backend options that are positions: each must be 3 finite numbers (x, y, z), else a
+    :class:`~vias.runtime.config.ProfileError` naming the file and the field."""
+    from ..config import ProfileError
+
+    for name in names:
+        v = getattr(opts, name)
+        if len(v) != 3 or not np.all(np.isfinite(np.asarray(v, float))):
+            raise ProfileError(f"{src}: field 'backend.options.{name}' must list 3 finite numbers (x, y, z), got {v!r}")
+
+
 class BackendError(RuntimeError):
     pass
 

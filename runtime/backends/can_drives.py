@@ -37,7 +37,7 @@ import numpy as np
 from ..config import ProfileError, parse_table
 from ..kinematics import ARM_JOINTS, joint_ranges
 from . import can_wire as w
-from .base import Backend, BackendError, JointCommand, RobotState
+from .base import Backend, BackendError, JointCommand, RobotState, check_points
 
 DRIVES = ("hardware", "simulated")
 PERCEPTION = ("static", "simulated")
@@ -75,6 +75,9 @@ def parse_options(profile) -> CanOptions:
         raise ProfileError(f"{src}: field 'backend.options.perception' = 'simulated' needs drives = 'simulated'")
     if o.drives == "hardware" and profile.task.start == "reset":
         raise ProfileError(f"{src}: field 'task.start' = 'reset' needs drives = 'simulated' (real drives cannot reset the scene; use start = 'home')")
+    check_points(o, ("block", "place_point"), src)
+    if o.bitrate <= 0:
+        raise ProfileError(f"{src}: field 'backend.options.bitrate' must be positive, got {o.bitrate}")
     if o.sync_timeout_ms <= 0 or o.boot_timeout_ms <= 0:
         raise ProfileError(f"{src}: field 'backend.options.sync_timeout_ms'/'boot_timeout_ms' must be positive")
     ms = profile.rates.ctrl_dt * 1000.0

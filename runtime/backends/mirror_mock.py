@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import ProfileError, parse_table
-from .base import Backend, JointCommand, RobotState
+from ..config import parse_table
+from .base import Backend, JointCommand, RobotState, check_points
 
 
 @dataclass(frozen=True)
@@ -35,9 +35,7 @@ class MirrorMock(Backend):
         super().__init__(profile)
         src = profile.path or profile.name
         self.opts = parse_table(MockOptions, dict(profile.backend.options), "backend.options", src)
-        for name in ("block", "place_point"):
-            if len(getattr(self.opts, name)) != 3:
-                raise ProfileError(f"{src}: field 'backend.options.{name}' must list 3 numbers (x, y, z)")
+        check_points(self.opts, ("block", "place_point"), src)
 
     def _connect(self) -> None:
         self.arm_range = np.deg2rad(NED2_LIMITS_DEG)
