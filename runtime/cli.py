@@ -4,12 +4,16 @@
     vias-runtime --profile ned_sim --realtime      # paced to wall-clock time
     vias-runtime --profile hw_profiles/my.toml     # a profile given by path
 
-Bad input (profile, policy file, backend) ends with one line on stderr and exit status 2.
+Bad input (profile, policy file, backend) ends with one line on stderr and exit status 2. Ctrl-C
+(exit 130) and SIGTERM (exit 143) stop the run with the drives taken down and the log closed.
 """
 
 from __future__ import annotations
 
+import contextlib
+import signal
 import sys
+import threading
 from dataclasses import dataclass
 
 import tyro
@@ -56,20 +60,41 @@ def main(argv: list[str] | None = None) -> int:
             import dataclasses
 
             profile = dataclasses.replace(profile, logging=dataclasses.replace(profile.logging, enabled=False))
-        summary = run(
-            profile,
-            seed=seed,
-            episodes=args.episodes,
-            realtime=args.realtime or None,
-            rrd_path=rrd,
-            spawn=args.spawn_viewer or profile.logging.spawn_viewer,
-            progress=None if args.quiet else lambda line: print(f"[vias-runtime] {line}", file=sys.stderr, flush=True),
-        )
+        with _sigterm_stops_the_run():
+            summary = run(
+                profile,
+                seed=seed,
+                episodes=args.episodes,
+                realtime=args.realtime or None,
+                rrd_path=rrd,
+                spawn=args.spawn_viewer or profile.logging.spawn_viewer,
+                progress=None if args.quiet else lambda line: print(f"[vias-runtime] {line}", file=sys.stderr, flush=True),
+            )
     except (ProfileError, PolicyError, BackendError, FileNotFoundError) as e:
         print(f"vias-runtime: error: {e}", file=sys.stderr)
         return 2
     print(summary.format())
-    return 130 if summary.interrupted else 0
+    return {None: 0, "Ctrl-C": 130, "SIGTERM": 143}[summary.interrupted]
+
+
+@contextlib.contextmanager
+def _sigterm_stops_the_run():
+    """SIGTERM raises :class:`~vias.runtime.loop.Terminated` in the loop, so a ``kill`` stops the run as
+    Ctrl-C does (without it Python exits at once, the drives are left as they were and the log
+    unflushed). Only in the main thread, where Python delivers signals."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    from .loop import Terminated
+
+    def stop(signum, frame):
+        raise Terminated()
+
+    before = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 if __name__ == "__main__":

@@ -35,6 +35,11 @@ class TaskOutcome:
     ticks: int
 
 
+class Terminated(KeyboardInterrupt):
+    """Raised by ``vias-runtime``'s SIGTERM handler (``kill``, ``docker stop``, a service manager),
+    so the run stops like on Ctrl-C: drives back to a safe state, log flushed and closed."""
+
+
 @dataclass
 class RunSummary:
     profile: str
@@ -49,7 +54,7 @@ class RunSummary:
     deadline_misses: int = 0
     jitter_ms_p99: float = 0.0
     rrd_path: str | None = None
-    interrupted: bool = False
+    interrupted: str | None = None  # what stopped the run early: "Ctrl-C" or "SIGTERM"
     error: str | None = None
     backend_is_hw: bool = False
     link: str | None = None  # the hardware backend's one-line link summary
@@ -80,7 +85,7 @@ class RunSummary:
             if self.link:
                 lines.append(f"  link            {self.link}")
         if self.interrupted:
-            lines.append("  interrupted     yes (Ctrl-C); the log was flushed and closed")
+            lines.append(f"  interrupted     yes ({self.interrupted}); the log was flushed and closed")
         if self.error:
             lines.append(f"  stopped by      {self.error}")
         lines.append(f"  rerun log       {self.rrd_path or '(logging disabled)'}")
@@ -246,28 +251,30 @@ def run(
                     progress(f"episode {ep + 1}/{episodes}: {task} {'ok' if success else 'FAILED'} ({k} ticks)")
                 if not success:
                     break  # the next skill needs this one's end state
-    except KeyboardInterrupt:
-        summary.interrupted = True
+    except KeyboardInterrupt as e:
+        summary.interrupted = "SIGTERM" if isinstance(e, Terminated) else "Ctrl-C"
     except Exception as e:  # keep the log readable, then report
         summary.error = f"{type(e).__name__}: {e}"
         if recorder:
             recorder.log_event(tick, cell.t, "error", summary.error, level="ERROR")
         raise
     finally:
-        summary.ticks = tick  # an interrupted run counts the ticks it did, not those up to its last whole task
-        summary.wall_time = time.perf_counter() - wall0
-        summary.sim_time = cell.t
-        summary.faults = cell.ctrl.faults.counts()
-        if hw:
-            summary.link = cell.backend.link_summary()
-        if pacer:
-            summary.deadline_misses = pacer.misses
-            summary.jitter_ms_p99 = float(np.percentile(pacer.lateness, 99) * 1e3) if pacer.lateness else 0.0
         try:
-            if recorder:
-                recorder.close()
+            summary.ticks = tick  # an interrupted run counts the ticks it did, not those up to its last whole task
+            summary.wall_time = time.perf_counter() - wall0
+            summary.sim_time = cell.t
+            summary.faults = cell.ctrl.faults.counts()
+            if hw:
+                summary.link = cell.backend.link_summary()
+            if pacer:
+                summary.deadline_misses = pacer.misses
+                summary.jitter_ms_p99 = float(np.percentile(pacer.lateness, 99) * 1e3) if pacer.lateness else 0.0
         finally:
-            cell.close()  # the drives go back to a safe state even if closing the log fails
+            try:
+                cell.close()  # the drives first: back to a safe state before the log's flush takes its time
+            finally:
+                if recorder:
+                    recorder.close()  # and the log closed even if taking the drives down failed
     return summary
 
 

@@ -216,7 +216,7 @@ def test_interrupted_run_leaves_a_readable_log(tiny_profile, tmp_path):
             return real["grab"](obs)
 
     s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "i.rrd"), policies={"grab": CtrlC(), "put": real["put"]})
-    assert s.interrupted
+    assert s.interrupted == "Ctrl-C"
     ticks, q = read_scalars(tmp_path / "i.rrd", "joints/position")
     assert len(ticks) == 17 and q.shape == (17, 6)  # everything before Ctrl-C, flushed at close
     assert s.ticks == 17  # the summary counts them too (it said 0: it counted only finished tasks)
@@ -276,8 +276,31 @@ def test_bad_input_gives_one_clear_line(args, needle, tmp_path, tiny_profile):
     assert len(err) == 1 and err[0].startswith("vias-runtime: error:") and needle in err[0], r.stderr
 
 
-def test_sigint_flushes_and_closes_the_log(tiny_profile, tmp_path):
-    """A real Ctrl-C (SIGINT) to a paced run: exit 130, summary printed, the .rrd readable."""
+def test_the_drives_are_taken_down_before_the_log_is_flushed(tiny_profile, tmp_path, monkeypatch):
+    """On the way out the cell is closed first (hardware drives back to pre-operational), then the
+    log: a flush can take a while, and the drives should not wait for it (found by a review)."""
+    from vias.runtime import loop
+    from vias.runtime.cell import NedCell
+
+    order = []
+    for cls, name in ((NedCell, "cell"), (loop.RunRecorder, "log")):
+        monkeypatch.setattr(cls, "close", lambda self, _c=cls.close, _n=name: (order.append(_n), _c(self))[1])
+    prof = load_profile(str(tiny_profile))
+    real = load_policies(prof)
+
+    def stop(obs):
+        raise KeyboardInterrupt
+
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "o.rrd"), policies={"grab": stop, "put": real["put"]})
+    assert order == ["cell", "log"]
+    assert s.interrupted == "Ctrl-C"
+
+
+@pytest.mark.parametrize("sig, code, name", [("SIGINT", 130, "Ctrl-C"), ("SIGTERM", 143, "SIGTERM")])
+def test_a_signal_flushes_and_closes_the_log(tiny_profile, tmp_path, sig, code, name):
+    """A real Ctrl-C (SIGINT), or a SIGTERM (``kill``, ``docker stop``, a service manager), to a
+    paced run: exit 130 or 143, summary printed, the .rrd readable. Without the handler a SIGTERM
+    ended the process at once: no summary, the drives left as they were, the log unflushed."""
     import signal
     import time
 
@@ -290,10 +313,10 @@ def test_sigint_flushes_and_closes_the_log(tiny_profile, tmp_path):
     first = proc.stderr.readline()  # the progress line printed when the loop starts
     assert "Ctrl-C stops and keeps the log" in first, first
     time.sleep(3.0)  # paced to real time: ~75 ticks
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, sig))
     out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "interrupted" in out
+    assert proc.returncode == code, err
+    assert f"interrupted     yes ({name})" in out
     ticks, q = read_scalars(rrd, "joints/position")
     assert len(ticks) > 10 and np.all(np.isfinite(q))
     np.testing.assert_array_equal(ticks, np.arange(len(ticks)))  # nothing lost before the interrupt
