@@ -167,6 +167,40 @@ def test_a_drive_that_does_not_answer_sync_is_named():
         b.disconnect()
 
 
+def test_a_flooded_bus_is_an_error_within_the_timeout_not_an_endless_wait():
+    """Traffic that never pauses must not stretch the SYNC timeout: the receive paths used to check
+    their deadline only when the queue ran dry, so a read waited for as long as the flood lasted
+    (found by a review). A flood of unrelated 11-bit frames is hard to keep ahead of the reader on
+    an in-process bus, so the real bus's ``recv`` is wrapped: the frames queued on it come first,
+    and when none is queued it hands out another device's frame, for 6 s, then stops (so the old
+    code ends too, and fails on the time)."""
+    import time
+
+    b = CanDrives(can_profile(sync_timeout_ms=30.0), silent_nodes=(3,))
+    b.connect()
+    b.activate(0)
+    real_recv, end = b.bus.recv, time.monotonic() + 6.0
+    other = can.Message(arbitration_id=0x7E5, data=bytes(8), is_extended_id=False)  # no drive's frame
+
+    def busy_recv(timeout=None):
+        if time.monotonic() >= end:
+            return real_recv(timeout=timeout)
+        return real_recv(timeout=0.0) or other
+
+    b.bus.recv = busy_recv
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(BackendError, match=r"frames kept arriving for 30 ms .* the bus is too busy for this period"):
+            b.read(0.0, 0.04)
+        elapsed = time.monotonic() - t0
+        end = 0.0  # the bus quiet again: the drives answer, except the silent node 3, within the timeout
+        with pytest.raises(BackendError, match=r"no TPDO1 after SYNC 1 from node\(s\) 3 \(joint_3\) within 30 ms"):
+            b.read(0.0, 0.04)
+    finally:
+        b.disconnect()
+    assert elapsed < 3.0, elapsed  # 30 ms plus a loaded machine's slack; the old code took the flood's 6 s
+
+
 def test_an_emcy_from_a_drive_stops_with_its_meaning_until_reactivated(drives):
     bus = sniffer(drives)
     try:

@@ -127,7 +127,8 @@ class CanDrives(Backend):
         self.frames_out += 1
 
     def _recv(self, timeout: float) -> can.Message | None:
-        """The next drive frame (error, remote and 29-bit frames skipped), or None at the timeout."""
+        """The next drive frame (error, remote and 29-bit frames skipped), or None at the timeout,
+        also when skipped frames keep arriving past it."""
         deadline = time.monotonic() + timeout
         while True:
             try:
@@ -138,14 +139,22 @@ class CanDrives(Backend):
                 return None
             self.frames_in += 1
             if not w.is_drive_frame(msg):
+                if time.monotonic() >= deadline:
+                    return None
                 continue
             self._raise_on_emcy(msg)
             return msg
 
     def _drain(self) -> None:
-        """Discard what arrived since the last exchange, except that an EMCY still stops the run."""
+        """Discard what arrived since the last exchange, except that an EMCY still stops the run. A
+        queue that does not run dry within ``sync_timeout_ms`` is a bus too busy to tell this
+        period's answers from older ones: an error, not an endless loop."""
+        limit = self.opts.sync_timeout_ms / 1e3
+        deadline = time.monotonic() + limit
         while self._recv(0.0) is not None:
-            pass
+            if time.monotonic() >= deadline:
+                raise BackendError(f"CAN {self.where}: frames kept arriving for {limit * 1e3:.0f} ms while clearing the "
+                                   f"receive queue before an exchange; the bus is too busy for this period")
 
     def _raise_on_emcy(self, msg: can.Message) -> None:
         k, node = w.kind_of(msg.arbitration_id)
@@ -170,13 +179,15 @@ class CanDrives(Backend):
         deadline = time.monotonic() + timeout_s
         while len(got) < len(want):
             msg = self._recv(deadline - time.monotonic())
-            if msg is None:
+            if msg is not None:
+                k, node = w.kind_of(msg.arbitration_id)
+                if k == kind and node in want and accept(bytes(msg.data)):
+                    got[node] = msg
+                    continue
+            if msg is None or time.monotonic() >= deadline:  # the deadline holds while other traffic keeps coming
                 missing = sorted(want - set(got))
                 names = ", ".join(f"{n} ({self._node_name(n)})" for n in missing)
                 raise BackendError(f"CAN {self.where}: no {what} from node(s) {names} within {timeout_s * 1e3:.0f} ms")
-            k, node = w.kind_of(msg.arbitration_id)
-            if k == kind and node in want and accept(bytes(msg.data)):
-                got[node] = msg
         return got
 
     def _nmt_and_wait(self, command: int, state: int, what: str) -> None:
