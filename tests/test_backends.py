@@ -89,3 +89,45 @@ def test_sim_backends_do_not_import_hardware_libraries():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _twin(**options):
+    import dataclasses
+
+    prof = load_profile("ned_sim")
+    return make_backend(dataclasses.replace(prof, backend=dataclasses.replace(prof.backend, options=options)))
+
+
+def test_twin_read_delay_hands_out_the_reading_from_before_the_last_writes():
+    """``read_delay_ticks = N``: each reading is the fresh reading taken N writes earlier (the
+    latency of a bus whose drives sample at SYNC is N = 1); 0 is the fresh twin, bit for bit."""
+    fresh, late1, late2 = _twin(), _twin(read_delay_ticks=1), _twin(read_delay_ticks=2)
+    for b in (fresh, late1, late2):
+        b.connect()
+        b.activate(0)
+    q0 = fresh.read(0.0, 0.04).joint_pos
+    readings = [fresh.read(0.0, 0.04)]
+    got1, got2 = [late1.read(0.0, 0.04)], [late2.read(0.0, 0.04)]
+    for k in range(6):
+        cmd = JointCommand(q0 + 0.05 * (k + 1), 0.01)
+        t = 0.04 * (k + 1)
+        for b, out in ((fresh, readings), (late1, got1), (late2, got2)):
+            b.write(t - 0.04, 0.04, cmd)
+            out.append(b.read(t, 0.04))
+    for k in range(1, 7):
+        np.testing.assert_array_equal(got1[k].joint_pos, readings[k - 1].joint_pos)
+        np.testing.assert_array_equal(got1[k].objects["block"], readings[k - 1].objects["block"])
+        np.testing.assert_array_equal(got2[k].joint_pos, readings[max(0, k - 2)].joint_pos)
+        assert got1[k].t == readings[k].t  # stamped with the time it was asked for
+    assert not np.array_equal(readings[6].joint_pos, readings[5].joint_pos)  # the arm did move
+    late1.set_scene(q0, 0.01, np.array([0.25, 0.0, 0.0125]), np.array([0.2, 0.1, 0.0005]))
+    np.testing.assert_array_equal(late1.read(0.3, 0.04).joint_pos, q0)  # a reset hands out no older reading
+
+
+def test_twin_options_are_checked():
+    from vias.runtime.config import ProfileError
+
+    with pytest.raises(ProfileError, match=r"'backend.options.read_delay_ticks' must be >= 0, got -1"):
+        _twin(read_delay_ticks=-1)
+    with pytest.raises(ProfileError, match=r"unknown field 'backend.options.delay'"):
+        _twin(delay=1)

@@ -132,3 +132,14 @@ def test_extends_cycle_is_refused(tmp_path):
     b.write_text(f'extends = "{a}"\n')
     with pytest.raises(ProfileError, match="cycle"):
         load_profile(str(a))
+
+
+@pytest.mark.parametrize("path", sorted(PROFILE_DIR.glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_profile_loads_and_builds_its_backend(path):
+    """A shipped profile that no longer validates (a renamed field, a removed option) fails here,
+    not on a user's first run. Building the backend checks its [backend.options]; nothing connects."""
+    from vias.runtime.backends import make_backend
+
+    prof = load_profile(path.stem)
+    assert prof.name == path.stem
+    assert not make_backend(prof).is_connected

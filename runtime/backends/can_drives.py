@@ -24,6 +24,12 @@ activate. CAN error frames, remote frames and 29-bit frames are not drive traffi
 MuJoCo twin behind simulated drive nodes), and ``perception = "simulated"`` takes the object
 positions from its plant. With ``drives = "hardware"`` nothing is simulated here: the frames go to
 whatever answers on the bus, and objects come from ``perception = "static"`` positions.
+
+Latency: the loop writes, then reads, so SYNC goes out right after the period's targets. A drive
+that samples its actual position at SYNC (CiA 402 does) then reports the state from the start of
+the period, one control period older than the twin's reading; the simulated drives answer with the
+state at the end of the period instead and do not show it. The twin's ``read_delay_ticks`` option
+(profile ``ned_sim_bus_latency``) measures what that costs a policy.
 """
 
 from __future__ import annotations

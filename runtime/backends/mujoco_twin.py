@@ -7,18 +7,24 @@ set-point linearly from the previous command to the new one, so a 25 Hz command 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
 
-from ..config import parse_table
+from ..config import ProfileError, parse_table
 from .base import Backend, BackendError, JointCommand, RobotState
 
 
 @dataclass(frozen=True)
 class TwinOptions:
-    """``[backend.options]`` of the MuJoCo twin: none (the scene and rates come from the profile)."""
+    """``[backend.options]`` of the MuJoCo twin (the scene and rates come from the profile)."""
+
+    read_delay_ticks: int = 0
+    """hand out each reading this many control periods late (0: fresh). 1 is what a CAN bus whose
+    drives sample their position at SYNC gives the runtime today (see the CAN backend in README), so
+    a policy can be tried, or trained, with that latency"""
 
 ARM_JOINTS = tuple(f"joint_{i}" for i in range(1, 7))
 FINGER_JOINTS = ("finger_left", "finger_right")
@@ -46,8 +52,13 @@ class MujocoTwin(Backend):
 
     def __init__(self, profile) -> None:
         super().__init__(profile)
-        # the twin takes no options: a typo (or a table inherited from another backend) is an error, not ignored
-        parse_table(TwinOptions, dict(profile.backend.options), "backend.options", profile.path or profile.name)
+        # a typo (or a table inherited from another backend) is an error, not ignored
+        src = profile.path or profile.name
+        self.opts = parse_table(TwinOptions, dict(profile.backend.options), "backend.options", src)
+        if self.opts.read_delay_ticks < 0:
+            raise ProfileError(f"{src}: field 'backend.options.read_delay_ticks' must be >= 0, got {self.opts.read_delay_ticks}")
+        self._delay = self.opts.read_delay_ticks
+        self._late: deque[RobotState] = deque(maxlen=max(1, self._delay))  # readings taken before the last writes
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self._renderer = None
@@ -89,6 +100,7 @@ class MujocoTwin(Backend):
         mujoco.mj_resetData(self.model, self.data)
         mujoco.mj_forward(self.model, self.data)
         self._last_cmd = self._measured_command()
+        self._late.clear()
 
     def _disconnect(self) -> None:
         if self._renderer is not None:
@@ -120,6 +132,7 @@ class MujocoTwin(Backend):
         d.ctrl[self.finger_act] = g_cmd
         mujoco.mj_forward(m, d)
         self._last_cmd = JointCommand(np.asarray(joint_pos, float).copy(), g_cmd)
+        self._late.clear()  # a reset is instantaneous: no reading from before it is handed out
 
     def set_place_point(self, place_pos: np.ndarray) -> None:
         """Move the placement marker, leaving the arm and the block as they are."""
@@ -130,6 +143,7 @@ class MujocoTwin(Backend):
         """Step physics with the current set-points held (used to settle a grasp at reset)."""
         for _ in range(int(round(seconds / self.model.opt.timestep))):
             mujoco.mj_step(self.model, self.data)
+        self._late.clear()  # part of a reset
 
     def tcp_pos(self) -> np.ndarray:
         return self.data.site_xpos[self.tcp_site].copy()
@@ -164,6 +178,11 @@ class MujocoTwin(Backend):
         return JointCommand(d.qpos[self.arm_qadr].copy(), float(d.qpos[self.finger_qadr].mean()))
 
     def _read(self, t: float, dt: float) -> RobotState:
+        if self._delay and self._late:
+            return replace(self._late[0], t=t)  # the oldest kept: taken before the write read_delay_ticks ago
+        return self._read_now(t)
+
+    def _read_now(self, t: float) -> RobotState:
         d = self.data
         return RobotState(
             t=t,
@@ -177,6 +196,8 @@ class MujocoTwin(Backend):
         )
 
     def _write(self, t: float, dt: float, command: JointCommand) -> JointCommand:
+        if self._delay:
+            self._late.append(self._read_now(t))
         m, d = self.model, self.data
         q_new = np.minimum(np.maximum(command.joint_pos, self._arm_lo), self._arm_hi)  # np.clip, minus its call overhead
         g_new = float(min(max(float(command.gripper), self.finger_range[0]), self.finger_range[1]))
