@@ -100,6 +100,10 @@ class OnnxPolicy:
             raise PolicyError(f"{self.path}: output 'actions' must be float32, got {out.type}")
         if len(out.shape) != 2 or (isinstance(out.shape[1], int) and out.shape[1] != self.action_dim):
             raise PolicyError(f"{self.path}: output 'actions' shape {out.shape} does not match action_dim {self.action_dim}")
+        if isinstance(inp.shape[0], int) and inp.shape[0] != 1:
+            raise PolicyError(f"{self.path}: input 'obs' has a fixed batch of {inp.shape[0]}; the runtime feeds one observation "
+                              f"at a time, [1, {self.obs_dim}]")
+        self._probe()
         # the hot path runs through an I/O binding to two fixed buffers: no per-call input dict,
         # name lookup or output allocation (the same graph and kernels as session.run)
         self._buf = np.zeros((1, self.obs_dim), dtype=np.float32)
@@ -109,6 +113,22 @@ class OnnxPolicy:
             self._binding = self.session.io_binding()
             self._binding.bind_cpu_input("obs", self._buf)
             self._binding.bind_output("actions", "cpu", 0, np.float32, list(self._out.shape), self._out.ctypes.data)
+
+    def _probe(self) -> None:
+        """One call on an all-zero observation at load. The declared shapes leave things open (a
+        symbolic width; a declared output width the graph does not compute, which ONNX Runtime then
+        reports as unknown); without this such a file loaded and failed on its first tick, or gave
+        every tick a mis-shaped action to hold on."""
+        try:
+            got = self.session.run(["actions"], {"obs": np.zeros((1, self.obs_dim), np.float32)})[0]
+        except Exception as e:  # ORT raises several types for a graph that cannot run on this input
+            raise PolicyError(f"{self.path}: the graph does not run on one observation of shape [1, {self.obs_dim}] "
+                              f"({type(e).__name__}: {str(e).splitlines()[0]})") from None
+        if got.dtype != np.float32 or got.shape != (1, self.action_dim):
+            raise PolicyError(f"{self.path}: output 'actions' for one observation is {got.dtype} {got.shape}, "
+                              f"expected float32 (1, {self.action_dim})")
+        if not np.all(np.isfinite(got)):
+            raise PolicyError(f"{self.path}: output 'actions' is not finite for an all-zero observation: {got[0].tolist()}")
 
     def check(self, expect: PolicySpec) -> None:
         if self.task != expect.task:

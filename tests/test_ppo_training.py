@@ -173,6 +173,40 @@ def test_policy_validation_refuses_mismatches(two_runs, tmp_path):
             pol(bad)
 
 
+def test_policy_files_that_would_fail_at_run_time_are_refused_at_load(two_runs, tmp_path):
+    """What the declared shapes leave open is tried at load with one call on a zero observation
+    (found by a review: each of these files loaded, then failed on the first tick, or gave a
+    mis-shaped or NaN action to hold on at every tick)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    _, a, _ = two_runs
+    meta = {p.key: p.value for p in onnx.load(a["onnx"]).metadata_props}  # a real file's contract: 23 in, 4 out
+
+    def graph_file(name, in_shape, weight, out_shape, nan=False):
+        nodes = [helper.make_node("MatMul", ["obs", "w"], ["y" if nan else "actions"])]
+        if nan:  # 0 / 0 for every input
+            nodes.append(helper.make_node("Div", ["y", "y"], ["actions"]))
+        g = helper.make_graph(nodes, name, [helper.make_tensor_value_info("obs", TensorProto.FLOAT, in_shape)],
+                              [helper.make_tensor_value_info("actions", TensorProto.FLOAT, out_shape)],
+                              initializer=[numpy_helper.from_array(weight.astype(np.float32), "w")])
+        m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+        m.ir_version = 8
+        helper.set_model_props(m, meta)
+        onnx.save(m, tmp_path / name)
+        return tmp_path / name
+
+    w = np.full((23, 4), 0.01)
+    OnnxPolicy(graph_file("ok.onnx", ["b", 23], w, ["b", 4]))  # the contract met: loads
+    with pytest.raises(PolicyError, match=r"input 'obs' has a fixed batch of 2; the runtime feeds one observation at a time, \[1, 23\]"):
+        OnnxPolicy(graph_file("batch2.onnx", [2, 23], w, [2, 4]))
+    with pytest.raises(PolicyError, match=r"the graph does not run on one observation of shape \[1, 23\]"):
+        OnnxPolicy(graph_file("width22.onnx", ["b", "n"], np.full((22, 4), 0.01), ["b", 4]))
+    with pytest.raises(PolicyError, match=r"output 'actions' for one observation is float32 \(1, 5\), expected float32 \(1, 4\)"):
+        OnnxPolicy(graph_file("five.onnx", ["b", 23], np.full((23, 5), 0.01), ["b", 4]))
+    with pytest.raises(PolicyError, match=r"output 'actions' is not finite for an all-zero observation: \[nan, nan, nan, nan\]"):
+        OnnxPolicy(graph_file("nan.onnx", ["b", 23], np.zeros((23, 4)), ["b", 4], nan=True))
+
+
 def test_bound_policy_call_is_session_run_bit_for_bit(two_runs):
     """The runtime calls the policy through an I/O binding to fixed buffers; it must give exactly what
     session.run gives, and each call's answer must be its own array (not the reused buffer)."""
