@@ -13,6 +13,9 @@ inputs; the recording id is derived from the profile and seed.
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 from collections import defaultdict
 from pathlib import Path
 
@@ -195,25 +198,59 @@ class RunRecorder:
 
     # -- flushing --------------------------------------------------------------------------------
     def flush(self) -> None:
+        """Send the buffered ticks, one batch per stream. Ctrl-C and SIGTERM are held off until the
+        batch is out and the buffers are clear: an interrupt between two sends used to leave the
+        streams sent so far to be sent again at close (duplicate rows), or the buffers half cleared."""
         if not self._ticks:
             return
-        n = len(self._ticks)
-        idx = [rr.TimeColumn("tick", sequence=np.asarray(self._ticks)), rr.TimeColumn("sim_time", duration=np.asarray(self._times))]
-        for name, sl in _COLS.items():
-            self.rec.send_columns(name, indexes=idx, columns=rr.Scalars.columns(scalars=self._rows[:n, sl]))
-        for name, rows in self._buf.items():
-            self.rec.send_columns(name, indexes=idx, columns=rr.Scalars.columns(scalars=np.vstack(rows)))
-        self._ticks.clear()
-        self._times.clear()
-        self._buf.clear()
+        with _signals_held():
+            n = len(self._ticks)
+            idx = [rr.TimeColumn("tick", sequence=np.asarray(self._ticks)), rr.TimeColumn("sim_time", duration=np.asarray(self._times))]
+            for name, sl in _COLS.items():
+                self.rec.send_columns(name, indexes=idx, columns=rr.Scalars.columns(scalars=self._rows[:n, sl]))
+            for name, rows in self._buf.items():
+                self.rec.send_columns(name, indexes=idx, columns=rr.Scalars.columns(scalars=np.vstack(rows)))
+            self._ticks.clear()
+            self._times.clear()
+            self._buf.clear()
 
     def close(self) -> None:
         if self._closed:
             return
-        self.flush()
-        self.rec.flush()
-        self.rec.disconnect()
-        self._closed = True
+        try:
+            self.flush()
+        finally:
+            try:
+                self.rec.flush()
+            finally:
+                self.rec.disconnect()  # the file is closed even if sending the last ticks failed
+                self._closed = True
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Hold off SIGINT and SIGTERM for the duration: their Python handlers are swapped for one that
+    only notes the signal, and the first one noted is handed to its own handler as soon as the block
+    ends (Ctrl-C then raises there). Blocking the signal mask would not do: a process-directed
+    signal goes to any thread that does not block it, such as Rerun's. Outside the main thread,
+    where Python runs no signal handlers, a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    noted: list[int] = []
+    held = (signal.SIGINT, signal.SIGTERM)
+    before = {sig: signal.signal(sig, lambda signum, frame: noted.append(signum)) for sig in held}
+    try:
+        yield
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+        if noted:
+            handler = before[noted[0]]
+            if callable(handler):
+                handler(noted[0], None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(noted[0])  # what it would have done: end the process
 
 
 OBS_NAMES = [f"{name}[{i}]" for name, n in OBS_LAYOUT for i in range(n)]

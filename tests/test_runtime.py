@@ -184,6 +184,53 @@ def test_recorder_never_logs_a_half_written_tick(tiny_profile, tmp_path):
         assert np.isfinite(vals).all()
 
 
+def test_a_signal_during_a_flush_neither_duplicates_nor_drops_rows(tiny_profile, tmp_path):
+    """A SIGTERM (the runtime's handler raises) that lands between two of a flush's sends used to
+    leave the streams sent so far in the buffer, sent again at close: ticks 0-2 twice (found by a
+    review). Now the flush finishes first and the interrupt follows it."""
+    import os
+    import signal
+
+    from vias.runtime.cell import NedCell
+    from vias.runtime.loop import Terminated
+    from vias.runtime.recorder import RunRecorder
+
+    prof = load_profile(str(tiny_profile))
+    cell = NedCell(prof)
+    cell.open(0)
+    obs = cell.reset("grab", np.random.default_rng(0))
+    rec = RunRecorder(tmp_path / "s.rrd", recording_id="s", flush_ticks=3)
+    real_send, sends = rec.rec.send_columns, []
+
+    def send(*a, **kw):
+        sends.append(a[0])
+        if len(sends) == 5:
+            os.kill(os.getpid(), signal.SIGTERM)  # delivered now, unless held
+        return real_send(*a, **kw)
+
+    def stop(signum, frame):
+        raise Terminated()
+
+    rec.rec.send_columns = send
+    before = signal.signal(signal.SIGTERM, stop)
+    a = np.array([0.5, 0.0, 0.0, -1.0], np.float32)
+    try:
+        with pytest.raises(Terminated):
+            for tick in range(5):
+                res = cell.step(a)
+                rec.log_tick(tick, cell.t, obs, a, res, 0)
+                obs = res.obs
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert tick == 2  # it came at the first flush, as the third tick was logged
+    rec.close()
+    cell.close()
+    for entity in ("joints/position", "joints/velocity", "joints/command", "gripper/opening", "policy/observation", "tcp/target"):
+        ticks, vals = read_scalars(tmp_path / "s.rrd", entity)
+        assert list(ticks) == [0, 1, 2], entity  # each once: the whole first batch, nothing sent twice
+        assert np.isfinite(vals).all()
+
+
 def test_rrd_digest_tool_finds_identical_and_different_runs(tiny_profile, tmp_path):
     prof = load_profile(str(tiny_profile))
     for name, seed in (("a", 0), ("b", 0), ("c", 1)):
