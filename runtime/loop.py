@@ -190,7 +190,9 @@ def run(
         pacer = Pacer(profile.rates.ctrl_dt) if pace else None
 
         def policy_free_ticks(results, action: np.ndarray) -> None:
-            """Ticks the policy does not drive (hand-over holds, homing): logged with ``action``, paced."""
+            """Ticks the policy does not drive (hand-over holds, homing): logged with ``action``, paced.
+            Their observation column is the one after the tick (no policy acted on one before it),
+            where a policy tick logs the observation the policy was given; README says so."""
             nonlocal tick
             for res in results:
                 if recorder:

@@ -36,6 +36,15 @@ def test_random_rollouts_have_no_nan_and_layout_matches(task):
             assert np.all(np.isfinite(obs)) and np.isfinite(r)
             o = ned.split_observation(obs)
             assert 0.0 <= o["gripper"][0] <= 0.0201
+            # each slice is the quantity the layout names, read from the state the step ended in
+            cell = env.cell
+            st = cell.state
+            want = {"block_pos": st.objects["block"], "tcp_pos": cell.kin.tcp_position(st.joint_pos),
+                    "place_pos": st.objects["place_point"], "tcp_gravity_angle": [cell.ctrl.gravity_angle(st.joint_pos)],
+                    "joint_pos": st.joint_pos, "joint_vel": st.joint_vel, "gripper": [st.gripper]}
+            assert list(o) == [name for name, _ in ned.OBS_LAYOUT]
+            for name, value in want.items():
+                np.testing.assert_allclose(o[name], np.asarray(value, np.float32), rtol=0, atol=1e-6, err_msg=name)
             if term or trunc:
                 break
     env.close()

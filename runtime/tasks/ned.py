@@ -21,7 +21,10 @@ Put: start holding the block off the table (the state Grab ends in), placement p
 Success: the block rests on the table within ``PLACE_RADIUS`` (horizontal) of the placement point
 and the gripper is open.
 
-Put fails (episode ends, ``FAIL_PENALTY``) when the block is let go away from the placement point.
+Put fails (episode ends, ``FAIL_PENALTY``) when the block rests on the table, not held, more than
+``2 * PLACE_RADIUS`` (horizontal) from the placement point. A block let go between ``PLACE_RADIUS``
+and ``2 * PLACE_RADIUS`` from it, or resting on an edge, is neither: the episode goes on (it can be
+grasped again) until it succeeds or runs out of ticks, without the penalty.
 
 Reward (dense, per tick): ``-distance`` between the quantity being driven and its goal (TCP to
 block for Grab; block to its resting pose on the placement point for Put). Grab adds a small bonus
