@@ -215,11 +215,12 @@ def test_plot_curves_overlays_groups_and_prints_their_figures(tmp_path):
         _fake_run(tmp_path / "b", "put", "vias", [0.0] * 20, seed=seed)
     tool = [sys.executable, str(REPO_ROOT / "tools" / "plot_curves.py")]
     png = tmp_path / "cmp.png"
-    r = subprocess.run([*tool, "--out", str(png), f"good={tmp_path}/a/*/train_curve.csv", f"flat={tmp_path}/b/*/train_curve.csv"],
+    r = subprocess.run([*tool, "--out", str(png), f"good={tmp_path}/a/*/train_curve.csv", f"flat, f = 0={tmp_path}/b/*/train_curve.csv"],
                        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
     assert r.returncode == 0, r.stderr
     assert f"| good | 2 | 200 / 400 | 10.00 | 1.00 | {15 * 1024} | {19 * 1024} |" in r.stdout
-    assert "| flat | 2 | 0 / 400 | 0.00 | 0.00 | never (> 20480) | never (> 20480) |" in r.stdout
+    # a label may hold an "=" (the group splits at the last one)
+    assert "| flat, f = 0 | 2 | 0 / 400 | 0.00 | 0.00 | never (> 20480) | never (> 20480) |" in r.stdout
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for bad, says in ((["--out", str(png), f"x={tmp_path}/none*"], "no file matches"), (["--out", str(png), "nolabel"], "LABEL=GLOB"),
                       (["--out", str(tmp_path / "x.jpg"), f"x={tmp_path}/a/*/train_curve.csv"], ".png")):

@@ -5,7 +5,7 @@
         "VIAS, sim-noisy=training/results/fig2_sparse_pilot/put_seed*_450k_handover_vias_train_curve.csv" \\
         "VIAS, sim-poor=runs/poor/out/put_vias_seed*/train_curve.csv"
 
-Each group is LABEL=GLOB over ``train_curve.csv`` files as PPO and VIAS-PPO write them (columns
+Each group is LABEL=GLOB (split at the last "=") over ``train_curve.csv`` files as PPO and VIAS-PPO write them (columns
 timesteps, mean_return, success_rate, episodes); one file is one seed. The figure has two panels,
 mean accumulated episode reward and training success, each with the group's seed-mean curve
 (trailing moving average, as in vias-fig2's summary) over thin per-seed curves. A table of the
@@ -50,7 +50,7 @@ def load_group(pattern: str) -> tuple[list[Path], np.ndarray, np.ndarray, np.nda
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("groups", nargs="+", help="LABEL=GLOB of train_curve.csv files, one file a seed")
+    ap.add_argument("groups", nargs="+", help="LABEL=GLOB of train_curve.csv files, one file a seed (split at the last '=')")
     ap.add_argument("--out", required=True, help="PNG to write")
     ap.add_argument("--title", default="training curves")
     ap.add_argument("--smooth-points", type=int, default=10)
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> None:
         ap.error(f"--out must name a .png file, got {a.out!r}")
     groups = []
     for g in a.groups:
-        label, sep, pattern = g.partition("=")
+        label, sep, pattern = g.rpartition("=")  # at the last "=": labels may hold one ("beta=3"), globs seldom do
         if not sep or not label or not pattern:
             ap.error(f"a group is LABEL=GLOB, got {g!r}")
         groups.append((label, load_group(pattern)))
