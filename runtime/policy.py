@@ -105,14 +105,13 @@ class OnnxPolicy:
                               f"at a time, [1, {self.obs_dim}]")
         self._probe()
         # the hot path runs through an I/O binding to two fixed buffers: no per-call input dict,
-        # name lookup or output allocation (the same graph and kernels as session.run)
+        # name lookup or output allocation (the same graph and kernels as session.run). The probe
+        # has shown the answer to one observation is (1, action_dim), symbolic width or not
         self._buf = np.zeros((1, self.obs_dim), dtype=np.float32)
         self._out = np.zeros((1, self.action_dim), dtype=np.float32)
-        self._binding = None
-        if isinstance(out.shape[1], int):  # a symbolic width is run unbound: its result is checked per call downstream
-            self._binding = self.session.io_binding()
-            self._binding.bind_cpu_input("obs", self._buf)
-            self._binding.bind_output("actions", "cpu", 0, np.float32, list(self._out.shape), self._out.ctypes.data)
+        self._binding = self.session.io_binding()
+        self._binding.bind_cpu_input("obs", self._buf)
+        self._binding.bind_output("actions", "cpu", 0, np.float32, list(self._out.shape), self._out.ctypes.data)
 
     def _probe(self) -> None:
         """One call on an all-zero observation at load. The declared shapes leave things open (a
@@ -144,7 +143,5 @@ class OnnxPolicy:
         if np.shape(obs) != self._buf.shape[1:]:  # assigning would broadcast a scalar or [1] to every input
             raise PolicyError(f"{self.path}: observation of shape {np.shape(obs)}, expected ({self.obs_dim},)")
         self._buf[0] = obs
-        if self._binding is None:
-            return self.session.run(["actions"], {"obs": self._buf})[0][0]
         self.session.run_with_iobinding(self._binding)
         return self._out[0].copy()

@@ -197,6 +197,9 @@ def test_policy_files_that_would_fail_at_run_time_are_refused_at_load(two_runs, 
 
     w = np.full((23, 4), 0.01)
     OnnxPolicy(graph_file("ok.onnx", ["b", 23], w, ["b", 4]))  # the contract met: loads
+    symbolic = OnnxPolicy(graph_file("symbolic.onnx", ["b", "n"], w, ["b", "m"]))  # widths only the probe pins down
+    obs = np.linspace(-1.0, 1.0, 23, dtype=np.float32)
+    np.testing.assert_array_equal(symbolic(obs), symbolic.session.run(["actions"], {"obs": obs[None]})[0][0])  # bound, same answer
     with pytest.raises(PolicyError, match=r"input 'obs' has a fixed batch of 2; the runtime feeds one observation at a time, \[1, 23\]"):
         OnnxPolicy(graph_file("batch2.onnx", [2, 23], w, [2, 4]))
     with pytest.raises(PolicyError, match=r"the graph does not run on one observation of shape \[1, 23\]"):
@@ -212,7 +215,7 @@ def test_bound_policy_call_is_session_run_bit_for_bit(two_runs):
     session.run gives, and each call's answer must be its own array (not the reused buffer)."""
     _, a, _ = two_runs
     pol = OnnxPolicy(a["onnx"])
-    assert pol._binding is not None  # the exported files have a fixed action width: the bound path is the one run
+    assert pol._binding is not None  # every loaded file runs through the binding (the probe fixed its width)
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(20, 23)).astype(np.float32)
     answers = [pol(o) for o in obs]
