@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> None:
     k = a.smooth_points
     ncol = 1 if max(len(label) for label, _ in groups) > 45 else 2  # long labels: one per row
     rows = -(-len(groups) // ncol)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4 + 0.3 * rows))
+    legend_h = 0.3 * rows  # [in] below the panels
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4 + legend_h))
     print(f"| group | seeds | successful / finished training episodes | final return | final training success | "
           + " | ".join(f"steps to success {lv}" for lv in SUCCESS_LEVELS) + " |")
     print("|---|---|---|---|---|" + "---|" * len(SUCCESS_LEVELS))
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False)
     fig.suptitle(f"{a.title} ({k}-point moving average; thin: single seeds)")
-    fig.tight_layout(rect=(0, 0.3 * rows / (4 + 0.3 * rows) + 0.02, 1, 1))
+    fig.tight_layout(rect=(0, legend_h / fig.get_figheight() + 0.02, 1, 1))
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with replacing(out) as tmp:  # a reader sees the old figure or the whole new one
