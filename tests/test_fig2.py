@@ -132,11 +132,32 @@ def test_settings_that_cannot_make_a_figure_are_refused_before_any_run(tmp_path)
     assert "--no-norm-reward" in args_problem(Args(**sparse_fixed))  # f_hat would be divided by a ~0 return scale
     assert args_problem(Args(**sparse_fixed, norm_reward=False)) is None
     assert args_problem(Args(**sparse_fixed, agents=("ppo",))) is None  # PPO alone maps no f
+    # each used to pass: M = 0 failed at the first step of every VIAS run (modulo by zero) while the
+    # PPO runs trained; beta0 = -1 divides by zero; 0 smoothing points made every table cell nan
+    for bad, flag in ((dict(every_m=0), "--every-m"), (dict(every_m=-2), "--every-m"), (dict(beta0=-1.0), "--beta0"),
+                      (dict(beta0=float("nan")), "--beta0"), (dict(beta_decay_fraction=1.5), "--beta-decay-fraction"),
+                      (dict(f_map="fixed", f_scale=0.0), "--f-scale"), (dict(smooth_points=0), "--smooth-points"),
+                      (dict(seeds=0), "--seeds"), (dict(workers=0), "--workers"), (dict(total_timesteps=0), "--total-timesteps")):
+        assert flag in (args_problem(Args(**bad)) or ""), bad
+    assert args_problem(Args(every_m=0, agents=("ppo",))) is None  # PPO alone queries no critic
+    assert args_problem(Args(beta0=0.0, beta_decay_fraction=0.0)) is None  # beta = 0 is plain PPO: allowed
     for module, flag in (("vias.training.fig2", "--out"), ("vias.training.vias_ppo", "--run-dir")):
         r = subprocess.run([sys.executable, "-m", module, "--reward", "sparse", "--f-map", "fixed", flag, str(tmp_path / module)],
                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
         assert r.returncode == 1 and "needs --no-norm-reward" in r.stderr, (module, r.stderr[-500:])
         assert not (tmp_path / module).exists() or not any((tmp_path / module).iterdir())
+
+
+def test_vias_training_refuses_bad_shaping_settings_before_making_a_run_folder(tmp_path):
+    from vias.training.vias_ppo import Args, vias_args_problem
+
+    assert vias_args_problem(Args()) is None
+    assert "--beta-min" in vias_args_problem(Args(beta_min=-0.5))
+    assert "--vi-samples" in vias_args_problem(Args(vi_samples=-1))
+    r = subprocess.run([sys.executable, "-m", "vias.training.vias_ppo", "--every-m", "0", "--run-dir", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert r.returncode == 1 and "--every-m must be >= 1" in r.stderr, r.stderr[-500:]
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_run_stopped_before_fig2_recorded_its_settings_is_retrained_not_refused(tmp_path):

@@ -37,7 +37,7 @@ import tyro
 from .ned_domain import gamma_c_problem
 from .files import write_json_atomic
 from .vias_ppo import Args as VArgs
-from .vias_ppo import f_map_text, shaping_problem
+from .vias_ppo import f_map_text, vias_args_problem
 
 
 @dataclass
@@ -388,8 +388,12 @@ def args_problem(a: Args) -> str | None:
     or after all the training."""
     if problem := gamma_c_problem(a.critic_gamma, "--critic-gamma"):
         return problem
-    if "vias" in a.agents and (problem := shaping_problem(a.f_map, a.reward, a.norm_reward)):
+    if "vias" in a.agents and (problem := vias_args_problem(a)):
         return problem
+    for flag, value in (("--seeds", a.seeds), ("--smooth-points", a.smooth_points), ("--workers", a.workers),
+                        ("--total-timesteps", a.total_timesteps)):
+        if value < 1:
+            return f"{flag} must be >= 1, got {value}"
     if a.curve == "eval" and a.eval_every <= 0:
         return "--curve eval needs --eval-every N > 0 (the deterministic evaluation grid it plots)"
     return None

@@ -364,12 +364,30 @@ def shaping_problem(f_map: str, reward: str, norm_reward: bool) -> str | None:
     return None
 
 
+def vias_args_problem(a) -> str | None:
+    """Why these shaping settings cannot train, or None; checked before any run folder is made, so a
+    bad value is one line at the start, not an exception at the first step of every VIAS run.
+    ``a`` is this module's :class:`Args` or ``vias-fig2``'s (which has no ``beta_min`` / ``vi_*``)."""
+    if problem := gamma_c_problem(a.critic_gamma, "--critic-gamma"):
+        return problem
+    if a.every_m < 1:
+        return f"--every-m must be >= 1 (query the critic every M steps), got {a.every_m}"
+    for flag, value in (("--beta0", a.beta0), ("--beta-min", getattr(a, "beta_min", 0.0))):
+        if not (np.isfinite(value) and value >= 0):  # beta = -1 would divide by zero in shaped_target
+            return f"{flag} must be a finite number >= 0, got {value!r}"
+    if not 0.0 <= a.beta_decay_fraction <= 1.0:
+        return f"--beta-decay-fraction must be in [0, 1] (a fraction of training), got {a.beta_decay_fraction!r}"
+    if a.f_map == "fixed" and not (np.isfinite(a.f_scale) and a.f_scale > 0):
+        return f"--f-scale must be a finite number > 0 with --f-map fixed, got {a.f_scale!r}"
+    if getattr(a, "vi_samples", 0) < 0:
+        return f"--vi-samples must be >= 0 (0: no Value Initialization), got {a.vi_samples}"
+    return shaping_problem(a.f_map, a.reward, a.norm_reward)
+
+
 def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = tyro.cli(Args)
-    if problem := gamma_c_problem(args.critic_gamma, "--critic-gamma"):  # before any run folder is made
-        raise SystemExit(f"vias-train-vias-ppo: {problem}")
-    if problem := shaping_problem(args.f_map, args.reward, args.norm_reward):
+    if problem := vias_args_problem(args):  # before any run folder is made
         raise SystemExit(f"vias-train-vias-ppo: {problem}")
     train_vias(args)
 
