@@ -305,6 +305,36 @@ def test_value_initialization_fits_v_to_the_critic_before_learning(tmp_path):
     assert a["critic_stats"]["queries"] == 64 + 512 // 2  # VI's labels, then AS on every 2nd step of 2 envs
 
 
+def test_value_initialization_labels_only_the_states_whose_answer_is_feedback(tmp_path, monkeypatch):
+    """VI follows the shaping's rule: a request that got no answer (an outage) is never a label, an
+    unparsed answer's fallback 0 only with --invalid-feedback fallback; with no label at all V is
+    left untouched."""
+    from vias.training.critic.base import CriticResult, Provenance
+    from vias.training.critic.critic import PromptCritic
+
+    def fake_evaluate(self, items):  # answers 0.8 / unparsed / no answer, in turn
+        kinds = [("0.8", True), ("n/a", False), (None, False)]
+        provs = [Provenance(prompt="p", raw_answer=kinds[i % 3][0], value=0.8 if kinds[i % 3][1] else 0.0, parsed=kinds[i % 3][1],
+                            cache_hit=False, backend="b", model="m", template_version="t") for i in range(len(items))]
+        return CriticResult(np.array([p.value for p in provs], np.float32), provs)
+
+    monkeypatch.setattr(PromptCritic, "evaluate", fake_evaluate)
+    kw = dict(vi_samples=60, vi_epochs=30, vi_scale=2.0, beta0=0.0)
+    skip = train_vias(tiny(tmp_path, "skip", invalid_feedback="skip", **kw))
+    fallback = train_vias(tiny(tmp_path, "fallback", **kw))
+    assert skip["vi_labels"] == 20 and fallback["vi_labels"] == 40  # never the 20 with no answer
+    assert skip["vi_final_mse"] < 0.5 * skip["vi_initial_mse"]
+
+    def no_answer(self, items):
+        provs = [Provenance(prompt="p", raw_answer=None, value=0.0, parsed=False, cache_hit=False, backend="b", model="m",
+                            template_version="t") for _ in items]
+        return CriticResult(np.zeros(len(items), np.float32), provs)
+
+    monkeypatch.setattr(PromptCritic, "evaluate", no_answer)
+    out = train_vias(tiny(tmp_path, "outage", **kw))
+    assert out["vi_samples"] == 60 and out["vi_labels"] == 0 and np.isnan(out["vi_final_mse"])  # no fit to the fallback zeros
+
+
 def test_value_initialization_leaves_sb3_on_the_envs_current_observation(tmp_path):
     """VI steps the envs before learning; PPO's first stored observation must be the envs' current
     one (what the shaping callback also reads), not the one SB3 took before VI ran."""

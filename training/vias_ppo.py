@@ -276,7 +276,8 @@ class AdaptiveShaping(BaseCallback):
 
 
 def value_initialization(model, critic, args: Args) -> dict:
-    """Optional VI for PPO: regress V onto critic feedback on random-action states (off by default)."""
+    """Optional VI for PPO: regress V onto critic feedback on random-action states (off by default).
+    Only the states whose answer is feedback (:func:`feedback_mask`) are labels."""
     env = model.get_env()
     raws, normed = [], []
     obs = env.reset()
@@ -286,17 +287,20 @@ def value_initialization(model, critic, args: Args) -> dict:
         normed.append(obs.copy())
         obs, *_ = env.step(rng.uniform(-1, 1, size=(env.num_envs, 4)).astype(np.float32))
     raw = np.concatenate(raws)[: args.vi_samples]
-    x = torch.as_tensor(np.concatenate(normed)[: args.vi_samples], dtype=torch.float32)
-    f = critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw]).values
-    y = torch.as_tensor(f * args.vi_scale, dtype=torch.float32)
+    res = critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw])
+    # the same rule as the shaping: a request that got no answer is no label, an unparsed answer's
+    # fallback 0 only with --invalid-feedback fallback
+    keep = feedback_mask(res, args.invalid_feedback)
+    x = torch.as_tensor(np.concatenate(normed)[: args.vi_samples][keep], dtype=torch.float32)
+    y = torch.as_tensor(res.values[keep] * args.vi_scale, dtype=torch.float32)
 
     def mse() -> torch.Tensor:
         return ((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean()
 
     with torch.no_grad():
-        initial = float(mse())
+        initial = float(mse()) if len(y) else float("nan")
     opt = torch.optim.Adam(model.policy.parameters(), lr=1e-3)
-    for _ in range(args.vi_epochs):
+    for _ in range(args.vi_epochs if len(y) else 0):  # no label at all (e.g. an outage): V is left as it is
         loss = mse()
         opt.zero_grad()
         loss.backward()
@@ -307,8 +311,10 @@ def value_initialization(model, critic, args: Args) -> dict:
     model._last_obs = env.reset()
     model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
     with torch.no_grad():
-        final = float(mse())
-    return {"vi_samples": len(raw), "vi_initial_mse": initial, "vi_final_mse": final}
+        final = float(mse()) if len(y) else float("nan")
+    if not len(y):
+        print(f"[{args.task}/vias] Value Initialization skipped: none of the {len(raw)} critic answers is feedback", flush=True)
+    return {"vi_samples": len(raw), "vi_labels": int(keep.sum()), "vi_initial_mse": initial, "vi_final_mse": final}
 
 
 class _VIAtStart(BaseCallback):
