@@ -229,6 +229,30 @@ def test_an_aggregation_without_ppo_still_reports_each_agents_return_and_success
     assert "| put | vias | 1 | 10.00 +- 0.00 | 1.00 | - | - | - | - |" in md
 
 
+def test_the_final_returns_spread_is_over_the_seeds_smoothed_finals_and_the_header_names_the_critic(tmp_path):
+    """The +- beside the (smoothed) final mean return is the std of the seeds' smoothed finals, the
+    same measure; it used to be the std of the last raw points. Seed 0's return is 0 for 19 rollouts,
+    then 10; seed 1's is 1 throughout. Both 10-point smoothed finals are 1.0 (spread 0), where the
+    last raw points (10 and 1) have std 4.5."""
+    from vias.training.fig2 import Args, aggregate, final_spread
+
+    _fake_run(tmp_path, "put", "vias", [0.0] * 19 + [1.0], seed=0, args=Args(agents=("vias",), critic="sim-clean"))
+    _fake_run(tmp_path, "put", "vias", [0.1] * 20, seed=1, args=Args(agents=("vias",), critic="sim-clean"))
+    md = aggregate(Args(tasks=("put",), agents=("vias",), seeds=2, critic="sim-clean", out=str(tmp_path)))
+    assert "| put | vias | 2 | 1.00 +- 0.00 |" in md
+    assert final_spread(__import__("numpy").array([[0.0, 2.0], [0.0, 4.0]]), 1) == 1.0
+    head = md.splitlines()[0]
+    # sim-clean has no noise beyond rounding; the arm's domain has no confusable states
+    assert "`sim-clean` (SIMULATED from privileged simulator state, not an LLM: sigma 0, bias +0, answers rounded to 0.01" in head
+    assert "noise" not in head and "confusion" not in head
+    noisy = aggregate(Args(tasks=("put",), agents=("vias",), seeds=2, out=str(tmp_path))).splitlines()[0]
+    assert "sigma 0.1" in noisy and "confusion rate (5%) has no effect on the arm" in noisy
+    llm = aggregate(Args(tasks=("put",), agents=("vias",), seeds=2, critic="openai:gpt-4o", out=str(tmp_path)))
+    assert "`openai:gpt-4o` (an LLM backend)" in llm.splitlines()[0] and "SIMULATED" not in llm.splitlines()[0]
+    wide = aggregate(Args(tasks=("put",), agents=("vias",), seeds=2, n_envs=8, out=str(tmp_path)))
+    assert "every 2,048 steps" in wide
+
+
 def test_plot_curves_overlays_groups_and_prints_their_figures(tmp_path):
     """tools/plot_curves.py: known curves in, known table rows and a PNG out; bad input is one line."""
     for seed in (0, 1):

@@ -35,6 +35,13 @@ def test_privileged_value_rises_along_a_successful_scripted_episode(task):
     assert np.all((v >= 0) & (v <= 1))
 
 
+def test_the_arm_domain_is_never_confused():
+    """Documented in fig2's header and the README: the presets' confusion rate does nothing on the arm."""
+    from vias.training.critic import ConfusableDomain
+
+    assert not isinstance(NedDomain("grab"), ConfusableDomain) and not isinstance(NedDomain("put"), ConfusableDomain)
+
+
 def test_dropped_block_is_worth_zero():
     o = np.zeros(23)
     o[0:3] = (0.30, -0.05, ned.BLOCK_HALF)

@@ -50,7 +50,7 @@ class Args:
     total_timesteps: int = 150_000
     curve: Literal["train", "eval"] = "train"
     """"train": mean reward of the training episodes finished in each rollout (every n_steps*n_envs
-    = 1,024 steps; free); "eval": deterministic evaluation every --eval-every steps"""
+    steps, 1,024 by default; free); "eval": deterministic evaluation every --eval-every steps"""
     eval_every: int = 0
     """deterministic evaluation grid [steps] (0: none; needed for --curve eval)"""
     eval_episodes: int = 5
@@ -271,6 +271,27 @@ def _reach_cells(steps, mean, steps_p, mean_p, level: float, k: int, is_ppo: boo
     return steps_cell(t, steps), f"{ratio:.2f}" if np.isfinite(ratio) else "-"
 
 
+def critic_text(spec: str) -> str:
+    """What the summary says the critic is: a simulated preset with its noise, or an LLM backend."""
+    from .critic.noise import PRESETS
+
+    if spec not in PRESETS:
+        return f"`{spec}` (an LLM backend)"
+    noise = PRESETS[spec]
+    parts = [f"sigma {noise.sigma:g}", f"bias {noise.bias:+g}", f"answers rounded to {noise.quant_step:g}",
+             f"{noise.invalid_rate:.0%} unparseable answers"]
+    text = f"`{spec}` (SIMULATED from privileged simulator state, not an LLM: {', '.join(parts)}"
+    if noise.confusion_rate > 0:  # NedDomain has no confusable_variants, so the simulated critic never confuses an arm state
+        text += f"; its confusion rate ({noise.confusion_rate:.0%}) has no effect on the arm, whose domain has no confusable states"
+    return text + ")"
+
+
+def final_spread(ys: np.ndarray, k: int) -> float:
+    """The spread over seeds (std) of each seed's own ``k``-point smoothed final return: the same
+    measure as the seed-mean "final mean return" it stands beside, seed by seed."""
+    return float(np.std([smooth(y, k)[-1] for y in ys]))
+
+
 def aggregate(a: Args) -> str:
     import matplotlib
 
@@ -281,16 +302,18 @@ def aggregate(a: Args) -> str:
     rows, lines, success_rows = [], [], []
     n_rows = 2 if a.curve == "train" else 1  # the second row: training success rate
     fig, axes = plt.subplots(n_rows, len(a.tasks), figsize=(5.5 * len(a.tasks), 4 * n_rows), squeeze=False)
-    lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic `{a.critic}` (SIMULATED: privileged state + noise, not an LLM)\n")
-    grid = ("mean accumulated reward of the training episodes finished in each rollout (every 1,024 steps)" if a.curve == "train"
+    lines.append(f"# Fig 2: PPO vs VIAS-PPO (AS on V), critic {critic_text(a.critic)}\n")
+    grid = (f"mean accumulated reward of the training episodes finished in each rollout (every {a.n_envs * VArgs.n_steps:,} steps)"
+            if a.curve == "train"
             else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
     seed_text = f"{a.seeds} seeds requested" + (f" ({a.seed_start}..{a.seed_start + a.seeds - 1})" if a.seed_start else "")
     lines.append(f"{seed_text}, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
                  f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}, critic gamma {a.critic_gamma}; reward {a.reward}, "
                  f"norm_reward {a.norm_reward}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
-                 "seed-mean curve; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
-    lines.append("| task | agent | seeds | final mean return | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "
+                 "seed-mean curve, and the +- beside the final mean return is the std over seeds of each seed's final return smoothed the same "
+                 "way; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
+    lines.append("| task | agent | seeds | final mean return +- seed std | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "
                  "| steps to half of PPO's gain | ratio there |")
     lines.append("|---|---|---|---|---|---|---|---|---|")
     other_settings: list[str] = []
@@ -333,7 +356,7 @@ def aggregate(a: Args) -> str:
                 reach = "- | - | - | -"
             succ = [float(json.loads((run_path(out, task, agent, s) / "result.json").read_text()).get("eval_success_rate", float("nan")))
                     for s in seeds]
-            lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {ys.std(0)[-1]:.2f} | {np.mean(succ):.2f} | "
+            lines.append(f"| {task} | {agent} | {ys.shape[0]} | {smooth(ys.mean(0), k)[-1]:.2f} +- {final_spread(ys, k):.2f} | {np.mean(succ):.2f} | "
                          f"{reach} |")
         if a.curve == "train":
             s_curves = success_curves(out, task, a.agents, seeds)
@@ -354,7 +377,10 @@ def aggregate(a: Args) -> str:
                      + " | ".join(f"steps to success {lv}" for lv in SUCCESS_LEVELS) + " |")
         lines.append("|---|---|---|---|---|" + "---|" * len(SUCCESS_LEVELS))
         lines += success_rows
-    fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic} (simulated)" + (f", {a.reward} reward" if a.reward != "dense" else ""))
+    from .critic.noise import PRESETS
+
+    fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic}" + (" (simulated)" if a.critic in PRESETS else "")
+                 + (f", {a.reward} reward" if a.reward != "dense" else ""))
     fig.tight_layout()
     fig.savefig(out / "fig2.png", dpi=120)
     with (out / "fig2.csv").open("w", newline="") as f:

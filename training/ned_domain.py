@@ -76,7 +76,9 @@ def privileged_v(obs: np.ndarray, task: str, gamma_c: float = GAMMA_C) -> float:
 
 
 class NedDomain:
-    """CriticDomain for one Ned skill (V mode)."""
+    """CriticDomain for one Ned skill (V mode). It has no ``confusable_variants`` (there is no
+    look-alike object on the arm's table), so a simulated critic's ``confusion_rate`` never changes
+    an answer here: on the arm the presets differ in noise, bias, rounding and unparseable answers."""
 
     def __init__(self, task: str, gamma_c: float = GAMMA_C) -> None:
         """``gamma_c``: the per-tick discount of the simulated value (and of the few-shot examples'
