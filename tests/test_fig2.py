@@ -78,6 +78,38 @@ def test_reward_options_enter_the_settings_only_off_their_defaults():
     assert "critic_gamma" not in run_settings("grab", "ppo", 0, Args(critic_gamma=0.98))  # PPO has no critic
 
 
+def test_a_later_change_of_a_default_never_matches_old_runs(monkeypatch):
+    """An option added later is left out of the settings at the value every earlier run had, a fixed
+    value, not the option's current default: were the default changed, the new runs would record it
+    and never be reused for (or aggregated with) the old ones."""
+    from vias.training import vias_ppo
+    from vias.training.fig2 import SETTINGS_BEFORE_OPTION, Args, run_settings
+
+    monkeypatch.setattr(vias_ppo.Args, "critic_gamma", 0.98)  # as if the default had moved
+    monkeypatch.setattr(vias_ppo.Args, "invalid_feedback", "skip")
+    new = run_settings("grab", "vias", 0, Args(critic_gamma=0.98, invalid_feedback="skip"))
+    assert new["critic_gamma"] == 0.98 and new["invalid_feedback"] == "skip"
+    old = run_settings("grab", "vias", 0, Args(critic_gamma=0.9, invalid_feedback="fallback"))
+    assert "critic_gamma" not in old and "invalid_feedback" not in old
+    assert SETTINGS_BEFORE_OPTION == {"reward": "dense", "norm_reward": True, "f_map": "affine", "critic_gamma": 0.9,
+                                      "invalid_feedback": "fallback"}
+
+
+def test_a_run_folder_held_by_another_process_is_not_trained_again(tmp_path):
+    """Two vias-fig2 on one --out would train the same unfinished run at once; the second is refused
+    while the first holds the run's lock, and the run is usable again once it is released."""
+    import pytest
+
+    from vias.training.fig2 import Args, run_lock, run_one, run_path
+
+    a = Args(tasks=("put",), agents=("ppo",), seeds=1, out=str(tmp_path))
+    _fake_run(tmp_path, "put", "ppo", [0.0] * 3, args=a)
+    with run_lock(run_path(tmp_path, "put", "ppo", 0)):  # another fd: flock conflicts even within one process
+        with pytest.raises(RuntimeError, match="being trained by another process"):
+            run_one("put", "ppo", 0, a)
+    assert run_one("put", "ppo", 0, a)["skipped"] is True
+
+
 def _fake_run(out, task, agent, success_rates, episodes=10, seed=0, args=None):
     """A finished run with known curves, recorded with the settings ``args`` (default: Args()) give."""
     from vias.training.fig2 import Args, run_settings

@@ -4,7 +4,8 @@
 
 Each (task, agent, seed) run trains in its own process and writes ``<out>/<task>_<agent>_seed<k>/``
 (``train_curve.csv`` with the learning curve, ``result.json`` when complete). A rerun skips completed
-runs, so the command is resumable. At the end the curves are aggregated into
+runs, so the command is resumable; a run folder is locked while it trains, so a second invocation on
+the same ``--out`` is refused that run instead of training it twice at once. At the end the curves are aggregated into
 
 - ``fig2.csv``: mean and std over seeds of the mean accumulated episode reward at each grid point;
 - ``fig2.png``: the two panels with mean +- std bands, and (train curve) a row of training-success panels;
@@ -27,6 +28,7 @@ import csv
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -82,26 +84,26 @@ class Args:
     """VIAS: shape with an unparsed answer's fallback 0 (the issue's rule), or skip that state"""
 
 
+# Options added after the first runs, with the value every run made before the option existed had.
+# Such an option enters a run's settings only when it differs from this value, so the earlier runs
+# stay reusable. These are fixed values, not the options' current defaults: if a default ever
+# changes, a new run at the new default still records it, and is never matched with an old run.
+SETTINGS_BEFORE_OPTION = {"reward": "dense", "norm_reward": True, "f_map": "affine", "critic_gamma": 0.9, "invalid_feedback": "fallback"}
+
+
 def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
     """Everything that determines one run's result; a completed run is reused only if these match."""
     common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
                   n_envs=a.n_envs, gae_lambda=a.gae_lambda)
-    # options added later enter the settings only when not at their default, so earlier runs stay reusable
-    if a.reward != VArgs.reward:
-        common["reward"] = a.reward
-    if a.norm_reward != VArgs.norm_reward:
-        common["norm_reward"] = a.norm_reward
+    later = ("reward", "norm_reward") + (("f_map", "critic_gamma", "invalid_feedback") if agent == "vias" else ())
     if agent == "vias":
         common |= dict(critic=a.critic, critic_seed=seed, every_m=a.every_m, beta0=a.beta0, beta_decay_fraction=a.beta_decay_fraction,
                        shape_gae=a.shape_gae)
-        if a.f_map != "affine":  # runs made before the option existed used the affine map
-            common["f_map"] = a.f_map
-        if a.f_map == "fixed":
-            common["f_scale"] = a.f_scale
-        if a.critic_gamma != VArgs.critic_gamma:
-            common["critic_gamma"] = a.critic_gamma
-        if a.invalid_feedback != VArgs.invalid_feedback:
-            common["invalid_feedback"] = a.invalid_feedback
+    for name in later:
+        if getattr(a, name) != SETTINGS_BEFORE_OPTION[name]:
+            common[name] = getattr(a, name)
+    if agent == "vias" and a.f_map == "fixed":
+        common["f_scale"] = a.f_scale
     return common
 
 
@@ -125,6 +127,35 @@ def run_one(task: str, agent: str, seed: int, a: Args) -> dict:
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     run_dir = run_path(Path(a.out), task, agent, seed)
+    with run_lock(run_dir):
+        return _run_one_locked(run_dir, task, agent, seed, a)
+
+
+@contextmanager
+def run_lock(run_dir: Path):
+    """Hold ``run_dir`` for one process: a second ``vias-fig2`` on the same ``--out`` (other
+    settings, or the same command twice) would train the same unfinished run at the same time and
+    leave curves, critic log and ONNX file from one and result.json from the other. The lock is
+    the kernel's (flock), so a killed process never leaves it held."""
+    import fcntl
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / LOCK_NAME, "a") as fd:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"{run_dir} is being trained by another process (it holds {run_dir / LOCK_NAME}); "
+                               "wait for it, or use another --out") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+
+
+LOCK_NAME = ".fig2.lock"
+
+
+def _run_one_locked(run_dir: Path, task: str, agent: str, seed: int, a: Args) -> dict:
     done = run_dir / "result.json"
     settings = run_settings(task, agent, seed, a)
     if (old := finished(done)) is not None:
