@@ -21,6 +21,9 @@ SETTINGS = settings(max_examples=200, deadline=None, derandomize=True)
     # a dash that separates, trailing dots, names and ordinals with digits in them
     ("0.7...", 0.7), ("0.7\u2014the robot is next to the block", 0.7), ("0.7-ish", 0.7), ("0.7 (the 2nd best)", 0.7),
     ("s1: 0.5", 0.5), ("v_1 = 0.7", 0.7), ("GPT-4 says 0.7", 0.7), ("V=0.5", 0.5),
+    # the few-shot examples' own form: a value, then a remark in parentheses (it used to be "ambiguous")
+    ("0.73  (3 steps from the goal)", 0.73), ("Value: 0.66 (4 steps from the goal).", 0.66), ("0.5 (about 7 steps) ", 0.5),
+    ("(0.5)", 0.5),  # a remark with nothing before it is the answer itself, read whole as before
 ])
 def test_valid_values(text, value):
     p = parse_value(text)
@@ -41,6 +44,10 @@ def test_valid_values(text, value):
     ("\uff0d0.3", "not a plain number"),
     # percentages however they are written
     ("0.5\u00a0%", "percentage"), ("0.5\uff05", "percentage"), ("0.5 percent", "percentage"), ("0.5 per cent", "percentage"),
+    ("0.5 pct", "percentage"), ("0.5 per-cent", "percentage"), ("50 (pct)", "out of range"),
+    # a remark is only set aside after a number: alone, or with more text after it, the answer is read whole
+    ("0.3 (maybe 0.6) or 0.4", "ambiguous"), ("0.5x (3 steps)", "not a plain number"),
+    ("1.5 (3 steps)", "out of range"),
 ])
 def test_invalid_values(text, reason):
     p = parse_value(text)
@@ -57,6 +64,11 @@ def test_batch_examples():
     text = "Here are my estimates:\n**Item 2:** 0.5\n1) 0.25\n- 3. 0.75\nDone."
     assert [p.value for p in parse_batch(text, 3)] == [0.25, 0.5, 0.75]
     assert parse_batch("0.6", 1)[0].value == 0.6  # a bare number answers a single item
+    # ... also when it starts with a dash or bracket: without a line numbered 1 it is no item line
+    # (it used to be "wrong item count", which is not cached, so re-asked and re-paid on every call)
+    assert parse_batch("0 - the robot is far from the goal", 1)[0].value == 0.0
+    assert parse_batch("1: 0.73  (3 steps from the goal)\n2: 0.5 (4 steps)", 2)[0].value == 0.73
+    assert not parse_batch("1: far from the goal", 1)[0].ok  # numbered 1 with no value: no guess
     one_bad = parse_batch("1: 0.2\n2: lots", 2)
     assert one_bad[0].value == 0.2 and not one_bad[1].ok and "non-numeric" in one_bad[1].reason
 

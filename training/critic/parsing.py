@@ -27,7 +27,7 @@ _WORD = re.compile(rf"(?:[\w.]|[{_SIGNS}](?=[0-9.]))+")
 _PLAIN_NUMBER = re.compile(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?", re.ASCII)
 _ORDINAL = re.compile(r"[0-9]+(?:st|nd|rd|th)", re.ASCII | re.IGNORECASE)
 _DIGIT = re.compile(r"[0-9]")
-_PERCENT = ("%", "percent", "per cent")
+_PERCENT = ("%", "percent", "per cent", "per-cent", "pct")
 # parse_choice's "leading number wins": an integer at the start, not the front of "2.5" or "2x"
 _LEADING_INT = re.compile(r"([0-9]+)(?!\w|\.[0-9])")
 
@@ -80,10 +80,20 @@ class ParsedValue:
         return self.value is not None
 
 
+# "0.66  (4 steps from the goal)": the few-shot examples write each value followed by a remark in
+# parentheses, so an answer may copy that form. A value with a remark after it is read from the
+# part before the remark; the remark's numbers are not candidates. Only a remark at the end, after
+# a number: "(0.5)" alone, or "0.3 (maybe 0.6) 0.4", is read whole as before.
+_REMARK = re.compile(r"^(?P<head>.*?\S)\s*\([^()]*\)[\s.]*$", re.DOTALL)
+
+
 def parse_value(text: str | None) -> ParsedValue:
     """One value in [0, 1] from free text, or invalid."""
     if text is None:
         return ParsedValue(None, "no answer", "")
+    if (m := _REMARK.match(text)) and _numbers(m["head"])[0]:
+        head = parse_value(m["head"])
+        return ParsedValue(head.value, head.reason, text)
     numbers, bad = _numbers(text)
     if bad is not None:
         return ParsedValue(None, f"not a plain number: {bad!r}", text)
@@ -109,7 +119,8 @@ def parse_batch(text: str | None, n_items: int) -> list[ParsedValue]:
     The indices must be exactly 1..n_items, each once; otherwise the whole answer is rejected
     (every item invalid, reason "wrong item count"), since a missing or duplicated line means the
     remaining lines can not be trusted to be aligned with the items. A single-item request may
-    also be answered with a bare number.
+    also be answered with a bare number: with no line numbered 1, the whole answer is read as one
+    value ("0 - the robot is far from the goal" is 0, not a line numbered 0).
     """
     if n_items < 1:
         raise ValueError("n_items must be >= 1")
@@ -119,7 +130,7 @@ def parse_batch(text: str | None, n_items: int) -> list[ParsedValue]:
         m = _INDEX_LINE.match(line.replace("*", "").replace("`", ""))
         if m:
             indexed.setdefault(int(m.group(1)), []).append(m.group(2))
-    if n_items == 1 and not indexed:
+    if n_items == 1 and 1 not in indexed:
         return [parse_value(text)]
     found = sorted(i for i, rest in indexed.items() for _ in rest)
     if found != list(range(1, n_items + 1)):
