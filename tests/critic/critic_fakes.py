@@ -44,6 +44,7 @@ class Reply:
     tokens_in: int = 100
     tokens_out: int = 10
     raw_body: bytes | None = None  # sent verbatim instead of a protocol response (malformed replies)
+    cut_off: bool = False  # the answer stopped at the token limit (finish/stop reason of each protocol)
 
 
 @dataclass
@@ -145,23 +146,24 @@ class FakeLLMServer:
         if reply.status != 200:
             return reply.status, reply.headers, _error(proto, reply.status)
         text = self.perfect_answer(user) if reply.text is None else reply.text
-        return 200, reply.headers, _success(proto, body, text, reply.tokens_in, reply.tokens_out)
+        return 200, reply.headers, _success(proto, body, text, reply.tokens_in, reply.tokens_out, reply.cut_off)
 
     def close(self) -> None:
         self.httpd.shutdown()
         self.httpd.server_close()
 
 
-def _success(proto: str, body: dict, text: str, t_in: int, t_out: int) -> dict:
+def _success(proto: str, body: dict, text: str, t_in: int, t_out: int, cut_off: bool = False) -> dict:
     if proto == "openai":
         return {"id": "chatcmpl-test", "object": "chat.completion", "created": 0, "model": body["model"],
-                "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
+                "choices": [{"index": 0, "message": {"role": "assistant", "content": text},
+                             "finish_reason": "length" if cut_off else "stop"}],
                 "usage": {"prompt_tokens": t_in, "completion_tokens": t_out, "total_tokens": t_in + t_out}}
     if proto == "anthropic":
         return {"id": "msg_test", "type": "message", "role": "assistant", "model": body["model"],
-                "content": [{"type": "text", "text": text}], "stop_reason": "end_turn", "stop_sequence": None,
+                "content": [{"type": "text", "text": text}], "stop_reason": "max_tokens" if cut_off else "end_turn", "stop_sequence": None,
                 "usage": {"input_tokens": t_in, "output_tokens": t_out}}
-    return {"candidates": [{"content": {"role": "model", "parts": [{"text": text}]}, "finishReason": "STOP"}],
+    return {"candidates": [{"content": {"role": "model", "parts": [{"text": text}]}, "finishReason": "MAX_TOKENS" if cut_off else "STOP"}],
             "usageMetadata": {"promptTokenCount": t_in, "candidatesTokenCount": t_out,
                               "totalTokenCount": t_in + t_out}}
 

@@ -87,6 +87,7 @@ def test_an_anthropic_model_that_refuses_temperature_is_asked_again_without_it(s
     assert critic.evaluate(items[:1]).provenance[0].parsed
     assert critic.evaluate(items[1:2]).provenance[0].parsed
     assert [r.body.get("temperature") for r in server.requests] == [0, None, None]  # refused once, then never sent
+    assert critic.stats()["backend_calls"] == 3  # the refused request counts (it was 2)
     assert any("refuses a temperature" in r.getMessage() for r in caplog.records)
 
 
@@ -261,6 +262,33 @@ def test_a_gemini_answer_cut_off_before_any_text_is_a_failed_request_not_cached(
     assert not prov.parsed and "cut off" in prov.reason
     assert critic.cache.count() == 0  # asked again next time, not stored as a non-numeric answer
     assert (critic.stats()["tokens_in"], critic.stats()["tokens_out"]) == (100, 36)  # billed all the same
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_an_answer_cut_off_within_its_text_is_a_failed_request_not_a_value(provider, server, domain, tmp_path):
+    """A cut-off "1: 0" (of "1: 0.65") parsed as 0 and was cached; it is no answer: the request fails,
+    its tokens are counted, nothing is cached, and the next call asks again."""
+    server.script = [Reply(text="1: 0", cut_off=True, tokens_in=100, tokens_out=24 + 12)]
+    critic = critic_for(provider, server, domain, cache_path=tmp_path / "c.sqlite")
+    item = domain.items(CriticMode.V)[4]
+    prov = critic.evaluate([item]).provenance[0]
+    assert not prov.parsed and prov.raw_answer is None and "cut off at the token limit" in prov.reason
+    s = critic.stats()
+    assert (s["failed_requests"], s["tokens_in"], s["tokens_out"]) == (1, 100, 36) and critic.cache.count() == 0
+    again = critic.evaluate([item]).provenance[0]  # the default reply: a whole answer
+    assert again.parsed and server.hits == 2
+
+
+@pytest.mark.parametrize("provider, variable", [("anthropic", "ANTHROPIC_BASE_URL"), ("gemini", "GOOGLE_GEMINI_BASE_URL"),
+                                                ("openai", "OPENAI_BASE_URL")])
+def test_an_endpoint_set_in_the_sdks_environment_variable_is_its_own_backend(provider, variable, server, domain, monkeypatch):
+    """The SDKs read these variables themselves; an endpoint set that way is cached apart from the
+    vendor's API and priced as unknown, as with base_url (only OpenAI's was seen before)."""
+    monkeypatch.setenv(variable, server.base_url(provider))
+    critic = make_critic(f"{provider}:{MODELS[provider]}", domain, CriticMode.V, **FAST)
+    assert critic.evaluate(domain.items(CriticMode.V)[:1]).provenance[0].parsed and server.hits == 1
+    assert critic.answerer.cache_backend == f"{provider}@{server.base_url(provider).rstrip('/')}"
+    assert critic.stats()["cost_known"] == 0.0
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)

@@ -21,7 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vias.training.critic.accounting import CriticStats
-from vias.training.critic.backends import BackendConfigError, ChatBackend, RequestFailed
+from vias.training.critic.backends import BackendConfigError, ChatBackend, Completion, RequestFailed
 from vias.training.critic.base import (
     FALLBACK_VALUE,
     ConfusableDomain,
@@ -138,10 +138,18 @@ class LLMAnswerer:
         def on_attempt(k: int) -> None:
             self.stats.add(backend_calls=1, retries=1 if k else 0)
 
+        def attempt() -> Completion:
+            try:
+                c = self.backend.complete(system, user, max_tokens=max_tokens)
+            except Exception as exc:
+                self.stats.add(backend_calls=getattr(exc, "extra_calls", 0))  # e.g. a refused request resent
+                raise
+            self.stats.add(backend_calls=c.extra_calls)
+            return c
+
         t0 = time.perf_counter()
         try:
-            c = call_with_retries(lambda: self.backend.complete(system, user, max_tokens=max_tokens),
-                                  self.policy, rng, on_attempt=on_attempt)
+            c = call_with_retries(attempt, self.policy, rng, on_attempt=on_attempt)
         except (RetriesExhausted, RequestFailed) as exc:
             dt = time.perf_counter() - t0
             self.stats.add(failed_requests=1, latency_s=dt, tokens_in=getattr(exc, "tokens_in", 0),

@@ -72,7 +72,7 @@ def _llm_setup(spec: str, overrides: dict[str, Any]):
     price = overrides.get("price_per_mtok_usd")
     if price is None:
         # A custom endpoint (local vLLM, Ollama...) costs nothing per token as far as we can tell.
-        custom = options.base_url or (provider == "openai" and os.environ.get("OPENAI_BASE_URL"))
+        custom = getattr(backend, "endpoint", None)  # base_url, or the SDK's own environment variable
         price = None if custom else price_for(model)
     stats = CriticStats(backend=spec, price_per_mtok_usd=None if price is None else tuple(price))
     return backend, policy, stats

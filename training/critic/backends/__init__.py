@@ -43,6 +43,14 @@ class Completion:
     text: str
     tokens_in: int = 0
     tokens_out: int = 0
+    extra_calls: int = 0  # HTTP requests beyond the one this attempt stands for (a resend), for the stats
+
+
+def cut_off(text: str, limit: int, tokens_in: int, tokens_out: int) -> RequestFailed:
+    """The failure for an answer the backend stopped at the token limit: a cut-off "1: 0" of "1: 0.65"
+    would parse as 0, and a cut-off answer is no answer, never cached or used as feedback."""
+    shown = text if len(text) <= 40 else text[:40] + "..."
+    return RequestFailed(f"the answer was cut off at the token limit ({limit}) after {shown!r}", tokens_in, tokens_out)
 
 
 class ChatBackend(Protocol):

@@ -11,7 +11,9 @@ only the cache makes repeats identical.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import os
 
 from vias.training.critic.backends import (
     BackendOptions,
@@ -19,6 +21,7 @@ from vias.training.critic.backends import (
     RequestFailed,
     TransientError,
     classify_status,
+    cut_off,
     require_package,
     resolve_key,
 )
@@ -34,7 +37,8 @@ class AnthropicBackend:
         anthropic = require_package(spec, "anthropic", "anthropic")
         self._anthropic = anthropic
         self.model = model
-        self.endpoint = options.base_url or None  # None: the vendor's own API
+        # the SDK itself also reads ANTHROPIC_BASE_URL: an endpoint set that way is another backend too
+        self.endpoint = options.base_url or os.environ.get("ANTHROPIC_BASE_URL") or None  # None: the vendor's own API
         api_key = resolve_key(spec, options.api_key, ("ANTHROPIC_API_KEY",))
         kwargs = {"base_url": options.base_url} if options.base_url else {}
         self._client = anthropic.Anthropic(api_key=api_key, timeout=options.timeout_s, max_retries=0, **kwargs)
@@ -50,7 +54,12 @@ class AnthropicBackend:
             self.sends_temperature = False
             log.warning("critic anthropic:%s refuses a temperature (%s); sending no sampling parameter from now on, "
                         "so answers use the model's default sampling", self.model, exc)
-            return self._complete(system, user, max_tokens, False)
+            try:
+                c = self._complete(system, user, max_tokens, False)
+            except (RequestFailed, TransientError) as again:
+                again.extra_calls = 1  # the refused request was sent too
+                raise
+            return dataclasses.replace(c, extra_calls=1)
 
     def _complete(self, system: str, user: str, max_tokens: int, temperature_zero: bool) -> Completion:
         anthropic = self._anthropic
@@ -71,6 +80,9 @@ class AnthropicBackend:
         try:
             text = "".join(getattr(block, "text", "") or "" for block in (r.content or []))
             u = r.usage
-            return Completion(text, int(u.input_tokens or 0), int(u.output_tokens or 0))
+            tokens = int(u.input_tokens or 0), int(u.output_tokens or 0)
         except (AttributeError, KeyError, TypeError, ValueError) as exc:
             raise RequestFailed(f"malformed message: {type(exc).__name__}: {exc}") from exc
+        if getattr(r, "stop_reason", None) == "max_tokens":
+            raise cut_off(text, max_tokens, *tokens)
+        return Completion(text, *tokens)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 from vias.training.critic.backends import (
     BackendOptions,
     Completion,
     RequestFailed,
     TransientError,
     classify_status,
+    cut_off,
     require_package,
     resolve_key,
 )
@@ -23,7 +26,8 @@ class GeminiBackend:
         self._errors = errors
         self._types = types
         self.model = model
-        self.endpoint = options.base_url or None  # None: the vendor's own API
+        # the SDK itself also reads GOOGLE_GEMINI_BASE_URL: an endpoint set that way is another backend too
+        self.endpoint = options.base_url or os.environ.get("GOOGLE_GEMINI_BASE_URL") or None  # None: the vendor's own API
         api_key = resolve_key(spec, options.api_key, ("GEMINI_API_KEY", "GOOGLE_API_KEY"))
         http_options = types.HttpOptions(
             base_url=options.base_url,
@@ -61,10 +65,10 @@ class GeminiBackend:
             tokens_out = (int(getattr(u, "candidates_token_count", 0) or 0) + int(getattr(u, "thoughts_token_count", 0) or 0)) if u else 0
         except (AttributeError, TypeError, ValueError) as exc:
             raise RequestFailed(f"malformed generateContent response: {type(exc).__name__}: {exc}") from exc
-        if not text.strip() and _finish_reason(r) == "MAX_TOKENS":
-            # cut off before any answer (e.g. spent on thinking): not an answer to cache as "non-numeric"
-            raise RequestFailed(f"the answer was cut off at max_output_tokens={max_tokens + extra} before any text",
-                                tokens_in, tokens_out)  # billed all the same
+        if _finish_reason(r) == "MAX_TOKENS":
+            # cut off, before any text (e.g. spent on thinking) or within the answer: billed all the
+            # same, but no answer to cache as "non-numeric" or parse in part
+            raise cut_off(text, max_tokens + extra, tokens_in, tokens_out)
         return Completion(text, tokens_in, tokens_out)
 
 

@@ -10,6 +10,7 @@ from vias.training.critic.backends import (
     RequestFailed,
     TransientError,
     classify_status,
+    cut_off,
     require_package,
     resolve_key,
 )
@@ -56,9 +57,13 @@ class OpenAIBackend:
             raise RequestFailed(f"{type(exc).__name__}: {exc}") from exc
         try:
             text = (r.choices[0].message.content or "") if r.choices else ""
-            return Completion(text, *_usage(r))
+            finish = getattr(r.choices[0], "finish_reason", None) if r.choices else None
+            tokens = _usage(r)
         except (AttributeError, IndexError, KeyError, TypeError, ValueError) as exc:
             raise RequestFailed(f"malformed chat completion: {type(exc).__name__}: {exc}") from exc
+        if finish == "length":
+            raise cut_off(text, max_tokens, *tokens)
+        return Completion(text, *tokens)
 
 
 def _usage(r) -> tuple[int, int]:
