@@ -196,3 +196,7 @@ def test_every_logged_value_names_a_recoverable_prompt(domain, tmp_path):
     entry["user"] = entry["user"].replace("cell", "celI")
     (tmp_path / "run" / "critic_prompts.jsonl").write_text("\n".join([lines[0], json.dumps(entry), *lines[2:]]) + "\n")
     assert entry["prompt_sha256"] not in read_prompts(tmp_path / "run") and len(read_prompts(tmp_path / "run")) == 20
+    damaged = sum(1 for r in recs if r.get("prompt_sha256") == entry["prompt_sha256"])
+    assert audit_path(tmp_path / "run").n_with_prompt == 41 - damaged  # the audit counts what comes back, not hashes
+    (tmp_path / "run" / "critic_prompts.jsonl").unlink()
+    assert audit_path(tmp_path / "run").n_with_prompt == 0  # it said 41 with the sidecar gone

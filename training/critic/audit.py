@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from vias.training.critic.accounting import estimate_cost_usd, price_for
-from vias.training.critic.log import read_critic_log
+from vias.training.critic.log import read_critic_log, read_prompts
 
 N_BINS = 10
 
@@ -75,7 +75,7 @@ class AuditReport:
     bins: list[CalibrationBin] = field(default_factory=list)
     per_backend: dict[str, dict[str, float]] = field(default_factory=dict)
     total_cost_usd: float = 0.0
-    n_with_prompt: int = 0  # records that name their prompt (prompt_sha256; texts in critic_prompts*.jsonl)
+    n_with_prompt: int = 0  # records whose prompt text is recovered from critic_prompts*.jsonl, hash checked
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -93,7 +93,9 @@ def _bin_of(f: np.ndarray) -> np.ndarray:
     return np.clip(np.floor(np.asarray(f, dtype=float) * N_BINS + 1e-6).astype(int), 0, N_BINS - 1)
 
 
-def audit_records(records: list[dict[str, Any]]) -> AuditReport:
+def audit_records(records: list[dict[str, Any]], prompts: dict[str, str] | None = None) -> AuditReport:
+    """``prompts``: the recovered prompt texts (:func:`read_prompts`); a record counts as having a
+    recoverable prompt only if its ``prompt_sha256`` is among them (None: none is recoverable)."""
     if not records:
         raise ValueError("the critic log has no records")
     f = np.array([float(r["f"]) for r in records])
@@ -139,12 +141,12 @@ def audit_records(records: list[dict[str, Any]]) -> AuditReport:
         parsed_fraction=float(np.mean([bool(r.get("parsed", True)) for r in records])),
         cache_hit_fraction=float(np.mean([bool(r.get("cache_hit", False)) for r in records])),
         bins=bins, per_backend={k: dict(v) for k, v in per_backend.items()}, total_cost_usd=total,
-        n_with_prompt=sum(1 for r in records if r.get("prompt_sha256")),
+        n_with_prompt=sum(1 for r in records if r.get("prompt_sha256") and r["prompt_sha256"] in (prompts or {})),
     )
 
 
 def audit_path(path: str | os.PathLike) -> AuditReport:
-    return audit_records(read_critic_log(path))
+    return audit_records(read_critic_log(path), read_prompts(path))
 
 
 def _fmt(x: float, spec: str = ".3f") -> str:

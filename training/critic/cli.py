@@ -47,10 +47,10 @@ def _cmd_cache(args: argparse.Namespace) -> int:
 
 def _cmd_audit(args: argparse.Namespace) -> int:
     from vias.training.critic.audit import audit_records, format_report, plot_calibration
-    from vias.training.critic.log import read_critic_log
+    from vias.training.critic.log import read_critic_log, read_prompts
 
     records = read_critic_log(args.path)
-    report = audit_records(records)
+    report = audit_records(records, read_prompts(args.path))
     print(format_report(report))
     if args.plot:
         plot_calibration(report, records, args.plot)
