@@ -300,7 +300,10 @@ def test_schema_v1_file_is_migrated_and_checked(tmp_path):
 
 
 @pytest.mark.parametrize("field, value, match", [("value", 1.5, r"\[0, 1\]"), ("value", None, "parsed"),
-                                                 ("tokens_in", -1, "negative")])
+                                                 ("tokens_in", -1, "negative"),
+                                                 # wrong types: a raw TypeError / ValueError without file and line before
+                                                 ("tokens_in", "5", "whole number"), ("created_unix", "x", "finite number"),
+                                                 ("prompt", 5, "must be text"), ("parsed", "yes", "true or false")])
 def test_import_rejects_rows_that_are_not_valid_answers(tmp_path, capsys, field, value, match):
     dump = tmp_path / "dump.jsonl"
     with CriticCache(tmp_path / "a.sqlite") as cache:

@@ -116,7 +116,19 @@ CHOICE_SUFFIX = "+choose"
 
 def check_row(row: CacheRow, where: str) -> None:
     """A row that can be trusted as an answer: value in [0, 1] exactly when parsed (a chooser's row: a
-    non-negative whole action index), sane counts."""
+    non-negative whole action index), sane counts, and each field of its type (an imported row can
+    say anything: ``"tokens_in": "5"`` was a TypeError deep in the check, not a line of the file)."""
+    for name in ("backend", "model", "template_version", "prompt_sha256", "prompt", "raw_answer", "reason"):
+        if not isinstance(getattr(row, name), str):
+            raise CacheError(f"{where}: {name} must be text, got {getattr(row, name)!r}")
+    for name in ("tokens_in", "tokens_out"):
+        if not isinstance(getattr(row, name), int) or isinstance(getattr(row, name), bool):
+            raise CacheError(f"{where}: {name} must be a whole number, got {getattr(row, name)!r}")
+    if (not isinstance(row.created_unix, (int, float)) or isinstance(row.created_unix, bool)
+            or not math.isfinite(row.created_unix)):
+        raise CacheError(f"{where}: created_unix must be a finite number, got {row.created_unix!r}")
+    if not isinstance(row.parsed, bool):
+        raise CacheError(f"{where}: parsed must be true or false, got {row.parsed!r}")
     if row.parsed != (row.value is not None):
         raise CacheError(f"{where}: row is marked parsed={row.parsed} but has value {row.value!r}")
     if row.value is not None:
@@ -397,9 +409,9 @@ class CriticCache:
                     row = CacheRow(**{k: d[k] for k in _COLUMNS})
                 except (json.JSONDecodeError, KeyError, TypeError) as exc:
                     raise CacheError(f"{in_path}:{lineno}: not a critic cache row ({exc})") from exc
+                check_row(row, f"{in_path}:{lineno}")  # types first: the hash below needs a text prompt
                 if row.prompt_sha256 != prompt_sha256(row.prompt):
                     raise CacheError(f"{in_path}:{lineno}: prompt_sha256 does not match the prompt")
-                check_row(row, f"{in_path}:{lineno}")
                 rows.append(row)
         before = self.count()
         with self._lock, self._writing():
