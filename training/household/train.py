@@ -22,7 +22,9 @@ stores (o, a, r, o', f) and the loss is
     mean((y - Q(o, a))^2) + beta_t * mean_{f known}((f - Q(o, a))^2),   y = r + gamma * max_a' Q_target(o', a')
 
 the least-squares form of the paper's update Q <- Q + alpha * TD + beta * (f - Q), with beta_t
-decaying (``beta_schedule``). The critic is asked during learning only where the answer is used
+decaying (``beta_schedule``). Each term is a mean (TD over the batch, shaping over the items with
+f), so per labelled item the shaping weighs beta_t / p against its TD term, p the fraction of the
+batch with f (about 2 beta_t at M = 2); the README says so, and every committed run was made so. The critic is asked during learning only where the answer is used
 (``queries_critic``): every M steps for the AS agents and R Shaping, only inside its window for Q
 Shaping, never for VI-only.
 
@@ -344,7 +346,8 @@ def pretrain_q(q_net, optimizer, tokens: np.ndarray, actions: np.ndarray, f: np.
 
 
 def as_loss(q_sa: torch.Tensor, f: torch.Tensor, beta: float) -> torch.Tensor:
-    """beta * mean over items with a critic value of (f - Q)^2 (0 when none has one)."""
+    """beta * mean over items with a critic value of (f - Q)^2 (0 when none has one). Against the TD
+    mean over the whole batch, one labelled item weighs beta * batch / labelled (module docstring)."""
     has_f = ~torch.isnan(f)
     if beta == 0.0 or not bool(has_f.any()):
         return q_sa.new_zeros(())
