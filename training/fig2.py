@@ -371,7 +371,8 @@ def aggregate(a: Args) -> str:
         ax.set_xlabel("environment steps")
         ax.set_ylabel("mean accumulated episode reward")
         ax.grid(alpha=0.3)
-        ax.legend()
+        if curves:  # a task with no complete seed has nothing to label
+            ax.legend()
         k = a.smooth_points
         if "ppo" in curves:
             steps_p, ys_p = curves["ppo"]
@@ -400,7 +401,8 @@ def aggregate(a: Args) -> str:
             ax.set_ylabel(f"success rate ({a.smooth_points}-point moving average)")
             ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
-            ax.legend()
+            if s_curves:
+                ax.legend()
     if a.curve == "train":
         lines.append(f"\nTraining success: the fraction of the training episodes finished in each rollout that succeeded (the stochastic "
                      f"policy), seed-mean, {a.smooth_points}-point trailing moving average; episodes summed over seeds.\n")
