@@ -423,3 +423,29 @@ def test_a_custom_endpoint_does_not_share_cache_rows_with_the_vendor_api(domain,
     with CriticCache(path) as cache:
         backends = {r.backend for r in cache.iter_rows()}
     assert backends == {f"openai@{local.base_url('openai')}", f"openai@{other.base_url('openai')}"}
+
+
+def test_two_processes_asking_one_prompt_at_once_both_use_the_answer_stored_first(server, domain, tmp_path):
+    """Two critics on one cache file (two training processes) that both missed the cache for a prompt
+    both ask; the row stored first is kept, and the second critic uses that answer too, so the
+    runs agree with each other and with any later run from the cache (the last writer used to
+    overwrite the row while the first run had used its own answer)."""
+    path = tmp_path / "shared.sqlite"
+    item = domain.items(CriticMode.V)[2]
+    server.script = [Reply(text="1: 0.2"), Reply(text="1: 0.8")]
+    first = critic_for("openai", server, domain, cache_path=path)
+    second = critic_for("openai", server, domain, cache_path=path)
+    real_get = second.cache.get_many
+    calls = []
+
+    def missed_once(*a, **kw):  # the second process looked before the first had stored its answer
+        calls.append(1)
+        return {} if len(calls) == 1 else real_get(*a, **kw)
+
+    second.cache.get_many = missed_once
+    assert first.evaluate([item]).values[0] == pytest.approx(0.2)
+    res = second.evaluate([item])
+    assert server.hits == 2 and res.values[0] == pytest.approx(0.2)  # both paid; one answer is used
+    assert res.provenance[0].raw_answer.strip().endswith("0.2")
+    third = critic_for("openai", server, domain, cache_path=path)
+    assert third.evaluate([item]).values[0] == pytest.approx(0.2) and server.hits == 2

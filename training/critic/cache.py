@@ -299,7 +299,7 @@ class CriticCache:
                         out[row.prompt] = row
         return out
 
-    def _insert(self, verb: str, row: CacheRow) -> None:
+    def _insert(self, verb: str, row: CacheRow) -> bool:
         """Write one row inside the caller's transaction, its system part stored once (caller holds
         the lock). A system part is remembered only once its transaction commits (see _writing)."""
         stored, system = _stored(row)
@@ -308,7 +308,7 @@ class CriticCache:
             if sha not in self._systems and sha not in self._pending:
                 self._conn.execute("INSERT OR IGNORE INTO prompt_systems VALUES (?, ?)", (sha, system))
                 self._pending[sha] = system
-        self._conn.execute(f"{verb} {_INSERT}", stored)
+        return self._conn.execute(f"{verb} {_INSERT}", stored).rowcount > 0  # False: OR IGNORE kept a stored row
 
     @contextmanager
     def _writing(self) -> Iterator[None]:
@@ -326,20 +326,23 @@ class CriticCache:
         self._systems.update(self._pending)
         self._pending = {}
 
-    def put_many(self, rows: Iterable[CacheRow]) -> int:
-        """Insert all rows in one transaction; on any error nothing is written."""
-        n = 0
+    def put_many(self, rows: Iterable[CacheRow]) -> list[str]:
+        """Insert all rows in one transaction; on any error nothing is written. A prompt that is
+        already stored keeps its row: the first answer stored wins, so two processes that asked the
+        same prompt at once end up using one answer (see :meth:`PromptCritic._collect`), and a rerun
+        from the cache gets that one. Returns the prompts whose row was already there."""
+        kept: list[str] = []
         with self._lock:
             try:
                 with self._writing():
                     for row in rows:
-                        self._insert("INSERT OR REPLACE", row)
-                        n += 1
+                        if not self._insert("INSERT OR IGNORE", row):
+                            kept.append(row.prompt)
             except sqlite3.DatabaseError as exc:
                 if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
                     raise CacheError(f"critic cache {self.where} stayed locked by another process: {exc}") from exc
                 raise self._corrupt(exc) from exc
-        return n
+        return kept
 
     def count(self) -> int:
         with self._lock:

@@ -316,8 +316,12 @@ class PromptCritic(_Accounted):
 
     def _collect(self, result: tuple[dict[str, Provenance], list[CacheRow]], fresh: dict[str, Provenance]) -> None:
         provs, rows = result
-        if rows:
-            self.cache.put_many(rows)
+        if rows and (kept := self.cache.put_many(rows)):
+            # another process sharing the cache file stored an answer to these prompts first (both
+            # asked at once): use the stored answer, as every later run from this cache will
+            stored = self.cache.get_many(self.answerer.cache_backend, self.answerer.cache_model, TEMPLATE_VERSION, kept)
+            for key, row in stored.items():
+                provs[key] = self._from_row(row, provs[key].prompt)
         fresh.update(provs)
 
 
@@ -367,8 +371,12 @@ class _ChooserBase(_Accounted):
             else:
                 pc = parse_choice(ans.text, len(candidates))
                 index, ok, reason = (pc.index, True, "") if pc.index is not None else (FALLBACK_INDEX, False, pc.reason)
-                self.cache.put_many([CacheRow.make(backend, model, version, key, ans.text,
-                                                   float(index) if ok else None, reason, ans.tokens_in, ans.tokens_out)])
+                if self.cache.put_many([CacheRow.make(backend, model, version, key, ans.text,
+                                                      float(index) if ok else None, reason, ans.tokens_in, ans.tokens_out)]):
+                    # stored first by another process asking at the same time: its answer is the one kept
+                    row = self.cache.get_many(backend, model, version, [key])[key]
+                    index = int(row.value) if row.parsed and row.value is not None else FALLBACK_INDEX
+                    ans, ok, reason = BatchAnswer(row.raw_answer, row.tokens_in, row.tokens_out, ans.latency_s), row.parsed, row.reason
             prov = Provenance(prompt, ans.text, float(index), ok, False, self.backend_name, self.model, version,
                               ans.latency_s, ans.tokens_in, ans.tokens_out, reason)
         self._stats.add(queries=1, cache_hits=int(prov.cache_hit), invalid=int(not prov.parsed))
