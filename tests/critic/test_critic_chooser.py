@@ -98,3 +98,15 @@ def test_a_chooser_cache_with_indices_above_1_verifies_exports_and_imports(domai
         cache.import_jsonl(dump)
     again, prov2 = make_action_chooser("sim-clean", domain, cache_path=dst).choose(CorridorState(3), [WEST, WEST, EAST])
     assert (again, prov2.cache_hit) == (2, True)
+
+
+def test_two_choosers_asking_at_once_both_take_the_choice_stored_first(server, domain, tmp_path):
+    """As for the critic: the choice stored first in a shared cache is the one both use."""
+    server.script = [Reply(text="2"), Reply(text="1")]
+    kw = dict(base_url=server.base_url("openai"), cache_path=tmp_path / "shared.sqlite", **FAST)
+    first, second = (make_action_chooser("openai:gpt-4o", domain, **kw) for _ in range(2))
+    real_get, calls = second.cache.get_many, []
+    second.cache.get_many = lambda *a, **k: {} if not calls.append(1) and len(calls) == 1 else real_get(*a, **k)
+    assert first.choose(CorridorState(2), [WEST, EAST])[0] == 1
+    index, prov = second.choose(CorridorState(2), [WEST, EAST])
+    assert server.hits == 2 and index == 1 and prov.parsed and prov.raw_answer == "2"
