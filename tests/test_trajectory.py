@@ -63,3 +63,35 @@ def test_degenerate_rest_state_from_a_long_training_run_is_handled():
     # whatever Ruckig made of it, the generator is usable again afterwards
     nxt = tg.step(q + 0.01)
     assert nxt.ok and np.all(np.isfinite(nxt.q))
+
+
+def test_targets_within_the_joint_limits_never_carry_a_setpoint_past_them():
+    """Ruckig's free build takes no position limits, so a stop from a moving state can overshoot a
+    limit if that state cannot brake before it. The controller never plans such a state: every
+    target is within the limits (IK clamps its solution, homing clamps its goal), Ruckig plans to
+    stop at it, and the shortest stop from a planned state is no longer than the planned one. This
+    pins that on the shipped profile's limits: from random starts at rest, targets at the limits
+    (half the time) or inside them, each held 1-39 ticks, so that joints run into a limit at speed
+    and are then sent elsewhere. No set-point may pass a limit by more than check_setpoint's
+    round-off tolerance."""
+    from vias.runtime.config import load_profile
+    from vias.runtime.controller import ArmController
+
+    c = ArmController(load_profile("ned_sim"))
+    tg, q_min, q_max = c.tg, c.kin.q_min, c.kin.q_max
+    rng = np.random.default_rng(0)
+    ticks, near_and_fast, at_a_limit = 0, 0, 0
+    for trial in range(300):
+        tg.reset(rng.uniform(q_min, q_max))
+        for _ in range(12):
+            target = np.where(rng.random(6) < 0.5, q_max, q_min) if rng.random() < 0.5 else rng.uniform(q_min, q_max)
+            for _ in range(int(rng.integers(1, 40))):
+                step = tg.step(target)
+                assert step.ok
+                assert np.all(step.q <= q_max + 1e-9) and np.all(step.q >= q_min - 1e-9), (trial, step.q - q_max, q_min - step.q)
+                margin = np.minimum(q_max - step.q, step.q - q_min)
+                ticks += 1
+                near_and_fast += bool(np.any((margin < 0.05) & (np.abs(step.qd) > 0.3)))
+                at_a_limit += bool(np.any(margin < 1e-6))
+    # the limits were met, and approached at speed, not avoided (measured: 68 and 42 of 72,320 ticks)
+    assert ticks > 50_000 and near_and_fast > 30 and at_a_limit > 20
