@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -297,3 +298,19 @@ def test_command_line_of_a_module_launch_is_a_runnable_command(monkeypatch):
     assert command_line().endswith("-m vias.training.ppo_ned --task put")
     monkeypatch.setattr(sys, "argv", ["/usr/bin/vias-train-ppo", "--seed", "1"])
     assert command_line() == "vias-train-ppo --seed 1"
+
+
+def test_a_training_without_out_writes_into_its_run_folder_not_over_a_shipped_policy(tmp_path):
+    """The default output used to be models/policies/<task>_<algo>.onnx: the README's bare
+    `vias-train-vias-ppo --task grab` replaced the Grab file the ned_sim demo runs."""
+    import hashlib
+
+    from vias.runtime.config import REPO_ROOT
+
+    shipped = sorted((REPO_ROOT / "models" / "policies").glob("*.onnx"))
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in shipped}
+    args = tiny(tmp_path, "run")
+    args.out = ""
+    res = train(args)
+    assert Path(res["onnx"]) == tmp_path / "run" / "grab_ppo.onnx" and Path(res["onnx"]).is_file()
+    assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in shipped} == before

@@ -2,7 +2,8 @@
 # Reproduce the shipped Ned policies in models/policies/ (same seeds and budgets as the shipped
 # files; each file's metadata records the command and the commit that produced it). Training is
 # deterministic per seed for one code version on one machine (the output path does not affect the
-# weights); another commit can give another network of about the same quality (README).
+# weights); another commit can give another network of about the same quality (README). The files
+# were trained when models/policies/ was the default output; it is named with --out now.
 #   VIAS-PPO (the ned_sim default; SIMULATED critic sim-noisy): grab_vias_ppo.onnx, put_vias_ppo.onnx
 #   plain PPO (profile ned_sim_ppo, the comparison):            grab_ppo.onnx, put_ppo.onnx
 # The VIAS Put starts its episodes where the VIAS Grab policy ends (--put-start after_policy_grab,
@@ -17,9 +18,9 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 # `wait` returns 0 whatever the jobs did: the VIAS Put would train from a Grab file that failed);
 # the trap stops the other job of the pair then, so no training is left writing behind a rerun
 trap 'kill $(jobs -p) 2>/dev/null || true' EXIT
-.venv/bin/vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 & a=$!
-.venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 & b=$!
+.venv/bin/vias-train-vias-ppo --task grab --total-timesteps 400000 --seed 0 --out models/policies/grab_vias_ppo.onnx & a=$!
+.venv/bin/vias-train-ppo --task grab --total-timesteps 400000 --seed 0 --out models/policies/grab_ppo.onnx & b=$!
 wait "$a"; wait "$b"
-.venv/bin/vias-train-vias-ppo --task put --total-timesteps 500000 --seed 0 --put-start after_policy_grab & a=$!
-.venv/bin/vias-train-ppo --task put --total-timesteps 300000 --seed 0 & b=$!
+.venv/bin/vias-train-vias-ppo --task put --total-timesteps 500000 --seed 0 --put-start after_policy_grab --out models/policies/put_vias_ppo.onnx & a=$!
+.venv/bin/vias-train-ppo --task put --total-timesteps 300000 --seed 0 --out models/policies/put_ppo.onnx & b=$!
 wait "$a"; wait "$b"

@@ -77,7 +77,8 @@ class Args:
     final_eval_episodes: int = 50
     """episodes for the exported file's success rate (seeds 10_000 + i)"""
     out: str = ""
-    """ONNX path; default models/policies/<task>_ppo.onnx (vias-train-vias-ppo: <task>_vias_ppo.onnx)"""
+    """ONNX path; default <run_dir>/<task>_ppo.onnx (vias-train-vias-ppo: <task>_vias_ppo.onnx). A shipped
+    file is replaced only when named here (e.g. models/policies/grab_vias_ppo.onnx, as tools/train_policies.sh does)"""
     run_dir: str = ""
     """where curves and the SB3 checkpoint go; default runs/train/<task>_ppo_seed<seed> (VIAS: <task>_vias_ppo_seed<seed>)"""
     export: bool = True
@@ -216,8 +217,8 @@ def command_line() -> str:
 
 
 CODE_PATHS = ("runtime", "training", "hw_profiles", "models", ":(exclude)models/policies", "pyproject.toml", "setup.py")
-"""What a trained network depends on. Not models/policies/: training writes its output there (and
-a Put trained from a Grab file records that file by hash)."""
+"""What a trained network depends on. Not models/policies/: the shipped files, which a training
+can be told to replace (and a Put trained from a Grab file records that file by hash)."""
 
 
 def code_version() -> str:
@@ -249,7 +250,9 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     seed_everything(args.seed)
     version = code_version()  # the code as training starts (HEAD may move during a long run)
     run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_{algo_name}_seed{args.seed}")
-    out = Path(args.out or REPO_ROOT / "models" / "policies" / f"{args.task}_{algo_name}.onnx")
+    # into the run folder unless named: a bare training command must not replace a shipped policy
+    # (the ned_sim default the demo and the shipped-policy tests run)
+    out = Path(args.out or run_dir / f"{args.task}_{algo_name}.onnx")
     put_start = put_start_text(args)  # hashes the Grab file the envs load now, not the file there at the end
     venv = VecNormalize(make_env(args), norm_obs=True, norm_reward=args.norm_reward, clip_obs=10.0, gamma=args.gamma)
     model = build_ppo(args, venv, algo_cls, **algo_kwargs)
