@@ -12,7 +12,23 @@ for p in "${APT_PKGS[@]}"; do installed "$p" || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then
   echo "[setup] installing system packages: ${missing[*]}"
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
-  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+  if [ -n "$SUDO" ] && ! command -v sudo >/dev/null; then
+    echo "[setup] error: missing system packages ${missing[*]}, and no sudo to install them; as root run: apt-get install -y ${missing[*]}" >&2
+    exit 2
+  fi
+  # two commands, not `update && install`: under set -e a failed update inside && would skip the
+  # install silently and the set-up would go on without the packages
+  $SUDO apt-get update -qq
+  $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+stamp=.venv/.vias-setup-stamp
+want=$(cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1)
+# a finished .venv (Python 3.11, pip, this pyproject's stamp) is used as it is, whatever python3 is
+# on the PATH now (a machine whose python3 is 3.12 beside a 3.11 would refuse it otherwise)
+if [ -x .venv/bin/python ] && .venv/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null \
+   && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -m pip --version >/dev/null 2>&1; then
+  exit 0
 fi
 
 PY=${PYTHON:-python3}
@@ -26,8 +42,6 @@ if [ ! -x .venv/bin/python ] || ! .venv/bin/python -m pip --version >/dev/null 2
   "$PY" -m venv --clear .venv
   rm -f .venv/.vias-setup-stamp
 fi
-stamp=.venv/.vias-setup-stamp
-want=$(cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
   exit 0
 fi

@@ -1,0 +1,64 @@
+"""tools/setup.sh, the set-up both quick-start commands run: its early decisions, in a scratch copy
+with stand-ins for apt and a foreign python3 on the PATH (nothing is installed)."""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from vias.runtime.config import REPO_ROOT
+
+
+def _scratch(tmp_path: Path) -> Path:
+    """A copy of the script beside this checkout's pyproject/setup.py, with a finished .venv whose
+    python is this interpreter's venv and whose stamp matches."""
+    root = tmp_path / "repo with space"
+    (root / "tools").mkdir(parents=True)
+    shutil.copy(REPO_ROOT / "tools" / "setup.sh", root / "tools" / "setup.sh")
+    for name in ("pyproject.toml", "setup.py"):
+        shutil.copy(REPO_ROOT / name, root / name)
+    (root / ".venv" / "bin").mkdir(parents=True)
+    os.symlink(sys.executable, root / ".venv" / "bin" / "python")
+    want = subprocess.run(f"cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1", shell=True, cwd=root,
+                          capture_output=True, text=True, check=True).stdout.strip()
+    (root / ".venv" / ".vias-setup-stamp").write_text(want + "\n")
+    return root
+
+
+def _fake(bin_dir: Path, name: str, body: str) -> None:
+    bin_dir.mkdir(exist_ok=True)
+    (bin_dir / name).write_text("#!/bin/sh\n" + body + "\n")
+    (bin_dir / name).chmod(0o755)
+
+
+def test_a_finished_venv_is_used_whatever_python3_is_now(tmp_path):
+    """The version check used to run first: with python3 (or PYTHON) not 3.11, every quick-start
+    command exited 2 even though the .venv was complete."""
+    root = _scratch(tmp_path)
+    _fake(tmp_path / "bin", "python3.12", 'echo "Python 3.12.0"; exit 1')
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHON": str(tmp_path / "bin" / "python3.12")})
+    assert r.returncode == 0, r.stderr
+    # without a finished .venv the same python3 is refused, with the advice
+    (root / ".venv" / ".vias-setup-stamp").unlink()
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHON": str(tmp_path / "bin" / "python3.12")})
+    assert r.returncode == 2 and "needs Python 3.11" in r.stderr and "PYTHON=" in r.stderr
+
+
+def test_a_failed_apt_update_stops_the_set_up(tmp_path):
+    """`apt-get update && apt-get install` under set -e: a failed update skipped the install and the
+    set-up went on (to "done") without the GL libraries."""
+    root = _scratch(tmp_path)
+    fake = tmp_path / "bin"
+    _fake(fake, "dpkg-query", "exit 1")  # every package missing
+    _fake(fake, "id", "echo 0")  # root: no sudo needed
+    _fake(fake, "apt-get", f'[ "$1" = update ] && exit 100; touch "{tmp_path}/installed"')
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PATH": f"{fake}:{os.environ['PATH']}"})
+    assert r.returncode == 100 and not (tmp_path / "installed").exists(), (r.returncode, r.stderr)
+    _fake(fake, "apt-get", f'touch "{tmp_path}/installed"')  # an update that works: the install runs
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PATH": f"{fake}:{os.environ['PATH']}"})
+    assert r.returncode == 0 and (tmp_path / "installed").exists(), r.stderr
