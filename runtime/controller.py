@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,6 +59,17 @@ class Stopwatch:
             t = time.perf_counter()
             self.samples[name].append(t - self._t0)
             self._t0 = t
+
+    @contextmanager
+    def paused(self):
+        """No laps inside: ticks the policy does not drive (hand-over holds, homing) have no
+        tick() start, so their first lap would take in the previous tick's logging and their own
+        controller work as "physics". The stage figures are those of policy ticks only."""
+        was, self.enabled = self.enabled, False
+        try:
+            yield
+        finally:
+            self.enabled = was
 
 
 @dataclass

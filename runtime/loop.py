@@ -194,13 +194,14 @@ def run(
             Their observation column is the one after the tick (no policy acted on one before it),
             where a policy tick logs the observation the policy was given; README says so."""
             nonlocal tick
-            for res in results:
-                if recorder:
-                    recorder.log_tick(tick, cell.t, res.obs, action, res, -1)
-                    recorder.log_faults(res.tick.faults, cell.t)
-                tick += 1
-                if pacer:
-                    pacer.wait()
+            with sw.paused():  # the benchmark's stage figures are those of policy ticks
+                for res in results:
+                    if recorder:
+                        recorder.log_tick(tick, cell.t, res.obs, action, res, -1)
+                        recorder.log_faults(res.tick.faults, cell.t)
+                    tick += 1
+                    if pacer:
+                        pacer.wait()
 
         for ep in range(episodes):
             summary.episodes = ep + 1

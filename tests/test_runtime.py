@@ -492,3 +492,21 @@ def test_a_target_clamped_into_the_workspace_is_logged_tick_by_tick(tmp_path):
     ticks, vals = read_scalars(tmp_path / "w.rrd", "safety/workspace_clamped")
     assert list(ticks) == list(range(40))
     np.testing.assert_array_equal(vals.ravel(), np.array(clamped, float))
+
+
+def test_the_benchmark_stopwatch_times_policy_ticks_only():
+    """Hand-over hold ticks have no tick() start: their first lap used to take in the previous
+    tick's logging and the hold's own Ruckig work as "physics" (20 extra physics samples per
+    hand-over, about 15 % slower than a policy tick's). Now each stage has one sample per policy
+    tick, and the hand-over's ticks are counted in the run but not in the stage figures."""
+    from vias.runtime.controller import Stopwatch
+
+    prof = load_profile("ned_sim")
+    sw = Stopwatch(True)
+    s = run(prof, seed=0, episodes=1, rrd_path=None, stopwatch=sw)
+    grab = next(o for o in s.outcomes if o.task == "grab")
+    assert grab.success  # so the hand-over's hold ticks ran
+    policy_ticks = sum(o.ticks for o in s.outcomes)
+    assert len(sw.tick_starts) == policy_ticks and s.ticks == policy_ticks + prof.task.settle_ticks
+    for stage in ("policy", "physics", "task", "logging"):
+        assert len(sw.samples[stage]) == policy_ticks, stage
