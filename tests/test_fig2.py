@@ -303,3 +303,23 @@ def test_plot_curves_overlays_groups_and_prints_their_figures(tmp_path):
                       (["--out", str(tmp_path / "x.jpg"), f"x={tmp_path}/a/*/train_curve.csv"], ".png")):
         r = subprocess.run([*tool, *bad], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
         assert r.returncode != 0 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_seeds_recorded_at_different_steps_are_refused_not_averaged(tmp_path):
+    """A rollout in which no episode finished writes no curve row, so two seeds' row k can be
+    different steps; they were averaged at the first seed's steps (a 'steps to success' at a step
+    one seed has no data for). fig2 and plot_curves now refuse them with one line."""
+    import pytest
+
+    from vias.training.fig2 import Args, CurveMismatch, aggregate
+
+    _fake_run(tmp_path, "put", "ppo", [0.0] * 5, seed=0)
+    _fake_run(tmp_path, "put", "ppo", [0.0] * 5, seed=1)
+    d = tmp_path / "put_ppo_seed1" / "train_curve.csv"
+    rows = d.read_text().splitlines()
+    d.write_text("\n".join([rows[0], *(r.replace(r.split(",")[0], str(int(r.split(",")[0]) + 2048), 1) for r in rows[1:])]) + "\n")
+    with pytest.raises(CurveMismatch, match="put/ppo/seed0 and put/ppo/seed1 are recorded at different steps"):
+        aggregate(Args(tasks=("put",), agents=("ppo",), seeds=2, out=str(tmp_path)))
+    r = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "plot_curves.py"), "--out", str(tmp_path / "x.png"),
+                        f"a={tmp_path}/put_ppo_seed*/train_curve.csv"], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert r.returncode == 1 and "recorded at different steps" in r.stderr and "Traceback" not in r.stderr

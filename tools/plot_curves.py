@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vias.training.fig2 import SUCCESS_LEVELS, read_columns, smooth, stack_seeds, steps_cell, steps_to_reach
+from vias.training.fig2 import SUCCESS_LEVELS, CurveMismatch, read_columns, smooth, stack_seeds, steps_cell, steps_to_reach
 from vias.training.files import replacing
 
 
@@ -44,7 +44,10 @@ def load_group(pattern: str) -> tuple[list[Path], np.ndarray, np.ndarray, np.nda
         if not len(c["timesteps"]):
             raise SystemExit(f"plot_curves: {f} has no rows")
         cols.append(c)
-    steps, stacked, won, total = stack_seeds(cols, "mean_return", "success_rate")
+    try:
+        steps, stacked, won, total = stack_seeds(cols, "mean_return", "success_rate")
+    except CurveMismatch as e:
+        raise SystemExit(f"plot_curves: group {pattern!r}: {e}") from None
     return files, steps, stacked["mean_return"], stacked["success_rate"], won, total
 
 

@@ -253,12 +253,32 @@ def success_curves(out: Path, task: str, agents: tuple[str, ...], seeds: list[in
     return curves
 
 
+class CurveMismatch(ValueError):
+    """Seeds' curves that cannot be averaged point by point."""
+
+
+def common_steps(step_columns: list[np.ndarray], names: list[str] | None = None) -> tuple[np.ndarray, int]:
+    """The steps shared by several seeds' curves, cut to the shortest, and its length. The curves
+    are averaged row by row, so row k must be the same step in every seed: a rollout in which no
+    episode finished writes no row (e.g. rollouts shorter than an episode), and runs with another
+    rollout size have other steps; such curves are refused, not averaged at the first seed's steps."""
+    n = min(len(s) for s in step_columns)
+    first = np.asarray(step_columns[0][:n])
+    for i, s in enumerate(step_columns[1:], 1):
+        if not np.array_equal(np.asarray(s[:n]), first):
+            k = int(np.flatnonzero(np.asarray(s[:n]) != first)[0])
+            who = f"{names[0]} and {names[i]}" if names else f"seed curves 0 and {i}"
+            raise CurveMismatch(f"{who} are recorded at different steps (row {k}: {first[k]:.0f} against {s[k]:.0f}); "
+                                "they cannot be averaged point by point")
+    return first.astype(int), n
+
+
 def stack_seeds(per_seed: list[dict[str, np.ndarray]], *columns: str) -> tuple[np.ndarray, dict[str, np.ndarray], int, int]:
     """Train curves of several seeds (:func:`read_columns` of each ``train_curve.csv``) cut to the
     shortest: (steps, each of ``columns`` as [seeds, points], successful and finished training
     episodes summed over the seeds, from every row)."""
-    n = min(len(c["timesteps"]) for c in per_seed)
-    return (per_seed[0]["timesteps"][:n].astype(int), {name: np.stack([c[name][:n] for c in per_seed]) for name in columns},
+    steps, n = common_steps([c["timesteps"] for c in per_seed])
+    return (steps, {name: np.stack([c[name][:n] for c in per_seed]) for name in columns},
             sum(int(np.rint(c["success_rate"] * c["episodes"]).sum()) for c in per_seed),
             sum(int(c["episodes"].sum()) for c in per_seed))
 
@@ -358,8 +378,7 @@ def aggregate(a: Args) -> str:
             per_seed = [load_curve(run_path(out, task, agent, s) / curve_file(a)) for s in seeds]
             if not per_seed:
                 continue
-            n = min(len(c[0]) for c in per_seed)
-            steps = per_seed[0][0][:n]
+            steps, n = common_steps([c[0] for c in per_seed], [f"{task}/{agent}/seed{s}" for s in seeds])
             ys = np.stack([c[1][:n] for c in per_seed])
             curves[agent] = (steps, ys)
             mean, std = ys.mean(0), ys.std(0)
@@ -458,13 +477,21 @@ def args_problem(a: Args) -> str | None:
     return None
 
 
+def _aggregate_or_exit(a: Args) -> str:
+    """aggregate(), with curves that cannot be averaged as one error line (the runs are kept)."""
+    try:
+        return aggregate(a)
+    except CurveMismatch as e:
+        raise SystemExit(f"vias-fig2: {e}") from None
+
+
 def main() -> None:
     a = tyro.cli(Args)
     if problem := args_problem(a):
         raise SystemExit(f"vias-fig2: {problem}")
     Path(a.out).mkdir(parents=True, exist_ok=True)
     if a.aggregate_only:
-        print(aggregate(a))
+        print(_aggregate_or_exit(a))
         return
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
     jobs = [(t, ag, s) for s in seed_range(a) for t in a.tasks for ag in a.agents]
@@ -488,7 +515,7 @@ def main() -> None:
                 status = "skipped (done)" if res.get("skipped") else f"{res.get('wall_seconds', 0.0):.0f} s"
                 bar.write(f"{t}/{ag}/seed{s}: {status}")
                 bar.update()
-    print(aggregate(a))
+    print(_aggregate_or_exit(a))
     for t, ag, s, e in failed:
         print(f"run {t}/{ag}/seed{s} failed: {e}")
     wall = time.perf_counter() - t0
