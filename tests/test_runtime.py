@@ -510,3 +510,26 @@ def test_the_benchmark_stopwatch_times_policy_ticks_only():
     assert len(sw.tick_starts) == policy_ticks and s.ticks == policy_ticks + prof.task.settle_ticks
     for stage in ("policy", "physics", "task", "logging"):
         assert len(sw.samples[stage]) == policy_ticks, stage
+
+
+def test_rrd_digest_names_a_nan_against_a_number(tmp_path):
+    """A stream whose only difference is a NaN where the other log has a number used to read
+    "max |diff| 0"."""
+    import rerun as rr
+
+    def write(path, values):
+        rec = rr.RecordingStream("t", recording_id="t", send_properties=False)
+        rec.set_sinks(rr.FileSink(str(path)))
+        rr.set_log_time_enabled(False, recording=rec)
+        for i, v in enumerate(values):
+            rec.set_time("tick", sequence=i)
+            rec.log("x", rr.Scalars(v))
+        rec.flush()
+        rec.disconnect()
+
+    write(tmp_path / "a.rrd", [1.0, 2.0, float("nan"), 4.0])
+    write(tmp_path / "b.rrd", [1.0, 2.0, 3.0, 4.0])
+    r = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "rrd_digest.py"), tmp_path / "a.rrd", tmp_path / "b.rrd"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "1 of 4 rows differ; first at tick 2, 1 NaN against a number" in r.stdout, r.stdout
+    assert "max |diff| 0" not in r.stdout

@@ -87,7 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         rows = np.flatnonzero(np.any(ba != bb, axis=1))
         i = rows[0]
         d = np.abs(va - vb)
-        gap = f"max |diff| {np.nanmax(d):.3g}" if np.isfinite(d).any() else "NaN or sign-of-zero differences only"
+        nan_vs_number = int(np.count_nonzero(np.isnan(va) != np.isnan(vb)))
+        numeric = d[np.isfinite(d)]
+        parts = [f"max |diff| {numeric.max():.3g}"] if numeric.size and numeric.max() > 0 else []
+        if nan_vs_number:  # a NaN against a number has no |diff|: it used to read "max |diff| 0"
+            parts.append(f"{nan_vs_number} NaN against a number")
+        gap = ", ".join(parts) or "sign-of-zero or NaN-payload differences only"
         print(f"{name:<34} {len(rows)} of {len(ta)} rows differ; first at tick {ta[i]}, {gap}")
     n = len(set(a) | set(b))
     print(f"{n - differ} of {n} scalar streams bit-identical" + ("" if differ == 0 else f"; {differ} differ"))
