@@ -21,6 +21,14 @@ from typing import Protocol
 
 import numpy as np
 
+def _layout_size(k) -> int:
+    """A slice size from ``vias.obs_layout``: a whole number > 0 as JSON wrote it. int() would round
+    3.9 down to 3 and let a file whose layout is not the runtime's pass the layout check."""
+    if isinstance(k, bool) or not isinstance(k, int) or k <= 0:
+        raise ValueError(f"a slice size must be a whole number > 0, got {k!r}")
+    return k
+
+
 REQUIRED_METADATA = ("vias.task", "vias.obs_layout", "vias.obs_dim", "vias.action_dim", "vias.action_semantics")
 
 
@@ -74,7 +82,7 @@ class OnnxPolicy:
             raise PolicyError(f"{self.path}: missing metadata {', '.join(missing)}")
         self.task = meta["vias.task"]
         try:
-            self.obs_layout = tuple((str(n), int(k)) for n, k in json.loads(meta["vias.obs_layout"]))
+            self.obs_layout = tuple((str(n), _layout_size(k)) for n, k in json.loads(meta["vias.obs_layout"]))
             self.obs_dim = int(meta["vias.obs_dim"])
             self.action_dim = int(meta["vias.action_dim"])
         except (ValueError, TypeError) as e:  # json.JSONDecodeError is a ValueError

@@ -164,7 +164,11 @@ def test_policy_validation_refuses_mismatches(two_runs, tmp_path):
     with pytest.raises(PolicyError, match="obs_layout sums to 22, not obs_dim 23"):
         OnnxPolicy(edited("layout.onnx", meta_set("vias.obs_layout", short_layout)))
     # malformed metadata is a PolicyError (one line in the CLI), not a JSONDecodeError / TypeError / ValueError
-    for i, (key, value) in enumerate([("vias.obs_layout", "not json"), ("vias.obs_layout", "[1, 2]"), ("vias.obs_dim", "23.0")]):
+    # a fractional slice size was rounded down by int(): every size + 0.9 still "matched" the runtime's layout
+    fractional = json.dumps([[n, k + 0.9] for n, k in OBS_LAYOUT])
+    zero = json.dumps([[n, k] for n, k in OBS_LAYOUT] + [["spare", 0]])
+    for i, (key, value) in enumerate([("vias.obs_layout", "not json"), ("vias.obs_layout", "[1, 2]"), ("vias.obs_dim", "23.0"),
+                                      ("vias.obs_layout", fractional), ("vias.obs_layout", zero)]):
         with pytest.raises(PolicyError, match="malformed metadata"):
             OnnxPolicy(edited(f"malformed{i}.onnx", meta_set(key, value)))
     # an observation of the wrong shape is refused, not broadcast to every input
