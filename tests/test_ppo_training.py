@@ -318,3 +318,18 @@ def test_a_training_without_out_writes_into_its_run_folder_not_over_a_shipped_po
     res = train(args)
     assert Path(res["onnx"]) == tmp_path / "run" / "grab_ppo.onnx" and Path(res["onnx"]).is_file()
     assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in shipped} == before
+
+
+def test_export_refuses_an_action_space_other_than_the_clip_it_writes(tmp_path):
+    """The graph clips actions to [-1, 1] (the Ned action Box); for another Box SB3's predict would
+    clip elsewhere and the file would act unlike the policy, so the export refuses it."""
+    import types
+
+    from gymnasium.spaces import Box
+
+    from vias.training.export import export_ppo
+
+    model = types.SimpleNamespace(action_space=Box(-2.0, 2.0, (4,), np.float32))
+    with pytest.raises(ValueError, match=r"clips actions to \[-1, 1\]"):
+        export_ppo(model, None, tmp_path / "x.onnx", {})
+    assert not (tmp_path / "x.onnx").exists()

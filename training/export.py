@@ -48,6 +48,10 @@ def export_ppo(model, vecnorm, path: str | Path, metadata: dict[str, object]) ->
 
 
 def _write_onnx(model, vecnorm, path: Path, metadata: dict[str, object]) -> None:
+    space = model.action_space  # the graph clips actions to [-1, 1], SB3's predict clips to the Box
+    if not (np.all(np.asarray(space.low) == -1.0) and np.all(np.asarray(space.high) == 1.0)):
+        raise ValueError(f"export clips actions to [-1, 1], but the action space is [{space.low}, {space.high}]; "
+                         "the exported file would act unlike the trained policy")
     if vecnorm is not None and vecnorm.norm_obs:
         mean, var, clip = vecnorm.obs_rms.mean, vecnorm.obs_rms.var, vecnorm.clip_obs
         eps = vecnorm.epsilon
