@@ -24,6 +24,7 @@ SETTINGS = settings(max_examples=200, deadline=None, derandomize=True)
     # the few-shot examples' own form: a value, then a remark in parentheses (it used to be "ambiguous")
     ("0.73  (3 steps from the goal)", 0.73), ("Value: 0.66 (4 steps from the goal).", 0.66), ("0.5 (about 7 steps) ", 0.5),
     ("(0.5)", 0.5),  # a remark with nothing before it is the answer itself, read whole as before
+    ("0.5" + " (x)" * 1000, 0.5),  # many remarks: linear, no recursion (it raised RecursionError)
 ])
 def test_valid_values(text, value):
     p = parse_value(text)
@@ -48,6 +49,9 @@ def test_valid_values(text, value):
     # a remark is only set aside after a number: alone, or with more text after it, the answer is read whole
     ("0.3 (maybe 0.6) or 0.4", "ambiguous"), ("0.5x (3 steps)", "not a plain number"),
     ("1.5 (3 steps)", "out of range"),
+    # a remark holding a rival value is not set aside: a label or count before it is never read as the value
+    ("Item 1 (0.42)", "ambiguous"), ("1 step away (0.9)", "ambiguous"), ("0 obstacles left (value 0.85)", "ambiguous"),
+    ("(0.5) (0.6)", "ambiguous"), ("0.5 (about 1 step)", "ambiguous"), ("0.5 (0.3-0.4)", "not a plain number"),
 ])
 def test_invalid_values(text, reason):
     p = parse_value(text)

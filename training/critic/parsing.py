@@ -81,19 +81,32 @@ class ParsedValue:
 
 
 # "0.66  (4 steps from the goal)": the few-shot examples write each value followed by a remark in
-# parentheses, so an answer may copy that form. A value with a remark after it is read from the
-# part before the remark; the remark's numbers are not candidates. Only a remark at the end, after
-# a number: "(0.5)" alone, or "0.3 (maybe 0.6) 0.4", is read whole as before.
-_REMARK = re.compile(r"^(?P<head>.*?\S)\s*\([^()]*\)[\s.]*$", re.DOTALL)
+# parentheses, so an answer may copy that form. One remark at the end, after a number, is set aside
+# when it holds no rival value: every number in it is a plain number outside [0, 1] (a count of
+# steps). "0.73  (3 steps from the goal)" reads 0.73; "Item 1 (0.42)", "1 step away (0.9)" or
+# "0.5 (about 1 step)" are read whole, as before, and so refused as ambiguous; a remark alone,
+# "(0.5)", is the answer itself.
+_REMARK = re.compile(r"^(?P<head>.*?\S)\s*\((?P<remark>[^()]*)\)[\s.]*$", re.DOTALL)
+
+
+def _rival_value(remark: str) -> bool:
+    """Whether a remark holds something that could be the value instead (or an unreadable number)."""
+    numbers, bad = _numbers(remark)
+    return bad is not None or any(0.0 <= _to_float(n.token) <= 1.0 for n in numbers)
 
 
 def parse_value(text: str | None) -> ParsedValue:
     """One value in [0, 1] from free text, or invalid."""
     if text is None:
         return ParsedValue(None, "no answer", "")
-    if (m := _REMARK.match(text)) and _numbers(m["head"])[0]:
-        head = parse_value(m["head"])
+    if (m := _REMARK.match(text)) and _numbers(m["head"])[0] and not _rival_value(m["remark"]):
+        head = _parse_plain(m["head"])  # once, not recursively: a long run of remarks stays linear
         return ParsedValue(head.value, head.reason, text)
+    return _parse_plain(text)
+
+
+def _parse_plain(text: str) -> ParsedValue:
+    """parse_value without the remark rule."""
     numbers, bad = _numbers(text)
     if bad is not None:
         return ParsedValue(None, f"not a plain number: {bad!r}", text)
