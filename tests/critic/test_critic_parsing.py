@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
-import re
 import random
+import re
+import unicodedata
 
 import pytest
 from hypothesis import given, settings
@@ -184,7 +185,12 @@ def test_glued_numbers_in_a_batch_are_invalid_items():
     assert [p.value for p in out] == [None, None, 0.4] and all("not a plain number" in p.reason for p in out[:2])
 
 
+def _not_a_percent_word(text: str) -> bool:
+    # "0.5 pct" is a percentage (refused); the alphabet already leaves out the "e" of "percent"
+    return not unicodedata.normalize("NFKC", text).lstrip().lower().startswith("pct")
+
+
 @SETTINGS
-@given(_NON_NUMERIC, st.integers(min_value=0, max_value=1000), _NON_NUMERIC)
+@given(_NON_NUMERIC, st.integers(min_value=0, max_value=1000), _NON_NUMERIC.filter(_not_a_percent_word))
 def test_a_lone_in_range_number_in_prose_is_accepted(before, millis, after):
     assert parse_value(f"{before} {millis / 1000:.3f} {after}").value == pytest.approx(millis / 1000)
