@@ -449,3 +449,31 @@ def test_two_processes_asking_one_prompt_at_once_both_use_the_answer_stored_firs
     assert res.provenance[0].raw_answer.strip().endswith("0.2")
     third = critic_for("openai", server, domain, cache_path=path)
     assert third.evaluate([item]).values[0] == pytest.approx(0.2) and server.hits == 2
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_an_answer_cut_off_after_every_item_is_kept(provider, server, domain, tmp_path):
+    """A cut that falls in a trailer after all n item lines leaves every value whole: the answer is
+    used and cached, not thrown away and paid for again on every call."""
+    items = domain.items(CriticMode.V)[:2]
+    server.script = [Reply(text="1: 0.25\n2: 0.75\nReason: the robot is", cut_off=True)]
+    critic = critic_for(provider, server, domain, cache_path=tmp_path / "c.sqlite")
+    res = critic.evaluate(items)
+    assert [p.parsed for p in res.provenance] == [True, True] and list(res.values) == [0.25, 0.75]
+    assert critic.stats()["failed_requests"] == 0 and critic.cache.count() == 2
+    # a cut inside the last item's line is not kept: "2: 0" may be "2: 0.75" cut short
+    server.script = [Reply(text="1: 0.25\n2: 0", cut_off=True)]
+    other = critic.evaluate(domain.items(CriticMode.V)[2:4])
+    assert not any(p.parsed for p in other.provenance) and critic.stats()["failed_requests"] == 1
+
+
+def test_parts_of_cut_off_answers_that_cannot_have_been_cut():
+    from vias.training.critic.parsing import complete_batch, complete_choice
+
+    assert complete_batch("1: 0.2\n2: 0.3\nbecause", 2) == "1: 0.2\n2: 0.3"
+    assert complete_batch("1: 0.2\n2: 0.3", 2) is None  # the cut may be inside "2: 0.3"
+    assert complete_batch("1: 0.2\nnote", 2) is None and complete_batch("0.7 because the", 1) is None
+    assert complete_choice("2. East, because the door") == "2. East, because the door"
+    assert complete_choice("2 because") and complete_choice("**2** because") == "**2** because"
+    for cut in ("1", "12", "2.", "2.5", "action"):
+        assert complete_choice(cut) is None, cut

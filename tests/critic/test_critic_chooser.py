@@ -110,3 +110,14 @@ def test_two_choosers_asking_at_once_both_take_the_choice_stored_first(server, d
     assert first.choose(CorridorState(2), [WEST, EAST])[0] == 1
     index, prov = second.choose(CorridorState(2), [WEST, EAST])
     assert server.hits == 2 and index == 1 and prov.parsed and prov.raw_answer == "2"
+
+
+def test_a_chooser_answer_cut_off_after_its_number_is_kept(server, domain):
+    """The chooser asks for 16 tokens and parse_choice ignores the comment after the leading number;
+    an answer cut off in that comment is a whole choice (it fell back to index 0 under 749d4e1)."""
+    server.script = [Reply(text="2. East, because the door is to the east and", cut_off=True), Reply(text="1", cut_off=True)]
+    chooser = make_action_chooser("openai:gpt-4o", domain, base_url=server.base_url("openai"), **FAST)
+    index, prov = chooser.choose(CorridorState(2), [WEST, EAST])
+    assert index == 1 and prov.parsed and chooser.stats()["failed_requests"] == 0
+    index, prov = chooser.choose(CorridorState(3), [WEST, EAST])  # a bare "1" may be "12" cut short
+    assert index == 0 and not prov.parsed and "cut off" in prov.reason

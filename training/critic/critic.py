@@ -13,7 +13,7 @@ import logging
 import random
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -33,7 +33,7 @@ from vias.training.critic.base import (
 )
 from vias.training.critic.cache import CHOICE_SUFFIX, CacheRow, CriticCache
 from vias.training.critic.noise import NoiseModel, draw, format_answer, item_rng, noisy_value
-from vias.training.critic.parsing import ParsedValue, parse_batch, parse_choice
+from vias.training.critic.parsing import ParsedValue, complete_batch, complete_choice, parse_batch, parse_choice
 from vias.training.critic.prompts import ChoicePromptBuilder, PromptBuilder
 from vias.training.critic.retry import RetriesExhausted, RetryPolicy, call_with_retries
 from vias.training.critic.templates import TEMPLATE_VERSION
@@ -131,7 +131,10 @@ class LLMAnswerer:
     def cache_key(self, item: CriticItem, prompt: str) -> str:
         return prompt
 
-    def ask(self, system: str, user: str, *, max_tokens: int, jitter_key: str) -> BatchAnswer:
+    def ask(self, system: str, user: str, *, max_tokens: int, jitter_key: str,
+            salvage: Callable[[str], str | None] | None = None) -> BatchAnswer:
+        """One request. ``salvage``: given the text of an answer cut off at the token limit, the part
+        of it that is whole (used as the answer), or None (the request failed)."""
         # Jitter is seeded per request so that test timings and retry counts are reproducible.
         rng = random.Random(hashlib.sha256(f"{self.seed}:{jitter_key}".encode()).digest())
 
@@ -152,6 +155,12 @@ class LLMAnswerer:
             c = call_with_retries(attempt, self.policy, rng, on_attempt=on_attempt)
         except (RetriesExhausted, RequestFailed) as exc:
             dt = time.perf_counter() - t0
+            partial = getattr(exc, "partial_text", None)
+            if partial is not None and salvage is not None and (whole := salvage(partial)) is not None:
+                with self._lock:
+                    self._any_success = True
+                self.stats.add(tokens_in=exc.tokens_in, tokens_out=exc.tokens_out, latency_s=dt)
+                return BatchAnswer(whole, exc.tokens_in, exc.tokens_out, dt)
             self.stats.add(failed_requests=1, latency_s=dt, tokens_in=getattr(exc, "tokens_in", 0),
                            tokens_out=getattr(exc, "tokens_out", 0))
             with self._lock:
@@ -174,7 +183,8 @@ class LLMAnswerer:
 
     def answer(self, items, system, user, prompts) -> BatchAnswer:
         max_tokens = self.max_tokens_base + self.max_tokens_per_item * len(items)
-        return self.ask(system, user, max_tokens=max_tokens, jitter_key=prompts[0])
+        return self.ask(system, user, max_tokens=max_tokens, jitter_key=prompts[0],
+                        salvage=lambda text: complete_batch(text, len(items)))
 
 
 def _split(total: int, n: int) -> list[int]:
@@ -390,7 +400,7 @@ class LLMActionChooser(_ChooserBase):
 
     def _ask(self, observation, candidates, prompt) -> BatchAnswer:
         return self.answerer.ask(self.prompts.system, self.prompts.user(observation, candidates),
-                                 max_tokens=16, jitter_key=prompt)
+                                 max_tokens=16, jitter_key=prompt, salvage=complete_choice)
 
 
 class SimulatedActionChooser(_ChooserBase):

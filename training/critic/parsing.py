@@ -199,3 +199,28 @@ def _to_float(token: str) -> float:
         return float(token)
     except (ValueError, OverflowError):  # pragma: no cover - the regex only admits float syntax
         return math.nan
+
+
+def complete_batch(text: str, n_items: int) -> str | None:
+    """Of an answer cut off at the token limit, the part that cannot have been cut: every line but
+    the last, if those lines answer all ``n_items`` items (the cut fell in a trailer after them);
+    None otherwise: a cut inside an item's line ("1: 0" of "1: 0.65") would read as another value."""
+    lines = text.splitlines()
+    head = "\n".join(lines[:-1])
+    if head.strip() and all(p.ok for p in parse_batch(head, n_items)):
+        return head
+    return None
+
+
+def complete_choice(text: str) -> str | None:
+    """A choice answer cut off at the token limit, if its leading action number is whole: followed
+    by a space, a closing bracket or markdown mark, or a full stop / colon / comma and a space ("2. East, because the" is
+    action 2; a bare "1" could have been "12"). None otherwise."""
+    t = text.lstrip(" \t\r\n*#`([")
+    m = _LEADING_INT.match(t)
+    if not m or m.end() >= len(t):
+        return None
+    rest = t[m.end():]
+    if rest[0] in " \t\r\n)]*`" or (rest[0] in ".:,;" and len(rest) > 1 and rest[1].isspace()):
+        return text
+    return None

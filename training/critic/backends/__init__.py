@@ -33,9 +33,10 @@ class RequestFailed(Exception):
     request was billed for anyway (an answer cut off before any text) are counted from
     ``tokens_in`` / ``tokens_out``."""
 
-    def __init__(self, message: str, tokens_in: int = 0, tokens_out: int = 0):
+    def __init__(self, message: str, tokens_in: int = 0, tokens_out: int = 0, partial_text: str | None = None):
         super().__init__(message)
         self.tokens_in, self.tokens_out = int(tokens_in), int(tokens_out)
+        self.partial_text = partial_text  # an answer cut off at the token limit: the text that came
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,8 @@ def cut_off(text: str, limit: int, tokens_in: int, tokens_out: int) -> RequestFa
     """The failure for an answer the backend stopped at the token limit: a cut-off "1: 0" of "1: 0.65"
     would parse as 0, and a cut-off answer is no answer, never cached or used as feedback."""
     shown = text if len(text) <= 40 else text[:40] + "..."
-    return RequestFailed(f"the answer was cut off at the token limit ({limit}) after {shown!r}", tokens_in, tokens_out)
+    return RequestFailed(f"the answer was cut off at the token limit ({limit}) after {shown!r}", tokens_in, tokens_out,
+                         partial_text=text)
 
 
 class ChatBackend(Protocol):
