@@ -36,15 +36,28 @@ def test_a_finished_venv_is_used_whatever_python3_is_now(tmp_path):
     """The version check used to run first: with python3 (or PYTHON) not 3.11, every quick-start
     command exited 2 even though the .venv was complete."""
     root = _scratch(tmp_path)
-    _fake(tmp_path / "bin", "python3.12", 'echo "Python 3.12.0"; exit 1')
-    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60,
-                       env={**os.environ, "PYTHON": str(tmp_path / "bin" / "python3.12")})
+    fake = tmp_path / "bin"
+    _fake(fake, "python3.12", 'echo "Python 3.12.0"; exit 1')
+    _fake(fake, "dpkg-query", "echo 'install ok installed'")  # every package present: no real apt here
+    env = {**os.environ, "PYTHON": str(fake / "python3.12"), "PATH": f"{fake}:{os.environ['PATH']}"}
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 0, r.stderr
     # without a finished .venv the same python3 is refused, with the advice
     (root / ".venv" / ".vias-setup-stamp").unlink()
-    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60,
-                       env={**os.environ, "PYTHON": str(tmp_path / "bin" / "python3.12")})
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 2 and "needs Python 3.11" in r.stderr and "PYTHON=" in r.stderr
+
+
+def test_a_finished_venv_needs_no_python3_venv_package(tmp_path):
+    """python3-venv is needed only to make the .venv: a finished one (made another way) on a
+    machine without that package, as a non-root user without sudo, is used as it is."""
+    root = _scratch(tmp_path)
+    fake = tmp_path / "bin"
+    _fake(fake, "dpkg-query", '[ "$3" = python3-venv ] && exit 1; echo "install ok installed"')
+    _fake(fake, "id", "echo 1000")
+    env = {**os.environ, "PATH": f"{fake}:{os.environ['PATH']}"}
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 0 and "installing system packages" not in r.stdout, (r.stdout, r.stderr)
 
 
 def test_a_failed_apt_update_stops_the_set_up(tmp_path):

@@ -5,7 +5,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 python3-venv)
+stamp=.venv/.vias-setup-stamp
+want=$(cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1)
+# a finished .venv: Python 3.11, pip, and this pyproject's stamp
+venv_done() {
+  [ -x .venv/bin/python ] && .venv/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null \
+    && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -m pip --version >/dev/null 2>&1
+}
+
+APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)  # headless MuJoCo rendering: always needed
+venv_done || APT_PKGS+=(python3-venv)  # only to make the .venv
 installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'ok installed'; }  # not "deinstall ... config-files"
 missing=()
 for p in "${APT_PKGS[@]}"; do installed "$p" || missing+=("$p"); done
@@ -22,12 +31,9 @@ if [ ${#missing[@]} -gt 0 ]; then
   $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
-stamp=.venv/.vias-setup-stamp
-want=$(cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1)
-# a finished .venv (Python 3.11, pip, this pyproject's stamp) is used as it is, whatever python3 is
-# on the PATH now (a machine whose python3 is 3.12 beside a 3.11 would refuse it otherwise)
-if [ -x .venv/bin/python ] && .venv/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null \
-   && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -m pip --version >/dev/null 2>&1; then
+# a finished .venv is used as it is, whatever python3 is on the PATH now (a machine whose python3
+# is 3.12 beside a 3.11 would refuse it otherwise)
+if venv_done; then
   exit 0
 fi
 
