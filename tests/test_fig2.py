@@ -323,3 +323,4 @@ def test_seeds_recorded_at_different_steps_are_refused_not_averaged(tmp_path):
     r = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "plot_curves.py"), "--out", str(tmp_path / "x.png"),
                         f"a={tmp_path}/put_ppo_seed*/train_curve.csv"], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
     assert r.returncode == 1 and "recorded at different steps" in r.stderr and "Traceback" not in r.stderr
+    assert "put_ppo_seed0/train_curve.csv and " in r.stderr  # the files, not list positions

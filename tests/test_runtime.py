@@ -496,8 +496,8 @@ def test_a_target_clamped_into_the_workspace_is_logged_tick_by_tick(tmp_path):
 
 def test_the_benchmark_stopwatch_times_policy_ticks_only():
     """Hand-over hold ticks have no tick() start: their first lap used to take in the previous
-    tick's logging and the hold's own Ruckig work as "physics" (20 extra physics samples per
-    hand-over, about 15 % slower than a policy tick's). Now each stage has one sample per policy
+    tick's logging and the hold's own Ruckig work as "physics" (one extra physics sample per hold
+    tick, settle_ticks = 10 per hand-over, each about 15 % slower than a policy tick's). Now each stage has one sample per policy
     tick, and the hand-over's ticks are counted in the run but not in the stage figures."""
     from vias.runtime.controller import Stopwatch
 
@@ -529,7 +529,10 @@ def test_rrd_digest_names_a_nan_against_a_number(tmp_path):
 
     write(tmp_path / "a.rrd", [1.0, 2.0, float("nan"), 4.0])
     write(tmp_path / "b.rrd", [1.0, 2.0, 3.0, 4.0])
-    r = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "rrd_digest.py"), tmp_path / "a.rrd", tmp_path / "b.rrd"],
-                       capture_output=True, text=True, timeout=120)
+    write(tmp_path / "c.rrd", [1.0, float("inf"), 3.0, 4.0])
+    tool = [sys.executable, str(REPO_ROOT / "tools" / "rrd_digest.py")]
+    r = subprocess.run([*tool, tmp_path / "a.rrd", tmp_path / "b.rrd"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "1 of 4 rows differ; first at tick 2, 1 NaN against a number" in r.stdout, r.stdout
     assert "max |diff| 0" not in r.stdout
+    r = subprocess.run([*tool, tmp_path / "c.rrd", tmp_path / "b.rrd"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "first at tick 1, 1 infinity against another value" in r.stdout, r.stdout

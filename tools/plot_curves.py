@@ -45,7 +45,7 @@ def load_group(pattern: str) -> tuple[list[Path], np.ndarray, np.ndarray, np.nda
             raise SystemExit(f"plot_curves: {f} has no rows")
         cols.append(c)
     try:
-        steps, stacked, won, total = stack_seeds(cols, "mean_return", "success_rate")
+        steps, stacked, won, total = stack_seeds(cols, "mean_return", "success_rate", names=[str(f) for f in files])
     except CurveMismatch as e:
         raise SystemExit(f"plot_curves: group {pattern!r}: {e}") from None
     return files, steps, stacked["mean_return"], stacked["success_rate"], won, total

@@ -87,11 +87,16 @@ def main(argv: list[str] | None = None) -> int:
         rows = np.flatnonzero(np.any(ba != bb, axis=1))
         i = rows[0]
         d = np.abs(va - vb)
-        nan_vs_number = int(np.count_nonzero(np.isnan(va) != np.isnan(vb)))
-        numeric = d[np.isfinite(d)]
+        both_finite = np.isfinite(va) & np.isfinite(vb)
+        numeric = d[both_finite]
         parts = [f"max |diff| {numeric.max():.3g}"] if numeric.size and numeric.max() > 0 else []
-        if nan_vs_number:  # a NaN against a number has no |diff|: it used to read "max |diff| 0"
-            parts.append(f"{nan_vs_number} NaN against a number")
+        # a NaN or an infinity against another value has no finite |diff|: it used to read "max |diff| 0"
+        nan_vs = int(np.count_nonzero(np.isnan(va) != np.isnan(vb)))
+        inf_vs = int(np.count_nonzero(~both_finite & ~np.isnan(va) & ~np.isnan(vb) & (va != vb)))
+        if nan_vs:
+            parts.append(f"{nan_vs} NaN against a number")
+        if inf_vs:
+            parts.append(f"{inf_vs} infinity against another value")
         gap = ", ".join(parts) or "sign-of-zero or NaN-payload differences only"
         print(f"{name:<34} {len(rows)} of {len(ta)} rows differ; first at tick {ta[i]}, {gap}")
     n = len(set(a) | set(b))

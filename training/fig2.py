@@ -248,7 +248,7 @@ def success_curves(out: Path, task: str, agents: tuple[str, ...], seeds: list[in
     for agent in agents:
         per_seed = [read_columns(run_path(out, task, agent, s) / "train_curve.csv") for s in seeds]
         if per_seed:
-            steps, stacked, won, total = stack_seeds(per_seed, "success_rate")
+            steps, stacked, won, total = stack_seeds(per_seed, "success_rate", names=[f"{task}/{agent}/seed{s}" for s in seeds])
             curves[agent] = (steps, stacked["success_rate"], won, total)
     return curves
 
@@ -273,11 +273,12 @@ def common_steps(step_columns: list[np.ndarray], names: list[str] | None = None)
     return first.astype(int), n
 
 
-def stack_seeds(per_seed: list[dict[str, np.ndarray]], *columns: str) -> tuple[np.ndarray, dict[str, np.ndarray], int, int]:
+def stack_seeds(per_seed: list[dict[str, np.ndarray]], *columns: str,
+                names: list[str] | None = None) -> tuple[np.ndarray, dict[str, np.ndarray], int, int]:
     """Train curves of several seeds (:func:`read_columns` of each ``train_curve.csv``) cut to the
     shortest: (steps, each of ``columns`` as [seeds, points], successful and finished training
     episodes summed over the seeds, from every row)."""
-    steps, n = common_steps([c["timesteps"] for c in per_seed])
+    steps, n = common_steps([c["timesteps"] for c in per_seed], names)
     return (steps, {name: np.stack([c[name][:n] for c in per_seed]) for name in columns},
             sum(int(np.rint(c["success_rate"] * c["episodes"]).sum()) for c in per_seed),
             sum(int(c["episodes"].sum()) for c in per_seed))

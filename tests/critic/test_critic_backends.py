@@ -447,6 +447,7 @@ def test_two_processes_asking_one_prompt_at_once_both_use_the_answer_stored_firs
     res = second.evaluate([item])
     assert server.hits == 2 and res.values[0] == pytest.approx(0.2)  # both paid; one answer is used
     assert res.provenance[0].raw_answer.strip().endswith("0.2")
+    assert not res.provenance[0].cache_hit and second.stats()["cache_hits"] == 0  # it was paid for, as in the chooser
     third = critic_for("openai", server, domain, cache_path=path)
     assert third.evaluate([item]).values[0] == pytest.approx(0.2) and server.hits == 2
 

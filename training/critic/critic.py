@@ -8,6 +8,7 @@ and the same fallback, so a simulated run exercises exactly the code path a paid
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import random
@@ -330,8 +331,9 @@ class PromptCritic(_Accounted):
             # another process sharing the cache file stored an answer to these prompts first (both
             # asked at once): use the stored answer, as every later run from this cache will
             stored = self.cache.get_many(self.answerer.cache_backend, self.answerer.cache_model, TEMPLATE_VERSION, kept)
-            for key, row in stored.items():
-                provs[key] = self._from_row(row, provs[key].prompt)
+            for key, row in stored.items():  # this request was paid for: not a cache hit
+                provs[key] = dataclasses.replace(self._from_row(row, provs[key].prompt), cache_hit=False,
+                                                 latency_s=provs[key].latency_s)
         fresh.update(provs)
 
 
