@@ -324,3 +324,16 @@ def test_seeds_recorded_at_different_steps_are_refused_not_averaged(tmp_path):
                         f"a={tmp_path}/put_ppo_seed*/train_curve.csv"], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
     assert r.returncode == 1 and "recorded at different steps" in r.stderr and "Traceback" not in r.stderr
     assert "put_ppo_seed0/train_curve.csv and " in r.stderr  # the files, not list positions
+
+
+def test_the_summary_names_the_machines_the_runs_were_trained_on(tmp_path):
+    """Torch training is deterministic per machine only (the same code gave Fig 2 another first
+    rollout on another VM), so a summary over runs from two machines says they are not paired."""
+    from vias.training.fig2 import Args, aggregate
+
+    for agent, machine in (("ppo", "cpu A, AVX512"), ("vias", "cpu B, AVX2")):
+        _fake_run(tmp_path, "put", agent, [0.0] * 3)
+        res = tmp_path / f"put_{agent}_seed0" / "result.json"
+        res.write_text(json.dumps(json.loads(res.read_text()) | {"platform": machine}))
+    md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path)))
+    assert "Machine of the runs (`platform`): cpu A, AVX512 (1 runs), cpu B, AVX2 (1 runs) -- **more than one" in md

@@ -304,6 +304,18 @@ def test_command_line_of_a_module_launch_is_a_runnable_command(monkeypatch):
     assert command_line() == "vias-train-ppo --seed 1"
 
 
+def test_a_training_records_the_machine_it_ran_on(tmp_path):
+    """Training is deterministic per machine (torch's CPU kernels differ between machines), so the
+    result and the exported file name the CPU and torch's CPU kernel level."""
+    import torch
+
+    from vias.runtime.policy import OnnxPolicy
+
+    res = train(tiny(tmp_path, "p"))
+    assert torch.backends.cpu.get_cpu_capability() in res["platform"] and "torch " + torch.__version__ in res["platform"]
+    assert OnnxPolicy(res["onnx"]).metadata["vias.platform"] == res["platform"]
+
+
 def test_a_training_without_out_writes_into_its_run_folder_not_over_a_shipped_policy(tmp_path):
     """The default output used to be models/policies/<task>_<algo>.onnx: the README's bare
     `vias-train-vias-ppo --task grab` replaced the Grab file the ned_sim demo runs."""

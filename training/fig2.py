@@ -453,6 +453,15 @@ def aggregate(a: Args) -> str:
     for run_dir, r in results.items():
         v = run_code_version(run_dir, r)
         versions[v] = versions.get(v, 0) + 1
+    platforms: dict[str, int] = {}
+    for r in results.values():
+        key = str(r.get("platform", "not recorded"))
+        platforms[key] = platforms.get(key, 0) + 1
+    if platforms:
+        shown = ", ".join(f"{v} ({n} runs)" for v, n in sorted(platforms.items()))
+        lines.append(f"\nMachine of the runs (`platform`): {shown}"
+                     + (" -- **more than one: torch training is deterministic per machine, so the runs are not paired bit for bit**."
+                        if len(platforms) > 1 else "."))
     if versions:
         shown = ", ".join(f"{v} ({n} runs)" for v, n in sorted(versions.items()))
         lines.append(f"\nCode version of the runs (`vias.code_version`): {shown}"

@@ -221,6 +221,23 @@ CODE_PATHS = ("runtime", "training", "hw_profiles", "models", ":(exclude)models/
 can be told to replace (and a Put trained from a Grab file records that file by hash)."""
 
 
+def platform_text() -> str:
+    """The machine a training ran on, as far as its numbers depend on it: CPU model and torch's CPU
+    kernel level. The same code and seed gave another network on another VM of this project's
+    machine type (17 Dec: a different first rollout), so training is deterministic per machine,
+    and a result records which."""
+    import platform
+
+    cpu = "unknown CPU"
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+        fields = {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in info.splitlines()[:30]) if v}
+        cpu = f"{fields.get('model name', cpu)} (family {fields.get('cpu family', '?')}, model {fields.get('model', '?')})"
+    except OSError:
+        cpu = platform.processor() or cpu
+    return f"{cpu}, torch {torch.__version__} CPU capability {torch.backends.cpu.get_cpu_capability()}"
+
+
 def code_version() -> str:
     """Which code a run was made with: the checkout's commit, with "+changes" when a file under
     ``CODE_PATHS`` differs from it or is new there. ``VIAS_CODE_VERSION`` overrides it (a run from an
@@ -269,7 +286,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     # SB3 finishes whole rollouts (n_steps * n_envs), so the steps run can exceed the budget asked for
     result = {"task": args.task, "algo": algo_name, "seed": args.seed, "timesteps": args.total_timesteps,
               "timesteps_run": int(model.num_timesteps), "train_seconds": round(train_s, 1),
-              "run_dir": str(run_dir), "code_version": version}
+              "run_dir": str(run_dir), "code_version": version, "platform": platform_text()}
     if args.export:
         from vias.runtime.policy import OnnxPolicy
 
@@ -284,6 +301,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
             "vias.algo": algo_name,
             "vias.command": command,
             "vias.code_version": version,
+            "vias.platform": result["platform"],
             "vias.seed": str(args.seed),
             "vias.total_timesteps": str(args.total_timesteps),
             "vias.timesteps_run": str(model.num_timesteps),
