@@ -8,10 +8,9 @@ cd "$(dirname "$0")/.."
 stamp=.venv/.vias-setup-stamp
 want=$(cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1)
 # a finished .venv: Python 3.11, pip, and this pyproject's stamp
-venv_done() {
-  [ -x .venv/bin/python ] && .venv/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null \
-    && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -m pip --version >/dev/null 2>&1
-}
+is_py311() { "$1" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null; }
+venv_usable() { [ -x .venv/bin/python ] && is_py311 .venv/bin/python && .venv/bin/python -m pip --version >/dev/null 2>&1; }
+venv_done() { venv_usable && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; }
 
 APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)  # headless MuJoCo rendering: always needed
 venv_done || APT_PKGS+=(python3-venv)  # only to make the .venv
@@ -38,18 +37,16 @@ if venv_done; then
 fi
 
 PY=${PYTHON:-python3}
-if ! "$PY" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null; then
+if ! is_py311 "$PY"; then
   echo "[setup] error: VIAS needs Python 3.11 (pyproject requires-python); $PY is $("$PY" --version 2>&1 | head -n1). Set PYTHON=/path/to/python3.11" >&2
   exit 2
 fi
-if [ ! -x .venv/bin/python ] || ! .venv/bin/python -m pip --version >/dev/null 2>&1; then
-  # also when an earlier attempt left a .venv without pip (python3-venv was missing then)
+if ! venv_usable; then
+  # also when an earlier attempt left a .venv without pip (python3-venv was missing then), or one
+  # of another Python (it was kept before when its stamp matched)
   echo "[setup] creating .venv"
   "$PY" -m venv --clear .venv
   rm -f .venv/.vias-setup-stamp
-fi
-if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
-  exit 0
 fi
 echo "[setup] installing torch==2.13.0 (CPU wheel) and the project"
 log=.venv/setup.log
