@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import json
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -449,23 +450,16 @@ def aggregate(a: Args) -> str:
     results = {d: finished(d / "result.json") for d in sorted(aggregated)}
     walls = [r.get("wall_seconds", 0.0) for r in results.values()]
     lines.append(f"\nSum of per-run wall time: {sum(walls) / 60:.1f} min over {len(walls)} runs.")
-    versions: dict[str, int] = {}
-    for run_dir, r in results.items():
-        v = run_code_version(run_dir, r)
-        versions[v] = versions.get(v, 0) + 1
-    platforms: dict[str, int] = {}
-    for r in results.values():
-        key = str(r.get("platform", "not recorded"))
-        platforms[key] = platforms.get(key, 0) + 1
-    if platforms:
-        shown = ", ".join(f"{v} ({n} runs)" for v, n in sorted(platforms.items()))
-        lines.append(f"\nMachine of the runs (`platform`): {shown}"
-                     + (" -- **more than one: torch training is deterministic per machine, so the runs are not paired bit for bit**."
-                        if len(platforms) > 1 else "."))
-    if versions:
-        shown = ", ".join(f"{v} ({n} runs)" for v, n in sorted(versions.items()))
-        lines.append(f"\nCode version of the runs (`vias.code_version`): {shown}"
-                     + (" -- **more than one: the runs were trained by different code**." if len(versions) > 1 else "."))
+    # which machine and which code trained the aggregated runs: one line each, flagged when mixed
+    for what, counts, mixed in (
+        ("Machine of the runs (`platform`)", Counter(str(r.get("platform", "not recorded")) for r in results.values()),
+         "torch training is deterministic per machine, so the runs are not paired bit for bit"),
+        ("Code version of the runs (`vias.code_version`)", Counter(run_code_version(d, r) for d, r in results.items()),
+         "the runs were trained by different code"),
+    ):
+        if counts:
+            shown = ", ".join(f"{v} ({n} runs)" for v, n in sorted(counts.items()))
+            lines.append(f"\n{what}: {shown}" + (f" -- **more than one: {mixed}**." if len(counts) > 1 else "."))
     md = "\n".join(lines) + "\n"
     (out / "fig2.md").write_text(md)
     return md
