@@ -17,7 +17,7 @@ from .backends import make_backend
 from .backends.base import Backend, BackendError, JointCommand, RobotState
 from .config import Profile, ProfileError
 from .controller import ArmController, Stopwatch, TickOutput
-from .kinematics import ArmKinematics
+from .kinematics import arm_kinematics
 from .tasks import ned
 
 HOME_TCP = np.array([0.25, 0.0, 0.08])  # [m] Grab's start: above the block region, gripper down
@@ -42,7 +42,7 @@ class NedCell:
         self.profile = profile
         self.sw = stopwatch or Stopwatch(False)
         self.backend = backend or make_backend(profile)
-        kin = ArmKinematics(profile.resolve(profile.robot.kinematics), profile.robot.tcp_frame)
+        kin = arm_kinematics(profile)
         self.ctrl = ArmController(profile, kin, self.sw)
         self.kin = kin
         self.ctrl_dt = profile.rates.ctrl_dt

@@ -4,8 +4,10 @@
     vias-runtime --profile ned_sim --realtime      # paced to wall-clock time
     vias-runtime --profile hw_profiles/my.toml     # a profile given by path
 
-Bad input (profile, policy file, backend) ends with one line on stderr and exit status 2. Ctrl-C
-(exit 130) and SIGTERM (exit 143) stop the run with the drives taken down and the log closed.
+Bad input (profile, policy file, backend) ends with one line on stderr and exit status 2; a run an
+error stops mid-way prints its summary first. Ctrl-C (exit 130) and SIGTERM (exit 143) stop the run
+with the drives taken down and the log closed. A recording already at the log's path is kept,
+renamed with its time.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ import signal
 import sys
 import threading
 from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
 
 import tyro
 
@@ -28,34 +32,76 @@ class Args:
     episodes: int | None = None
     """overrides the profile's task.episodes"""
     realtime: bool = False
-    """pace a simulated backend to wall-clock time"""
+    """pace a simulated backend to wall-clock time (overrides backend.realtime = false)"""
+    no_realtime: bool = False
+    """run a simulated backend as fast as it goes (overrides backend.realtime = true)"""
     rrd: str | None = None
-    """where to write the Rerun recording (default: the profile's logging.rrd_path)"""
+    """where to write the Rerun recording (default: the profile's logging.rrd_path); a recording
+    already there is kept, renamed with its time"""
     spawn_viewer: bool = False
-    """also stream live to a spawned Rerun viewer"""
+    """also stream live to a spawned Rerun viewer (overrides logging.spawn_viewer = false)"""
+    no_spawn_viewer: bool = False
+    """no live viewer (overrides logging.spawn_viewer = true)"""
     no_log: bool = False
     """disable Rerun logging"""
     quiet: bool = False
-    """no progress lines on stderr (the summary still goes to stdout)"""
+    """no progress lines on stderr (the summary, warnings included, still goes to stdout)"""
+
+
+def _either(on: bool, off: bool, flag: str) -> bool | None:
+    """A profile setting's command-line override: True, False, or None (the profile decides)."""
+    if on and off:
+        from .config import ProfileError
+
+        raise ProfileError(f"--{flag} and --no-{flag} contradict each other; give one")
+    return True if on else False if off else None
+
+
+def keep_previous_recording(path: Path) -> Path | None:
+    """Move a recording already at ``path`` aside (``<stem>.<its time>.rrd``) so that a new run does
+    not truncate it: rerunning a command must not lose the log of the run before. Returns where it
+    went, or None if nothing was there."""
+    if not path.exists():
+        return None
+    stamp = datetime.fromtimestamp(path.stat().st_mtime).strftime("%Y%m%d-%H%M%S")
+    for k in range(1000):
+        dest = path.with_name(f"{path.stem}.{stamp}{f'-{k}' if k else ''}{path.suffix}")
+        if not dest.exists():
+            path.rename(dest)
+            return dest
+    raise FileExistsError(f"{path}: 1,000 earlier recordings of the same second beside it; move some away")
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(Args, args=argv)
+    # flags come one way only (--realtime, --no-realtime; no --no-quiet or --no-no-log)
+    args = tyro.cli(Args, args=argv, config=(tyro.conf.FlagCreatePairsOff,))
     from .backends import BackendError
     from .config import REPO_ROOT, ProfileError, load_profile
     from .loop import run
     from .policy import PolicyError
 
+    progress = None if args.quiet else lambda line: print(f"[vias-runtime] {line}", file=sys.stderr, flush=True)
     try:
         if args.seed is not None and args.seed < 0:
             raise ProfileError(f"--seed must be >= 0, got {args.seed}")
         if args.episodes is not None and args.episodes < 1:
             raise ProfileError(f"--episodes must be at least 1, got {args.episodes}")
+        realtime = _either(args.realtime, args.no_realtime, "realtime")
+        spawn = _either(args.spawn_viewer, args.no_spawn_viewer, "spawn-viewer")
         profile = load_profile(args.profile)
         seed = profile.task.seed if args.seed is None else args.seed
+        logging_on = not args.no_log and profile.logging.enabled
+        if args.rrd and not logging_on:
+            why = "--no-log" if args.no_log else f"{profile.path}: logging.enabled = false"
+            raise ProfileError(f"--rrd {args.rrd} asks for a recording, but logging is off ({why})")
         rrd = None
-        if not args.no_log and profile.logging.enabled:
+        if logging_on:
             rrd = args.rrd or str(REPO_ROOT / profile.logging.rrd_path.format(profile=profile.name, seed=seed))
+            if Path(rrd).is_dir():
+                raise ProfileError(f"--rrd {rrd}: is a folder; give the recording's file name, e.g. {Path(rrd) / 'run.rrd'}")
+            kept = keep_previous_recording(Path(rrd))
+            if kept and progress:
+                progress(f"the recording already at {rrd} was kept as {kept}")
         if args.no_log:
             import dataclasses
 
@@ -65,16 +111,28 @@ def main(argv: list[str] | None = None) -> int:
                 profile,
                 seed=seed,
                 episodes=args.episodes,
-                realtime=args.realtime or None,
+                realtime=realtime,
                 rrd_path=rrd,
-                spawn=args.spawn_viewer or profile.logging.spawn_viewer,
-                progress=None if args.quiet else lambda line: print(f"[vias-runtime] {line}", file=sys.stderr, flush=True),
+                spawn=profile.logging.spawn_viewer if spawn is None else spawn,
+                progress=progress,
             )
-    except (ProfileError, PolicyError, BackendError, FileNotFoundError) as e:
+    except (ProfileError, PolicyError, BackendError, FileNotFoundError, FileExistsError) as e:
+        _partial_summary(e)
         print(f"vias-runtime: error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:  # a defect: its traceback, but the run's figures and log path first
+        _partial_summary(e)
+        raise
     print(summary.format())
     return {None: 0, "Ctrl-C": 130, "SIGTERM": 143}[summary.interrupted]
+
+
+def _partial_summary(e: BaseException) -> None:
+    """A run stopped by an error (a bus timeout, an EMCY, a failed homing) still prints what it did:
+    the episodes and successes so far, faults, link figures and where its log is."""
+    summary = getattr(e, "run_summary", None)
+    if summary is not None:
+        print(summary.format(), flush=True)
 
 
 @contextlib.contextmanager

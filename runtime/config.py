@@ -253,12 +253,21 @@ def _semantic_checks(p: Profile, src: str) -> None:
             raise ProfileError(f"{src}: field 'robot.{name}': file not found: {f}")
 
 
-def resolve_profile_path(name_or_path: str) -> Path:
-    """``--profile`` takes a name from hw_profiles/ (``ned_sim``) or a path to a TOML file."""
+def resolve_profile_path(name_or_path: str, relative_to: Path | None = None) -> Path:
+    """``--profile`` takes a name from hw_profiles/ (``ned_sim``) or a path to a TOML file.
+
+    A name is looked up in hw_profiles/ unless it looks like a path (a ``.toml`` suffix, a ``/``) or
+    names a file here: a folder that happens to be called ``ned_sim`` does not hide the profile. A
+    relative path is taken from ``relative_to`` when given (``extends`` in a profile: the folder of the
+    file that says it, as other tools' ``extends`` do), else from the current directory."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists() or "/" in name_or_path:
+    if relative_to is not None and not p.is_absolute():
+        p = relative_to / p
+    if p.suffix == ".toml" or p.is_file() or "/" in name_or_path:
+        if p.is_dir():
+            raise ProfileError(f"{p}: is a folder, not a profile file (profiles are TOML files, e.g. hw_profiles/ned_sim.toml)")
         if not p.exists():
-            raise ProfileError(f"{name_or_path}: profile file not found")
+            raise ProfileError(f"{p}: profile file not found")
         return p
     cand = PROFILE_DIR / f"{name_or_path}.toml"
     if not cand.exists():
@@ -279,16 +288,20 @@ def _read_toml(path: Path, chain: tuple[str, ...] = ()) -> dict:
     """The profile's table, with ``extends = "<profile>"`` resolved (a base profile's tables, overridden)."""
     src = str(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise ProfileError(f"{src}: not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ProfileError(f"{src}: not a text file in UTF-8, as TOML must be ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise ProfileError(f"{src}: cannot read the profile: {e.strerror or e}") from None
     base = data.pop("extends", None)
     if base is None:
         return data
     if not isinstance(base, str):
         raise ProfileError(f"{src}: field 'extends' must be a profile name or path, got {base!r}")
     try:
-        base_path = resolve_profile_path(base)
+        base_path = resolve_profile_path(base, relative_to=path.parent)
     except ProfileError as e:
         raise ProfileError(f"{src}: field 'extends': {e}") from None
     key = str(base_path.resolve())

@@ -25,7 +25,7 @@ import pinocchio as pin
 
 from .backends.base import BackendError, JointCommand, RobotState
 from .config import Profile
-from .kinematics import ArmKinematics, IKResult, down_heading_frame
+from .kinematics import ArmKinematics, IKResult, arm_kinematics, down_heading_frame
 from .safety import FaultEvent, FaultLog, check_setpoint, clamp_workspace, validate_action
 from .trajectory import JointTrajectoryGenerator, TrajectoryStep
 
@@ -86,7 +86,7 @@ class TickOutput:
 class ArmController:
     def __init__(self, profile: Profile, kinematics: ArmKinematics | None = None, stopwatch: Stopwatch | None = None) -> None:
         self.profile = profile
-        self.kin = kinematics or ArmKinematics(profile.resolve(profile.robot.kinematics), profile.robot.tcp_frame)
+        self.kin = kinematics or arm_kinematics(profile)
         lim = profile.limits
         self.ctrl_dt = profile.rates.ctrl_dt
         self.v_max = self.kin.v_max * lim.joint_vel_scale

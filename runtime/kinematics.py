@@ -182,6 +182,20 @@ except Exception:  # pragma: no cover - depends on the NumPy build
     _solve = np.linalg.solve
 
 
+def arm_kinematics(profile) -> ArmKinematics:
+    """The profile's arm model (``robot.kinematics`` with its ``robot.tcp_frame``). A file that is not
+    a usable MJCF arm, or a frame it lacks, is a :class:`~vias.runtime.config.ProfileError` naming
+    both fields, not a traceback from Pinocchio or MuJoCo."""
+    from .config import ProfileError
+
+    path = profile.resolve(profile.robot.kinematics)
+    try:
+        return ArmKinematics(path, profile.robot.tcp_frame)
+    except (ValueError, RuntimeError) as e:  # MuJoCo raises ValueError, Pinocchio's parser RuntimeError
+        raise ProfileError(f"{profile.path or profile.name}: fields 'robot.kinematics' ({path}) and 'robot.tcp_frame' "
+                           f"({profile.robot.tcp_frame!r}) do not make an arm model: {' '.join(str(e).split())}") from None
+
+
 def tcp_down_rotation(yaw: float, approach_axis: np.ndarray, heading_axis: np.ndarray) -> np.ndarray:
     """oRtcp with the TCP's ``approach_axis`` (a unit axis of the TCP frame) pointing along gravity
     and its ``heading_axis`` pointing horizontally at angle ``yaw``: the gripper kept vertical."""

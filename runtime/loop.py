@@ -59,6 +59,7 @@ class RunSummary:
     backend_is_hw: bool = False
     link: str | None = None  # the hardware backend's one-line link summary
     policies: dict[str, str] = field(default_factory=dict)  # task -> provenance line (file, algorithm, critic, steps)
+    warnings: list[str] = field(default_factory=list)  # also printed with --quiet, which silences only progress
 
     @property
     def real_time_factor(self) -> float:
@@ -89,6 +90,7 @@ class RunSummary:
         if self.error:
             lines.append(f"  stopped by      {self.error}")
         lines.append(f"  rerun log       {self.rrd_path or '(logging disabled)'}")
+        lines.extend(f"  warning         {w}" for w in self.warnings)
         return "\n".join(lines)
 
 
@@ -171,8 +173,10 @@ def run(
                          policies={task: policy_provenance(pol) for task, pol in policies.items() if isinstance(pol, OnnxPolicy)})
     recorder = RunRecorder(rrd_path, recording_id=f"{profile.name}-seed{seed}", flush_ticks=lg.flush_ticks, spawn=spawn,
                            diagnostics=cell.backend.diagnostics if hw else None) if lg.enabled else None
-    if recorder and recorder.warning and progress:
-        progress(recorder.warning)
+    if recorder and recorder.warning:
+        summary.warnings.append(recorder.warning)
+        if progress:
+            progress(recorder.warning)
     cam_every = max(1, int(round(1.0 / (lg.camera_hz * profile.rates.ctrl_dt)))) if lg.camera_hz > 0 else 0
     can_render = hasattr(cell.backend, "render")
     pacer = None
@@ -260,6 +264,7 @@ def run(
         summary.error = f"{type(e).__name__}: {e}"
         if recorder:
             recorder.log_event(tick, cell.t, "error", summary.error, level="ERROR")
+        e.run_summary = summary  # filled in by the finally below; the CLI prints it with the error
         raise
     finally:
         try:

@@ -323,6 +323,143 @@ def test_bad_input_gives_one_clear_line(args, needle, tmp_path, tiny_profile):
     assert len(err) == 1 and err[0].startswith("vias-runtime: error:") and needle in err[0], r.stderr
 
 
+@pytest.mark.parametrize(
+    "edit, extra, needle",
+    [
+        # fields that only Pinocchio or MuJoCo can judge: a traceback (ValueError/RuntimeError) before
+        (('tcp_frame = "tcp"', 'tcp_frame = "tcp_typo"'), [], "no frame 'tcp_typo'"),
+        (('kinematics = "models/ned/ned2.xml"', 'kinematics = "models/ned/scene.xml"'), [], "do not make an arm model"),
+        (('kinematics = "models/ned/ned2.xml"', 'kinematics = "README.md"'), [], "do not make an arm model"),
+        (('scene = "models/ned/scene.xml"', 'scene = "README.md"'), [], "MuJoCo cannot load it"),
+        (None, ["--realtime", "--no-realtime"], "--realtime and --no-realtime contradict each other"),
+        (None, ["--spawn-viewer", "--no-spawn-viewer"], "contradict each other"),
+        (None, ["--rrd", "x.rrd", "--no-log"], "asks for a recording, but logging is off (--no-log)"),
+    ],
+)
+def test_bad_robot_fields_and_flag_clashes_give_one_clear_line(edit, extra, needle, tmp_path, tiny_profile):
+    text = tiny_profile.read_text()
+    if edit is not None:
+        assert edit[0] in text
+        text = text.replace(edit[0], edit[1])
+    p = tmp_path / "p.toml"
+    p.write_text(text)
+    r = cli("--profile", str(p), "--quiet", *(extra or ["--no-log"]))
+    assert r.returncode == 2, r.stderr
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vias-runtime: error:") and needle in err[0], r.stderr
+
+
+def test_a_bad_profile_file_gives_one_clear_line(tmp_path, monkeypatch):
+    """A folder, a file that is not UTF-8, or an unreadable one: one line each, not a traceback. A
+    folder that happens to be called like a shipped profile does not hide it."""
+    from vias.runtime.cli import main
+
+    import contextlib
+    import io
+
+    def run_main(argv):
+        buf_err, buf_out = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stderr(buf_err), contextlib.redirect_stdout(buf_out):
+            code = main([*argv, "--no-log", "--quiet", "--episodes", "1"])
+        return code, buf_err.getvalue().strip().splitlines()
+
+    code, err = run_main(["--profile", str(tmp_path)])
+    assert code == 2 and len(err) == 1 and "is a folder, not a profile file" in err[0], err
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes('name = "caf\xe9"\n'.encode("latin-1"))
+    code, err = run_main(["--profile", str(bad)])
+    assert code == 2 and len(err) == 1 and "not a text file in UTF-8" in err[0], err
+    from vias.runtime.config import resolve_profile_path
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ned_sim").mkdir()
+    assert resolve_profile_path("ned_sim") == PROFILE_DIR / "ned_sim.toml"
+
+
+def test_extends_by_path_is_taken_from_the_profile_s_own_folder(tmp_path, monkeypatch):
+    from vias.runtime.config import ProfileError
+
+    d = tmp_path / "profiles"
+    d.mkdir()
+    (d / "base.toml").write_text('extends = "ned_sim"\n[task]\nepisodes = 7\n')
+    (d / "child.toml").write_text('extends = "base.toml"\n[task]\nseed = 3\n')
+    monkeypatch.chdir(tmp_path)  # base.toml is not here, only beside child.toml
+    prof = load_profile(str(d / "child.toml"))
+    assert (prof.task.episodes, prof.task.seed) == (7, 3)
+    (d / "orphan.toml").write_text('extends = "nowhere.toml"\n')
+    with pytest.raises(ProfileError, match=re.escape(f"{d / 'nowhere.toml'}: profile file not found")):
+        load_profile(str(d / "orphan.toml"))
+
+
+def test_a_rerun_keeps_the_previous_recording_and_warns_on_a_folder(tiny_profile, tmp_path):
+    """Rerunning a command (the demo twice, or --episodes 50 after it) must not truncate the first
+    run's log: it is moved aside, named with its time, and the new run writes the path asked for."""
+    rrd = tmp_path / "r.rrd"
+    first = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(rrd))
+    assert first.returncode == 0, first.stderr
+    before = rrd.read_bytes()
+    second = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(rrd))
+    assert second.returncode == 0, second.stderr
+    kept = [p for p in tmp_path.glob("r.*.rrd")]
+    assert len(kept) == 1 and kept[0].read_bytes() == before, kept
+    assert rrd.exists() and f"was kept as {kept[0]}" in second.stderr
+    r = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(tmp_path), "--quiet")
+    assert r.returncode == 2 and "is a folder; give the recording's file name" in r.stderr
+
+
+def test_a_run_stopped_by_an_error_still_prints_its_summary(tiny_profile, tmp_path):
+    """An error in the loop (here: homing given too few ticks to reach the home pose) ends with the
+    one error line, and the figures of what ran before it are printed, not thrown away."""
+    text = tiny_profile.read_text()
+    p = tmp_path / "home.toml"
+    assert 'start = "reset"' in text
+    p.write_text(text.replace('start = "reset"', 'start = "home"\nhome_ticks = 1'))
+    r = cli("--profile", str(p), "--quiet", "--rrd", str(tmp_path / "h.rrd"))
+    assert r.returncode == 2, r.stderr
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "homing" in err[0], r.stderr
+    assert "stopped by" in r.stdout and "homing" in r.stdout and f"rerun log       {tmp_path / 'h.rrd'}" in r.stdout, r.stdout
+
+
+def test_no_flags_override_a_profile_that_turns_pacing_and_the_viewer_on(tmp_path, monkeypatch):
+    """--no-realtime and --no-spawn-viewer used to be accepted and ignored: the CLI passed
+    ``args.realtime or None`` and ``args.spawn_viewer or profile...``, so a profile's true won."""
+    from vias.runtime import cli, loop
+
+    text = (PROFILE_DIR / "ned_sim.toml").read_text()
+    assert "realtime = false" in text and "spawn_viewer = false" in text
+    p = tmp_path / "paced.toml"
+    p.write_text(text.replace("realtime = false", "realtime = true").replace("spawn_viewer = false", "spawn_viewer = true"))
+    seen = []
+
+    def fake_run(profile, **kw):
+        seen.append((kw["realtime"], kw["spawn"]))
+        return loop.RunSummary(profile.name, "stub", kw["seed"])
+
+    monkeypatch.setattr(loop, "run", fake_run)
+    for flags, expect in [([], (None, True)), (["--no-realtime", "--no-spawn-viewer"], (False, False)),
+                          (["--realtime", "--spawn-viewer"], (True, True))]:
+        assert cli.main(["--profile", str(p), "--no-log", "--quiet", *flags]) == 0
+        assert seen[-1] == expect, (flags, seen[-1])
+
+
+def test_a_recorder_warning_is_in_the_summary_even_when_quiet(tiny_profile, tmp_path, monkeypatch):
+    """--quiet silences progress lines; a warning (no live viewer) still reaches the user, in the
+    summary on stdout."""
+    from vias.runtime import loop
+
+    class NoViewer(loop.RunRecorder):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.warning = "live viewer not started (test); recording to file only"
+
+    monkeypatch.setattr(loop, "RunRecorder", NoViewer)
+    prof = load_profile(str(tiny_profile))
+    summary = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "w.rrd"), progress=None)
+    assert summary.warnings == ["live viewer not started (test); recording to file only"]
+    assert "  warning         live viewer not started (test)" in summary.format()
+
+
 def test_the_drives_are_taken_down_before_the_log_is_flushed(tiny_profile, tmp_path, monkeypatch):
     """On the way out the cell is closed first (hardware drives back to pre-operational), then the
     log: a flush can take a while, and the drives should not wait for it (found by a review)."""

@@ -210,7 +210,10 @@ class CanDrives(Backend):
     def _connect(self) -> None:
         o = self.opts
         self._all_nodes = frozenset((*o.joint_nodes, o.gripper_node))
-        ranges = joint_ranges(self.profile.resolve(self.profile.robot.kinematics), (*ARM_JOINTS, "finger_left"))
+        try:
+            ranges = joint_ranges(self.profile.resolve(self.profile.robot.kinematics), (*ARM_JOINTS, "finger_left"))
+        except ValueError as e:
+            raise BackendError(f"robot.kinematics: no joint ranges for the drives: {e}") from None
         self.arm_range, self.finger_range = ranges[:-1], ranges[-1]
         try:
             self.bus = can.Bus(interface=o.interface, channel=o.channel, bitrate=o.bitrate, receive_own_messages=False)

@@ -68,7 +68,10 @@ class MujocoTwin(Backend):
         path = self.profile.resolve(self.profile.robot.scene)
         if not path.exists():
             raise BackendError(f"MuJoCo scene not found: {path}")
-        self.model = mujoco.MjModel.from_xml_path(str(path))
+        try:
+            self.model = mujoco.MjModel.from_xml_path(str(path))
+        except ValueError as e:  # MuJoCo's parser and compiler errors
+            raise BackendError(f"robot.scene {path}: MuJoCo cannot load it: {' '.join(str(e).split())}") from None
         m = self.model
         if abs(m.opt.timestep - self.profile.rates.sim_dt) > 1e-12:
             m.opt.timestep = self.profile.rates.sim_dt
