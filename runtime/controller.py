@@ -31,6 +31,18 @@ from .trajectory import JointTrajectoryGenerator, TrajectoryStep
 
 ACTION_DIM = 4
 ACTION_SEMANTICS = "tcp_delta_xyz_base_frame[3]*ee_step_m + gripper[1](>0 close); range [-1,1]"
+# The profile values that give an action its size: a policy trained with one set moves otherwise
+# under another (twice the TCP step, or the same step at twice the rate). Recorded in the ONNX
+# metadata (``vias.action_scale``) and compared with the running profile's at load.
+ACTION_SCALE_FIELDS = (("ee_step_m", "limits", "ee_step"), ("ctrl_dt_s", "rates", "ctrl_dt"),
+                       ("gripper_speed_mps", "limits", "gripper_speed"))
+
+
+def action_scale(profile: Profile) -> dict[str, float]:
+    """The profile's action scale, as recorded in a policy's ``vias.action_scale``."""
+    return {key: float(getattr(getattr(profile, table), name)) for key, table, name in ACTION_SCALE_FIELDS}
+
+
 START_LIMIT_TOL = 0.005  # [rad] a measured start this far past a joint limit is clamped onto it; further is refused
 
 

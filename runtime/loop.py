@@ -18,7 +18,7 @@ import numpy as np
 
 from .cell import NedCell
 from .config import Profile
-from .controller import ACTION_DIM, ACTION_SEMANTICS, Stopwatch
+from .controller import ACTION_DIM, ACTION_SEMANTICS, Stopwatch, action_scale
 from .policy import OnnxPolicy, PolicySpec
 from .recorder import RunRecorder
 from .tasks.ned import OBS_LAYOUT
@@ -145,7 +145,7 @@ def load_policies(profile: Profile) -> dict[str, OnnxPolicy]:
     out = {}
     for task in dict.fromkeys(profile.task.sequence):
         path = profile.resolve(getattr(profile.policy, task))
-        out[task] = OnnxPolicy(path, expect=PolicySpec(task, OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS))
+        out[task] = OnnxPolicy(path, expect=PolicySpec(task, OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS, action_scale(profile)))
     return out
 
 

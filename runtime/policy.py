@@ -15,6 +15,7 @@ deterministic run to run on the same machine.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -29,6 +30,9 @@ def _layout_size(k) -> int:
     return k
 
 
+# The action scale (controller.action_scale) of a file whose metadata has no ``vias.action_scale``:
+# training's envs ran on the ned_sim profile, and these are its values since the first commit (9273180).
+LEGACY_ACTION_SCALE = {"ee_step_m": 0.015, "ctrl_dt_s": 0.04, "gripper_speed_mps": 0.2}
 REQUIRED_METADATA = ("vias.task", "vias.obs_layout", "vias.obs_dim", "vias.action_dim", "vias.action_semantics")
 
 
@@ -50,6 +54,7 @@ class PolicySpec:
     obs_layout: tuple[tuple[str, int], ...]
     action_dim: int
     action_semantics: str
+    action_scale: dict[str, float] | None = None  # the running profile's (controller.action_scale); None: not checked
 
 
 def _session_options():
@@ -89,6 +94,16 @@ class OnnxPolicy:
             raise PolicyError(f"{self.path}: malformed metadata (obs_layout must be a JSON list of [name, size], "
                               f"obs_dim and action_dim integers): {type(e).__name__}: {e}") from None
         self.action_semantics = meta["vias.action_semantics"]
+        # Files exported before the key existed (the shipped ones among them) were all trained in envs
+        # on ned_sim, whose three values have not changed since the first commit: that is their scale.
+        self.action_scale: dict[str, float] = dict(LEGACY_ACTION_SCALE)
+        if "vias.action_scale" in meta:
+            try:
+                scale = json.loads(meta["vias.action_scale"])
+                self.action_scale = {str(k): float(v) for k, v in scale.items()}
+            except (ValueError, TypeError, AttributeError) as e:
+                raise PolicyError(f"{self.path}: malformed metadata vias.action_scale (a JSON object of numbers): "
+                                  f"{type(e).__name__}: {e}") from None
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         if [i.name for i in inputs] != ["obs"]:
             raise PolicyError(f"{self.path}: expected one input named 'obs', got {[i.name for i in inputs]}")
@@ -146,6 +161,12 @@ class OnnxPolicy:
             raise PolicyError(f"{self.path}: action_dim {self.action_dim}, expected {expect.action_dim}")
         if self.action_semantics != expect.action_semantics:
             raise PolicyError(f"{self.path}: action semantics '{self.action_semantics}' differ from the runtime's '{expect.action_semantics}'")
+        if expect.action_scale is not None:
+            diff = [f"{k} {self.action_scale.get(k)} (profile: {v:g})" for k, v in expect.action_scale.items()
+                    if self.action_scale.get(k) is None or not math.isclose(self.action_scale[k], v, rel_tol=1e-9)]
+            if diff:
+                raise PolicyError(f"{self.path}: trained with another action scale than the profile gives, so its actions "
+                                  f"would mean other motions: {', '.join(diff)}; run it with the training's values or retrain")
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         if np.shape(obs) != self._buf.shape[1:]:  # assigning would broadcast a scalar or [1] to every input

@@ -168,7 +168,8 @@ def test_policy_validation_refuses_mismatches(two_runs, tmp_path):
     fractional = json.dumps([[n, k + 0.9] for n, k in OBS_LAYOUT])
     zero = json.dumps([[n, k] for n, k in OBS_LAYOUT] + [["spare", 0]])
     for i, (key, value) in enumerate([("vias.obs_layout", "not json"), ("vias.obs_layout", "[1, 2]"), ("vias.obs_dim", "23.0"),
-                                      ("vias.obs_layout", fractional), ("vias.obs_layout", zero)]):
+                                      ("vias.obs_layout", fractional), ("vias.obs_layout", zero),
+                                      ("vias.action_scale", "[0.015]"), ("vias.action_scale", '{"ee_step_m": "big"}')]):
         with pytest.raises(PolicyError, match="malformed metadata"):
             OnnxPolicy(edited(f"malformed{i}.onnx", meta_set(key, value)))
     # an observation of the wrong shape is refused, not broadcast to every input

@@ -460,6 +460,35 @@ def test_a_recorder_warning_is_in_the_summary_even_when_quiet(tiny_profile, tmp_
     assert "  warning         live viewer not started (test)" in summary.format()
 
 
+@pytest.mark.parametrize("which", ["shipped", "trained"])
+@pytest.mark.parametrize("edit", [("ee_step = 0.015", "ee_step = 0.03"), ("ctrl_dt = 0.04", "ctrl_dt = 0.02"),
+                                  ("gripper_speed = 0.2", "gripper_speed = 0.1")])
+def test_a_policy_refuses_a_profile_that_changes_what_its_actions_mean(which, edit, tiny_profile, tmp_path):
+    """The action is a TCP step of ``a * ee_step`` per ``ctrl_dt`` tick and a gripper rate: a profile
+    with other values would run the policy at another scale, silently. Files record their training's
+    values (``vias.action_scale``); the shipped ones, exported before that, are known to have
+    ned_sim's (unchanged since the first commit)."""
+    from vias.runtime.policy import LEGACY_ACTION_SCALE, OnnxPolicy, PolicyError
+
+    base = PROFILE_DIR / "ned_sim.toml" if which == "shipped" else tiny_profile
+    text = base.read_text()
+    prof = load_profile(str(base))
+    pol = load_policies(prof)["grab"]  # the unchanged profile loads
+    if which == "trained":
+        assert "vias.action_scale" in pol.metadata
+        assert pol.action_scale == {"ee_step_m": 0.015, "ctrl_dt_s": 0.04, "gripper_speed_mps": 0.2}
+    else:
+        assert "vias.action_scale" not in pol.metadata and pol.action_scale == LEGACY_ACTION_SCALE
+    assert edit[0] in text
+    p = tmp_path / "scaled.toml"
+    p.write_text(text.replace(edit[0], edit[1]))
+    with pytest.raises(PolicyError, match=r"trained with another action scale than the profile gives"):
+        load_policies(load_profile(str(p)))
+    r = cli("--profile", str(p), "--no-log", "--quiet")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "another action scale" in r.stderr, r.stderr
+    assert isinstance(pol, OnnxPolicy)
+
+
 def test_the_drives_are_taken_down_before_the_log_is_flushed(tiny_profile, tmp_path, monkeypatch):
     """On the way out the cell is closed first (hardware drives back to pre-operational), then the
     log: a flush can take a while, and the drives should not wait for it (found by a review)."""

@@ -30,7 +30,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from vias.runtime.config import REPO_ROOT, load_profile
-from vias.runtime.controller import ACTION_DIM, ACTION_SEMANTICS
+from vias.runtime.controller import ACTION_DIM, ACTION_SEMANTICS, action_scale
 from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
 from vias.runtime.tasks.env import NedSkillEnv, grab_policy_path
 
@@ -297,6 +297,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
             "vias.obs_dim": str(OBS_DIM),
             "vias.action_dim": str(ACTION_DIM),
             "vias.action_semantics": ACTION_SEMANTICS,
+            "vias.action_scale": action_scale(venv.get_attr("profile", indices=[0])[0]),  # the envs' profile
             "vias.env_id": ENV_IDS[args.task],
             "vias.algo": algo_name,
             "vias.command": command,
