@@ -131,6 +131,12 @@ def test_put_after_policy_grab_starts_where_the_shipped_grab_policy_ends():
     a.close(), b.close()
     with pytest.raises(PolicyError, match="task"):  # a Put file is not a Grab policy
         NedSkillEnv("put", put_start="after_policy_grab", grab_policy="models/policies/put_ppo.onnx")
+    import dataclasses
+
+    prof = load_profile("ned_sim")
+    coarse = dataclasses.replace(prof, limits=dataclasses.replace(prof.limits, ee_step=0.03))
+    with pytest.raises(PolicyError, match="another action scale"):  # the Grab file was trained at ee_step 0.015
+        NedSkillEnv("put", profile=coarse, put_start="after_policy_grab")
 
 
 @pytest.mark.parametrize("task", ["grab", "put"])
