@@ -136,6 +136,33 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
     assert (fig / "fig3.md").read_text() == fig3_md
 
 
+def test_fig3_agents_subset_and_runs_of_an_older_agent_revision_are_not_reused(tmp_path):
+    """``--agents`` reruns part of an experiment; a complete run made by an earlier revision of its
+    agent (R Shaping before it was asked on every step) is refused, not silently reused, while the
+    agents that did not change keep their runs (a result.json without the key is revision 1)."""
+    from vias.training.household.experiments import Grid, fig3
+    from vias.training.household.train import AGENT_REVISION
+
+    assert AGENT_REVISION["rshape"] == 2
+    over = dict(eval_every=100, eval_episodes=2, final_eval_episodes=2, learning_starts=50, hidden=32, batch_size=16)
+    grid = Grid(out=str(tmp_path / "res"), tasks=("setup_table",), seeds=1, steps_scale=0.02, overrides=over)
+    out = fig3(grid, ["rshape", "tdqn"])
+    assert [r["agent"] for r in out["results"]] == ["tdqn", "rshape"]  # the experiment's order
+    md = (tmp_path / "res" / "fig3" / "fig3.md").read_text()
+    assert "R Shaping" in md and "Q Shaping" not in md and "| VIAS |" not in md
+    runs = tmp_path / "res" / "runs" / "sim-noisy" / "setup_table"
+    for agent, rev in (("tdqn", 1), ("rshape", 2)):
+        res = json.loads((runs / agent / "seed0" / "result.json").read_text())
+        assert res["agent_revision"] == rev
+        del res["agent_revision"]  # as written before the key existed
+        (runs / agent / "seed0" / "result.json").write_text(json.dumps(res))
+    assert len(fig3(grid, ["tdqn"])["results"]) == 1  # tdqn's run is still current
+    with pytest.raises(SystemExit, match=r"revision 1 of agent 'rshape'.*current revision 2"):
+        fig3(grid, ["rshape"])
+    p = _cli("fig3", "--out", str(tmp_path / "res"), "--agents", "vias_no_as", cwd=tmp_path)
+    assert p.returncode == 2 and "fig3 has no agent 'vias_no_as' (its agents: tdqn, rshape, qshape, vias)" in p.stderr
+
+
 def test_step_ratio_measured_bound_and_missing():
     from vias.training.household.experiments import step_ratio
 
@@ -232,8 +259,10 @@ class _RecordingCritic:
 @pytest.mark.parametrize("agent", [a for a in AGENTS if a != "tdqn"])
 def test_critic_is_asked_exactly_where_its_answer_is_used(agent, exact_critic, monkeypatch):
     """During learning the critic gets the transition of every M-th step and no other: for the AS agents
-    and R Shaping (V of o and o') the whole run, for Q Shaping only inside its window, for VIAS w/o AS
-    never (its only request is D0's)."""
+    the whole run, for Q Shaping only inside its window, for VIAS w/o AS never (its only request is
+    D0's). R Shaping gets every step (V of o and o'), so its potential-based bonus is on every
+    transition and telescopes; on every M-th step only, the labelled steps kept one parity in every
+    episode (found by a review)."""
     steps = []  # (snapshot, action, next snapshot) of every training step
 
     def on_step(env, obs, before, action, after):
@@ -252,8 +281,8 @@ def test_critic_is_asked_exactly_where_its_answer_is_used(agent, exact_critic, m
     asked = [it for c in calls for it in c]
     end = {"qshape": 120, "vias_no_as": 0}.get(agent, 301)  # qshape: steps < 0.4 * 300
     want_steps = [s for s in range(3, end, 3)]
-    if agent == "rshape":  # V mode: the potentials of o and o', in pairs
-        want = [(x, None) for s in want_steps for x in (steps[s - 1][0], steps[s - 1][2])]
+    if agent == "rshape":  # V mode: the potentials of o and o', in pairs, on every step (whatever M)
+        want = [(x, None) for s in range(1, 301) for x in (steps[s - 1][0], steps[s - 1][2])]
     else:
         want = [(steps[s - 1][0], steps[s - 1][1]) for s in want_steps]
     assert [(it.observation, it.action) for it in asked] == want

@@ -60,6 +60,13 @@ class ExperimentArgs:
 
 
 @dataclass
+class CurveArgs(ExperimentArgs):
+    agents: tuple[str, ...] = ()
+    """only these of the experiment's agents (default: all), e.g. --agents rshape to rerun one baseline;
+    the outputs then show only them, so give such a run its own --out"""
+
+
+@dataclass
 class Table2Args(ExperimentArgs):
     seeds: int = 3
     critics: tuple[str, ...] = ()
@@ -101,8 +108,8 @@ def main(argv: list[str] | None = None) -> None:
         cmd = tyro.extras.subcommand_cli_from_dict(
             {
                 "train": Args,
-                "fig3": ExperimentArgs,
-                "fig4": ExperimentArgs,
+                "fig3": CurveArgs,
+                "fig4": CurveArgs,
                 "ratio": RatioArgs,
                 "table2": Table2Args,
                 "llm-policy": PolicyArgs,
@@ -132,8 +139,8 @@ def _dispatch(cmd, argv) -> None:
         ratio_experiment(cmd.grid(), cmd.mult, cmd.all_tasks)
     elif isinstance(cmd, PolicyArgs):
         llm_policy(cmd.grid(), cmd.episodes, list(cmd.choosers) or None)
-    elif isinstance(cmd, ExperimentArgs):
-        (fig3 if name == "fig3" else fig4)(cmd.grid())
+    elif isinstance(cmd, CurveArgs):
+        (fig3 if name == "fig3" else fig4)(cmd.grid(), cmd.agents)
     elif isinstance(cmd, ExportArgs):
         from vias.training.household.export import export_run  # noqa: PLC0415
 

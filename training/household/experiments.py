@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from vias.training.files import replacing, write_text_atomic
-from vias.training.household.train import Args, ArgsError, steps_to
+from vias.training.household.train import Args, ArgsError, agent_revision, steps_to
 from vias.training.household.world import TASKS
 
 TASK_TITLES = {"setup_table": "Setup Table", "prepare_food": "Prepare Food", "turn_on_tv": "Turn on TV"}
@@ -223,6 +223,9 @@ def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callabl
             res = json.loads(done.read_text())
             if not _same_config(res["args"], asdict(args)):
                 raise SystemExit(f"{done} was made with other settings; pass --force or another --out")
+            if (old := res.get("agent_revision", 1)) != (now := agent_revision(args.agent)):
+                raise SystemExit(f"{done} was made by revision {old} of agent {args.agent!r}, which learns differently "
+                                 f"from the current revision {now} (train.AGENT_REVISION); pass --force or another --out")
             results[job] = res
         else:
             todo.append((job, args))
@@ -412,13 +415,28 @@ def curve_experiment(name: str, grid: Grid, agents: Sequence[str], baseline: str
     return {"table": table, "wall_s": wall, "results": results}
 
 
-def fig3(grid: Grid) -> dict:
-    return curve_experiment("fig3", grid, ("tdqn", "rshape", "qshape", "vias"), "tdqn",
+FIG3_AGENTS = ("tdqn", "rshape", "qshape", "vias")
+FIG4_AGENTS = ("vias", "vias_no_as", "vias_no_vi")
+
+
+def _pick(name: str, all_agents: Sequence[str], only: Sequence[str] | None) -> tuple[str, ...]:
+    """``only`` of an experiment's agents, in the experiment's order (None or empty: all)."""
+    if not only:
+        return tuple(all_agents)
+    if bad := [a for a in only if a not in all_agents]:
+        raise ArgsError(f"{name} has no agent {bad[0]!r} (its agents: {', '.join(all_agents)})")
+    return tuple(a for a in all_agents if a in only)
+
+
+def fig3(grid: Grid, agents: Sequence[str] | None = None) -> dict:
+    """``agents``: a subset (e.g. one baseline rerun after a fix); its outputs then show only those."""
+    chosen = _pick("fig3", FIG3_AGENTS, agents)
+    return curve_experiment("fig3", grid, chosen, "tdqn" if "tdqn" in chosen else None,
                             "Fig 3: success rate vs environment steps")
 
 
-def fig4(grid: Grid) -> dict:
-    return curve_experiment("fig4", grid, ("vias", "vias_no_as", "vias_no_vi"), None,
+def fig4(grid: Grid, agents: Sequence[str] | None = None) -> dict:
+    return curve_experiment("fig4", grid, _pick("fig4", FIG4_AGENTS, agents), None,
                             "Fig 4: ablation, VIAS vs w/o AS vs w/o VI")
 
 

@@ -25,8 +25,8 @@ the least-squares form of the paper's update Q <- Q + alpha * TD + beta * (f - Q
 decaying (``beta_schedule``). Each term is a mean (TD over the batch, shaping over the items with
 f), so per labelled item the shaping weighs beta_t / p against its TD term, p the fraction of the
 batch with f (about 2 beta_t at M = 2); the README says so, and every committed run was made so. The critic is asked during learning only where the answer is used
-(``queries_critic``): every M steps for the AS agents and R Shaping, only inside its window for Q
-Shaping, never for VI-only.
+(``queries_critic``): every M steps for the AS agents, only inside its window for Q Shaping, never
+for VI-only, and every step for R Shaping (its potential-based bonus must be on every transition).
 
 The critic is whatever ``--critic`` names; the experiment defaults are SIMULATED critics
 (privileged planner values plus seeded noise, see vias.training.critic), not an LLM.
@@ -56,6 +56,14 @@ from vias.training.household.world import OK, TASKS
 from vias.training.tdqn import ReplayBuffer, beta_schedule, linear_schedule, make_tdqn, masked_q
 
 AGENTS = ("tdqn", "rshape", "qshape", "vias", "vias_no_as", "vias_no_vi")
+# Bumped when an agent learns differently with the same settings, so that an experiment does not
+# reuse its older runs as if they were current (``result.json`` records it; missing means 1).
+# rshape 2: the critic is asked on every step, so its bonus is on every transition (queries_critic).
+AGENT_REVISION = {"rshape": 2}
+
+
+def agent_revision(agent: str) -> int:
+    return AGENT_REVISION.get(agent, 1)
 Agent = Literal["tdqn", "rshape", "qshape", "vias", "vias_no_as", "vias_no_vi"]
 Task = Literal["setup_table", "prepare_food", "turn_on_tv"]
 EVAL_SEED_BASE = 1_000_000  # evaluation episodes are the same for every agent and run seed
@@ -137,8 +145,8 @@ class Args:
 
     # AS
     as_every: int = 2
-    """M: query the critic about the executed action every M environment steps (AS agents and R Shaping;
-    Q Shaping inside its window only; VI-only agents never, see queries_critic)"""
+    """M: query the critic about the executed action every M environment steps (AS agents; Q Shaping
+    inside its window only; VI-only agents never; R Shaping every step whatever M, see queries_critic)"""
     beta0: float = 1.0
     beta_schedule: Literal["exp", "linear", "const"] = "exp"
     beta_half_life: int = 4000
@@ -206,13 +214,20 @@ def critic_mode(agent: str) -> CriticMode | None:
 
 
 def queries_critic(args: Args, step: int) -> bool:
-    """Whether the transition of environment step ``step`` goes to the critic: every M steps, and only
-    for the agents that use its answer then (AS agents and R Shaping throughout, Q Shaping while its
-    term is on; VI-only agents never, their critic is D0's). A transition of step s is only ever
-    sampled at steps >= s, so skipping the others changes nothing the agent learns."""
+    """Whether the transition of environment step ``step`` goes to the critic: only for the agents
+    that use its answer then. R Shaping every step: its bonus gamma * phi(o') - phi(o) is
+    potential-based (leaves the optimal policy alone) only if every transition carries it, so that
+    it telescopes along an episode. On every M-th step only, it did not: the step limits are even and
+    the labelled steps fell on the same parity of every episode, so on a loop A -> B -> A only A -> B
+    was ever shaped, and a noisy critic could pay for going round. The AS agents every M steps
+    throughout, Q Shaping every M steps while its term is on; VI-only agents never (their critic is
+    D0's). A transition of step s is only ever sampled at steps >= s, so skipping the others changes
+    nothing the agent learns."""
+    if args.agent == "rshape":
+        return True
     if step % args.as_every:
         return False
-    if uses_as(args.agent) or args.agent == "rshape":
+    if uses_as(args.agent):
         return True
     if args.agent == "qshape":
         return qshape_on(args, step)
@@ -550,7 +565,7 @@ def train(args: Args, critic=None, progress=None) -> dict:
 
     stats = critic.stats() if critic is not None else {}
     result = {
-        "task": args.task, "agent": args.agent, "seed": args.seed,
+        "task": args.task, "agent": args.agent, "agent_revision": agent_revision(args.agent), "seed": args.seed,
         "critic": getattr(critic, "backend_name", None) if critic is not None else None,
         "critic_simulated": bool(critic is not None and str(getattr(critic, "backend_name", "")).startswith("sim")),
         "final_success": curve[-1]["success_rate"], "final_success_100": final_success,
