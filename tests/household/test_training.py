@@ -163,6 +163,39 @@ def test_fig3_agents_subset_and_runs_of_an_older_agent_revision_are_not_reused(t
     assert p.returncode == 2 and "fig3 has no agent 'vias_no_as' (its agents: tdqn, rshape, qshape, vias)" in p.stderr
 
 
+def test_llm_policy_counts_its_fallbacks_and_uses_the_runs_discount(tmp_path, monkeypatch):
+    """An unparsed choice falls back to the first valid action; the table now says how often (it was
+    silent). The chooser's domain takes the runs' gamma (a --set gamma=... was ignored there)."""
+    import vias.training.household.domain as D
+    from vias.training.household.experiments import Grid, llm_policy
+
+    gammas = []
+
+    class Recording(D.HouseholdDomain):
+        def __init__(self, task, gamma=0.9, **kw):
+            gammas.append(gamma)
+            super().__init__(task, gamma=gamma, **kw)
+
+    monkeypatch.setattr(D, "HouseholdDomain", Recording)
+    grid = Grid(out=str(tmp_path / "res"), tasks=("setup_table",), seeds=1, critic="sim-poor", overrides={"gamma": 0.8})
+    rows = llm_policy(grid, episodes=4, choosers=["sim-poor"])["rows"]
+    assert gammas == [0.8]
+    (row,) = rows
+    unparsed, decisions = (int(x) for x in row["unparsed_answers"].split(" / "))
+    assert decisions == round(row["avg_steps"] * 4)  # one decision per step of the 4 episodes
+    assert 0 < unparsed < decisions  # sim-poor leaves 10 % of its answers unparseable
+    md = (tmp_path / "res" / "llm_policy" / "llm_policy.md").read_text()
+    assert "unparsed answers (fallback) / decisions" in md and f"| {unparsed} / {decisions} |" in md
+
+
+@pytest.mark.parametrize("argv, needle", [(["llm-policy", "--workers", "2"], "--workers"),
+                                          (["llm-policy", "--force"], "--force"),
+                                          (["table2", "--critic", "sim-clean"], "--critic")])
+def test_options_an_experiment_would_ignore_are_refused(argv, needle, tmp_path):
+    p = _cli(*argv, "--out", str(tmp_path / "res"), cwd=tmp_path)
+    assert p.returncode == 2 and needle in p.stderr, p.stderr[-2000:]
+
+
 def test_step_ratio_measured_bound_and_missing():
     from vias.training.household.experiments import step_ratio
 

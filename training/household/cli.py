@@ -33,30 +33,42 @@ from vias.training.household.world import TASKS
 
 
 @dataclass
-class ExperimentArgs:
+class GridArgs:
+    """What every experiment takes: where, which seeds and tasks, the runs' settings."""
+
     out: str = "results/household"
     """output root: runs/, critic_cache.sqlite and one folder per experiment"""
     seeds: int = 5
     """seeds per (task, agent); the paper used 10"""
     seed_start: int = 0
     """first seed (e.g. --seed-start 10 --seeds 10: a fresh set 10-19; outputs go to <experiment>_seeds10-19)"""
-    workers: int = 1
-    """training processes in parallel (one torch thread each)"""
-    critic: str = "sim-noisy"
-    """critic spec (sim-* are SIMULATED)"""
     tasks: tuple[str, ...] = TASKS
     steps_scale: float = 1.0
     """multiply each task's environment-step budget"""
     set: tuple[str, ...] = ()
     """extra train Args for every run, as key=value, read by the field's type (e.g. --set eval_episodes=5
     beta0=0.5 double_dqn=true); seed, task, agent, critic, out and critic_cache are the grid's"""
+
+    def grid(self) -> Grid:
+        # only the experiments that train have workers and force, only those of one critic a critic
+        overrides = parse_overrides(self.set)
+        return Grid(out=self.out, tasks=tuple(self.tasks), seeds=self.seeds, seed_start=self.seed_start,
+                    critic=getattr(self, "critic", Grid.critic), workers=getattr(self, "workers", 1),
+                    steps_scale=self.steps_scale, overrides=overrides, force=getattr(self, "force", False))
+
+
+@dataclass
+class TrainingGridArgs(GridArgs):
+    workers: int = 1
+    """training processes in parallel (one torch thread each)"""
     force: bool = False
     """rerun runs that are already complete"""
 
-    def grid(self) -> Grid:
-        overrides = parse_overrides(self.set)
-        return Grid(out=self.out, tasks=tuple(self.tasks), seeds=self.seeds, seed_start=self.seed_start, critic=self.critic,
-                    workers=self.workers, steps_scale=self.steps_scale, overrides=overrides, force=self.force)
+
+@dataclass
+class ExperimentArgs(TrainingGridArgs):
+    critic: str = "sim-noisy"
+    """critic spec (sim-* are SIMULATED)"""
 
 
 @dataclass
@@ -67,7 +79,7 @@ class CurveArgs(ExperimentArgs):
 
 
 @dataclass
-class Table2Args(ExperimentArgs):
+class Table2Args(TrainingGridArgs):  # its critics are --critics, so no --critic
     seeds: int = 3
     critics: tuple[str, ...] = ()
     """critic specs to compare (default: real LLMs whose API key is set, then sim-clean, sim-noisy, sim-poor)"""
@@ -82,7 +94,9 @@ class RatioArgs(ExperimentArgs):
 
 
 @dataclass
-class PolicyArgs(ExperimentArgs):
+class PolicyArgs(GridArgs):  # trains nothing, so no --workers or --force
+    critic: str = "sim-noisy"
+    """the critic of the Fig 3 VIAS runs whose policies are compared (sim-* are SIMULATED)"""
     episodes: int = 100
     """episodes per task for each policy"""
     choosers: tuple[str, ...] = ()

@@ -595,19 +595,22 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
     seed_everything(0)
     rows = []
     for task in grid.tasks:
-        domain = HouseholdDomain(task)
+        # the domain with the runs' discount (a --set gamma=... reaches the chooser's values too)
+        domain = HouseholdDomain(task, gamma=run_args(grid, grid.critic, task, "vias", grid.seed_start).gamma)
         env = HouseholdEnv(task)
         for spec in specs:
             chooser = make_action_chooser(spec, domain, seed=0,
                                           cache_path=str(Path(grid.out) / "critic_cache.sqlite"))
-            stats = {"success": [], "steps": [], "oscillation": 0}
+            stats = {"success": [], "steps": [], "oscillation": 0, "unparsed": 0, "decisions": 0}
             for i in range(episodes):
                 obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
                 history = []
                 for t in range(1, env.world.step_limit + 1):
                     cands = [int(a) for a in np.flatnonzero(obs["action_mask"])]
-                    k, _prov = chooser.choose(env.last_snapshot, cands)
+                    k, prov = chooser.choose(env.last_snapshot, cands)
                     a = cands[k] if 0 <= k < len(cands) else cands[0]
+                    stats["decisions"] += 1
+                    stats["unparsed"] += not prov.parsed  # the answer fell back to index 0, the first valid action
                     history.append(a)
                     obs, _, term, trunc, _ = env.step(a)
                     if term or trunc:
@@ -650,11 +653,14 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
              f"(critic `{grid.critic}`), run greedily.", "",
              f"{episodes} episodes per task (same episodes for both policies); steps are averaged over all "
              "episodes, failures count the step limit.", "",
-             "| task | policy | success rate | avg steps (all) | avg steps (successes) | failures ending in an A-B-A-B loop |",
-             "|---|---|---|---|---|---|"]
+             "An answer that does not parse is the fallback, index 0: the first valid action (counted in the last "
+             "column; answers are cached per state, so a state that got one gets the same one again).", "",
+             "| task | policy | success rate | avg steps (all) | avg steps (successes) | failures ending in an A-B-A-B loop "
+             "| unparsed answers (fallback) / decisions |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {TASK_TITLES[r['task']]} | {r['policy']} | {r['success_rate']:.2f} | {r['avg_steps']:.1f} ± "
-                     f"{r['std_steps']:.1f} | {r['avg_steps_success']} | {r['oscillating_failures']} |")
+                     f"{r['std_steps']:.1f} | {r['avg_steps_success']} | {r['oscillating_failures']} | {r['unparsed_answers']} |")
     md = "\n".join(lines) + "\n"
     write_text_atomic(out / "llm_policy.md", md)
     _plot_policy(out / "llm_policy.png", rows)
@@ -674,7 +680,9 @@ def _policy_row(task: str, policy: str, st: dict) -> dict:
     return {"task": task, "policy": policy, "episodes": len(succ), "success_rate": float(succ.mean()),
             "avg_steps": float(steps.mean()), "std_steps": float(steps.std()),
             "avg_steps_success": f"{steps[succ].mean():.1f}" if succ.any() else "-",
-            "oscillating_failures": int(st["oscillation"])}
+            "oscillating_failures": int(st["oscillation"]),
+            # LLM-as-policy: answers that did not parse and fell back to the first valid action
+            "unparsed_answers": f"{st['unparsed']} / {st['decisions']}" if "unparsed" in st else "-"}
 
 
 def _plot_policy(path: Path, rows: list[dict]) -> None:
