@@ -68,12 +68,14 @@ def test_every_agent_trains_and_reports(agent, every_agent):
     if agent in ("vias", "vias_no_as"):
         assert saved["vi"]["d0_size"] == 64 and saved["vi"]["d0_mse_after"] < saved["vi"]["d0_mse_before"]
     assert saved["curve"] == json.loads(json.dumps(res["curve"]))  # the file holds the run's own curve
+    if agent == "qshape":  # its weight as applied: qshape_beta inside the first 30 % of steps, then 0 (was 0 throughout)
+        assert [(r["step"], r["beta"]) for r in saved["curve"]] == [(0, 1.0), (100, 0.0), (200, 0.0), (300, 0.0)]
 
 
-def _cli(*args, cwd):
+def _cli(*args, cwd, hash_seed="0"):
     exe = VENV_BIN / "vias-household"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vias.training.household.cli"]
-    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    env = {**os.environ, "PYTHONHASHSEED": hash_seed}
     return subprocess.run(cmd + list(args), cwd=cwd, capture_output=True, text=True, timeout=240, env=env)
 
 
@@ -95,7 +97,8 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
     vias_run = tmp_path / "res" / "runs" / "sim-noisy" / "setup_table" / "vias" / "seed0"
     first = json.loads((vias_run / "result.json").read_text())
     assert first["critic_stats"]["backend_calls"] > 0
-    p3 = _cli("fig3", *common, "--force", cwd=tmp_path)
+    # (with another str-hash seed: a result that hung on set or dict order of strings would differ)
+    p3 = _cli("fig3", *common, "--force", cwd=tmp_path, hash_seed="4242")
     assert p3.returncode == 0, p3.stderr[-3000:]
     again = json.loads((vias_run / "result.json").read_text())
     assert again["critic_stats"]["backend_calls"] == 0
@@ -194,6 +197,16 @@ def test_llm_policy_counts_its_fallbacks_and_uses_the_runs_discount(tmp_path, mo
 def test_options_an_experiment_would_ignore_are_refused(argv, needle, tmp_path):
     p = _cli(*argv, "--out", str(tmp_path / "res"), cwd=tmp_path)
     assert p.returncode == 2 and needle in p.stderr, p.stderr[-2000:]
+
+
+def test_a_run_without_the_100_episode_evaluation_is_refused_not_relabelled():
+    from vias.training.household.experiments import curves_table
+
+    run = {"task": "setup_table", "agent": "tdqn", "curve": [{"step": 0, "success_rate": 0.0}], "steps_to_0.9": None,
+           "final_success": 0.3, "wall_s": 1.0, "critic": None, "args": {"out": "runs/x/seed0"}}
+    with pytest.raises(SystemExit, match=r"runs/x/seed0: made before the 100-episode final evaluation"):
+        curves_table([run], key=lambda r: r["agent"])
+    assert curves_table([{**run, "final_success_100": 0.25}], key=lambda r: r["agent"])[("setup_table", "tdqn")]["final"].tolist() == [0.25]
 
 
 def test_step_ratio_measured_bound_and_missing():

@@ -5,7 +5,8 @@ Three numbers per task, each over a random valid-action policy with resets at ep
     world    World.valid_actions + World.apply on state tuples (the symbolic core)
     env      HouseholdEnv.step: transition, reward, observation text, clause tokens, action mask
              (text, tokens and masks cached per state, as in training)
-    env-cold the same with the caches cleared at every step (every observation rendered and tokenized)
+    env-cold the same with the env's per-state caches cleared at every step (every observation rendered
+             and its clauses looked up; the tokenizer's per-clause rows stay cached, as in training)
 """
 
 from __future__ import annotations

@@ -264,6 +264,10 @@ def curves_table(results: list[dict], key: Callable[[dict], str]) -> dict[tuple[
     for r in results:
         groups.setdefault((r["task"], key(r)), []).append(r)
     out = {}
+    for r in results:  # the column says 100 episodes: never the 10-episode last curve point in its place
+        if "final_success_100" not in r:
+            raise SystemExit(f"{r['args'].get('out', '?')}: made before the 100-episode final evaluation was recorded "
+                             "(final_success_100); rerun it (--force) or use another --out")
     for (task, label), rs in groups.items():
         steps = [row["step"] for row in rs[0]["curve"]]
         mat = np.array([[row["success_rate"] for row in r["curve"]] for r in rs])
@@ -272,7 +276,7 @@ def curves_table(results: list[dict], key: Callable[[dict], str]) -> dict[tuple[
             "steps": steps, "success": mat, "mean": mean, "std": mat.std(0),
             "seed_steps_to_0.9": [r["steps_to_0.9"] for r in rs],
             "mean_curve_steps_to_0.9": next((s for s, m in zip(steps, mean) if m >= 0.9), None),
-            "final": np.array([r.get("final_success_100", r["final_success"]) for r in rs]),
+            "final": np.array([r["final_success_100"] for r in rs]),
             "wall_s": float(sum(r["wall_s"] for r in rs)), "n": len(rs),
             "critic": rs[0]["critic"],
         }

@@ -496,6 +496,10 @@ def train(args: Args, critic=None, progress=None) -> dict:
             progress(step, args.total_steps)
 
     def beta_now(step: int) -> float:
+        """The weight of the critic term at this step (logged in the curve): AS's schedule, Q Shaping's
+        constant inside its window (it was logged as 0 there)."""
+        if args.agent == "qshape":
+            return args.qshape_beta if qshape_on(args, step) else 0.0
         if not uses_as(args.agent):
             return 0.0
         return beta_schedule(args.beta_schedule, args.beta0, step, half_life=args.beta_half_life,

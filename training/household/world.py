@@ -202,7 +202,7 @@ class World:
                 locs[self.small_slot[o]] = parent * 4 + rel
         room = int(rng.integers(self.n_rooms))
         state = (room, NO_ENTITY, (), tuple(locs), 0, 0)
-        if self.is_goal(goal, state):  # a goal object drawn onto its own target: move it to its first candidate
+        if self.is_goal(goal, state):  # drawn already solved: redraw from another seed (Episode.seed is then the redraw's)
             return self.sample_episode(seed + 7919)
         return Episode(self.task, gi, goal, state, seed)
 
