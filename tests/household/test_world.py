@@ -175,6 +175,47 @@ def test_planner_distance_matches_unrestricted_bfs():
         assert found == d
 
 
+def _bfs_distance(w, goal, s0, limit):
+    """Fewest actions from s0 to the goal by an exhaustive BFS over full states (None: more than limit)."""
+    if w.is_goal(goal, s0):
+        return 0
+    frontier, seen = [s0], {s0}
+    for depth in range(1, limit + 1):
+        nxt = []
+        for s in frontier:
+            for a in w.valid_actions(s):
+                t = w.apply(s, a)[0]
+                if t in seen:
+                    continue
+                if w.is_goal(goal, t):
+                    return depth
+                seen.add(t)
+                nxt.append(t)
+        frontier = nxt
+    return None
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_planner_distance_matches_bfs_on_the_random_states_value_initialization_labels(task):
+    """D0's states come from World.random_state (objects held or in any furniture, containers open,
+    any goal variant), which the episode starts above never reach; the critic's value there is
+    gamma ** distance, so the planner must be exact there too. 25 states within 5 actions per task
+    (BFS cost bounds the distance)."""
+    w = load_world(task)
+    rng = np.random.default_rng(123)
+    checked = 0
+    for _ in range(2000):
+        gi, s = w.random_state(rng)
+        d = w.distance(w.goals[gi], s)
+        if not np.isfinite(d) or d > 5:
+            continue
+        assert _bfs_distance(w, w.goals[gi], s, int(d)) == d, (gi, s)
+        checked += 1
+        if checked == 25:
+            break
+    assert checked == 25
+
+
 def test_same_seed_same_episode_and_reset_determinism():
     w = load_world("turn_on_tv")
     assert w.sample_episode(42) == w.sample_episode(42)
