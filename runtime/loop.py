@@ -292,8 +292,16 @@ def _tcp_path(cell: NedCell, n: int = 8) -> np.ndarray | None:
 
 
 def _profile_text(profile: Profile) -> str:
+    """The log's ``run/profile``: the file as written and the settings in effect. A profile that
+    ``extends`` another sets only part of them in its own file (ned_sim_ppo: only the policies), so
+    the file alone would leave a log reviewer without the rates and limits the run used."""
+    import dataclasses
+    import json
+
+    effective = json.dumps(dataclasses.asdict(profile), indent=1)
     try:
         with open(profile.path) as f:
-            return f"```toml\n{f.read()}\n```"
+            written = f"{profile.path}:\n\n```toml\n{f.read()}\n```"
     except OSError:
-        return str(profile)
+        written = "(the profile's file could not be read back)"
+    return f"{written}\n\nIn effect (after `extends` and command-line overrides):\n\n```json\n{effective}\n```"

@@ -489,6 +489,23 @@ def test_a_policy_refuses_a_profile_that_changes_what_its_actions_mean(which, ed
     assert isinstance(pol, OnnxPolicy)
 
 
+def test_the_logged_profile_holds_the_settings_in_effect_not_only_the_child_file():
+    """ned_sim_ppo's own file sets only the policies; the log must still show the rates and limits
+    it ran with (they come from ned_sim through extends)."""
+    import json as _json
+
+    from vias.runtime.loop import _profile_text
+
+    prof = load_profile("ned_sim_ppo")
+    own = (PROFILE_DIR / "ned_sim_ppo.toml").read_text()
+    assert "ctrl_dt" not in own and "ee_step" not in own
+    text = _profile_text(prof)
+    assert own in text
+    effective = _json.loads(text.split("```json\n", 1)[1].rsplit("\n```", 1)[0])
+    assert effective["rates"]["ctrl_dt"] == 0.04 and effective["limits"]["ee_step"] == 0.015
+    assert effective["policy"]["grab"] == prof.policy.grab
+
+
 def test_the_drives_are_taken_down_before_the_log_is_flushed(tiny_profile, tmp_path, monkeypatch):
     """On the way out the cell is closed first (hardware drives back to pre-operational), then the
     log: a flush can take a while, and the drives should not wait for it (found by a review)."""
