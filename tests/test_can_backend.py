@@ -201,6 +201,43 @@ def test_a_flooded_bus_is_an_error_within_the_timeout_not_an_endless_wait():
     assert elapsed < 3.0, elapsed  # 30 ms plus a loaded machine's slack; the old code took the flood's 6 s
 
 
+def test_a_write_cut_off_midway_moves_no_drive(drives, monkeypatch):
+    """If the bus refuses a frame halfway through a write, the drives before it have latched new
+    targets and the rest old ones. None acts on that mixed set: a drive moves toward its target
+    only on SYNC, which goes out with the next read, and a failed write stops the run before one;
+    the drives then go pre-operational, where SYNC moves nothing."""
+    import time as _time
+
+    chain = drives.peer
+    state = drives.read(0.0, 0.04)
+    drives.write(0.0, 0.04, JointCommand(state.joint_pos, state.gripper))
+    drives.read(0.04, 0.04)
+    syncs, q0 = chain.syncs, chain.plant.read(0.0, 0.04).joint_pos.copy()
+    real_send, sent = drives._send, []
+
+    def send(arbitration_id, data):
+        kind, _ = w.kind_of(arbitration_id)
+        if kind == "rpdo1" and len([k for k in sent if k == "rpdo1"]) == 3:
+            raise BackendError("CAN send on test failed: transmit buffer full")
+        sent.append(kind)
+        real_send(arbitration_id, data)
+
+    monkeypatch.setattr(drives, "_send", send)
+    target = state.joint_pos + 0.2
+    with pytest.raises(BackendError, match="transmit buffer full"):
+        drives.write(0.08, 0.04, JointCommand(target, state.gripper))
+    assert sent == ["rpdo1"] * 3  # three drives got the new target, four did not
+    monkeypatch.setattr(drives, "_send", real_send)
+    deadline = _time.monotonic() + 2.0
+    while _time.monotonic() < deadline and chain.target[drives.opts.joint_nodes[2]] != pytest.approx(target[2], abs=1e-5):
+        _time.sleep(0.01)
+    assert [chain.target[n] for n in drives.opts.joint_nodes[:3]] == pytest.approx(target[:3], abs=1e-5)
+    drives.deactivate()
+    _time.sleep(0.1)
+    assert chain.syncs == syncs  # no SYNC after the cut-off write
+    np.testing.assert_array_equal(chain.plant.read(0.0, 0.04).joint_pos, q0)  # so no joint moved
+
+
 def test_an_emcy_from_a_drive_stops_with_its_meaning_until_reactivated(drives):
     bus = sniffer(drives)
     try:

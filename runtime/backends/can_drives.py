@@ -296,7 +296,12 @@ class CanDrives(Backend):
         self._check_fault()
         q = np.minimum(np.maximum(np.asarray(command.joint_pos, float), self.arm_range[:, 0]), self.arm_range[:, 1])
         g = float(min(max(float(command.gripper), self.finger_range[0]), self.finger_range[1]))
-        try:  # every frame encoded before any is sent: all drives get the new targets, or none does
+        # Every frame is encoded before any is sent, so a target the wire cannot carry sends nothing.
+        # A send the bus refuses midway leaves the drives before it with new targets and the rest with
+        # old ones; none acts on that mixed set: drives move toward their latched targets only on
+        # SYNC, sent by the next read, and the failed write stops the run first (then pre-operational,
+        # where SYNC moves nothing). tests/test_can_backend.py checks that on the simulated chain.
+        try:
             frames = [w.rpdo1(n, float(q[i])) for i, n in enumerate(o.joint_nodes)] + [w.rpdo1(o.gripper_node, g)]
         except w.WireError as e:
             raise BackendError(f"CAN {self.where}: command not sent, {e}") from None
