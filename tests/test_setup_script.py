@@ -75,3 +75,32 @@ def test_a_failed_apt_update_stops_the_set_up(tmp_path):
     r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60,
                        env={**os.environ, "PATH": f"{fake}:{os.environ['PATH']}"})
     assert r.returncode == 0 and (tmp_path / "installed").exists(), r.stderr
+
+
+def test_python_is_checked_before_any_package_is_installed(tmp_path):
+    """A machine the set-up will refuse (python3 not 3.11, no finished .venv) used to get the
+    system packages installed through apt first, then the refusal."""
+    root = _scratch(tmp_path)
+    (root / ".venv" / ".vias-setup-stamp").unlink()
+    fake = tmp_path / "bin"
+    _fake(fake, "python3.12", 'echo "Python 3.12.0"; exit 1')
+    _fake(fake, "dpkg-query", "exit 1")  # every package missing
+    _fake(fake, "id", "echo 0")
+    _fake(fake, "apt-get", f'touch "{tmp_path}/apt-ran"')
+    env = {**os.environ, "PYTHON": str(fake / "python3.12"), "PATH": f"{fake}:{os.environ['PATH']}"}
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 2 and "needs Python 3.11" in r.stderr and not (tmp_path / "apt-ran").exists(), r.stderr
+
+
+def test_a_machine_without_dpkg_is_told_what_to_install_and_goes_on(tmp_path):
+    """Not Debian or Ubuntu: there is no apt to ask. With a finished .venv the set-up used to fail
+    on the missing dpkg-query/apt-get; it now says what the packages are for and goes on."""
+    root = _scratch(tmp_path)
+    only = tmp_path / "only"  # a PATH with the tools the script uses, and no dpkg-query or apt-get
+    only.mkdir()
+    for tool in ("cat", "sha256sum", "cut", "dirname", "grep", "id", "head", "rm", "tail", "bash"):
+        os.symlink(shutil.which(tool), only / tool)
+    r = subprocess.run([shutil.which("bash"), "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PATH": str(only)})
+    assert r.returncode == 0, r.stderr
+    assert "no dpkg here (not Debian or Ubuntu)" in r.stdout and "EGL or OSMesa" in r.stdout

@@ -12,11 +12,24 @@ is_py311() { "$1" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/
 venv_usable() { [ -x .venv/bin/python ] && is_py311 .venv/bin/python && .venv/bin/python -m pip --version >/dev/null 2>&1; }
 venv_done() { venv_usable && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; }
 
+PY=${PYTHON:-python3}
+py_refused() {
+  echo "[setup] error: VIAS needs Python 3.11 (pyproject requires-python); $PY is $("$PY" --version 2>&1 | head -n1). Set PYTHON=/path/to/python3.11" >&2
+  exit 2
+}
+# a .venv still to make needs Python 3.11: refused before any package is installed for it
+venv_done || is_py311 "$PY" || py_refused
+
 APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)  # headless MuJoCo rendering: always needed
 venv_done || APT_PKGS+=(python3-venv)  # only to make the .venv
 installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'ok installed'; }  # not "deinstall ... config-files"
 missing=()
-for p in "${APT_PKGS[@]}"; do installed "$p" || missing+=("$p"); done
+if ! command -v dpkg-query >/dev/null; then
+  # not Debian or Ubuntu: nothing to ask apt for; say what the packages are for and go on
+  echo "[setup] no dpkg here (not Debian or Ubuntu): install the EGL or OSMesa GL libraries (headless MuJoCo rendering) and Python 3.11's venv module yourself; going on"
+else
+  for p in "${APT_PKGS[@]}"; do installed "$p" || missing+=("$p"); done
+fi
 if [ ${#missing[@]} -gt 0 ]; then
   echo "[setup] installing system packages: ${missing[*]}"
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi
@@ -36,11 +49,6 @@ if venv_done; then
   exit 0
 fi
 
-PY=${PYTHON:-python3}
-if ! is_py311 "$PY"; then
-  echo "[setup] error: VIAS needs Python 3.11 (pyproject requires-python); $PY is $("$PY" --version 2>&1 | head -n1). Set PYTHON=/path/to/python3.11" >&2
-  exit 2
-fi
 if ! venv_usable; then
   # also when an earlier attempt left a .venv without pip (python3-venv was missing then), or one
   # of another Python (it was kept before when its stamp matched)
