@@ -17,7 +17,6 @@ import signal
 import sys
 import threading
 from dataclasses import dataclass
-from datetime import datetime
 from pathlib import Path
 
 import tyro
@@ -57,21 +56,6 @@ def _either(on: bool, off: bool, flag: str) -> bool | None:
     return True if on else False if off else None
 
 
-def keep_previous_recording(path: Path) -> Path | None:
-    """Move a recording already at ``path`` aside (``<stem>.<its time>.rrd``) so that a new run does
-    not truncate it: rerunning a command must not lose the log of the run before. Returns where it
-    went, or None if nothing was there."""
-    if not path.exists():
-        return None
-    stamp = datetime.fromtimestamp(path.stat().st_mtime).strftime("%Y%m%d-%H%M%S")
-    for k in range(1000):
-        dest = path.with_name(f"{path.stem}.{stamp}{f'-{k}' if k else ''}{path.suffix}")
-        if not dest.exists():
-            path.rename(dest)
-            return dest
-    raise FileExistsError(f"{path}: 1,000 earlier recordings of the same second beside it; move some away")
-
-
 def main(argv: list[str] | None = None) -> int:
     # flags come one way only (--realtime, --no-realtime; no --no-quiet or --no-no-log)
     args = tyro.cli(Args, args=argv, config=(tyro.conf.FlagCreatePairsOff,))
@@ -99,9 +83,6 @@ def main(argv: list[str] | None = None) -> int:
             rrd = args.rrd or str(REPO_ROOT / profile.logging.rrd_path.format(profile=profile.name, seed=seed))
             if Path(rrd).is_dir():
                 raise ProfileError(f"--rrd {rrd}: is a folder; give the recording's file name, e.g. {Path(rrd) / 'run.rrd'}")
-            kept = keep_previous_recording(Path(rrd))
-            if kept and progress:
-                progress(f"the recording already at {rrd} was kept as {kept}")
         if args.no_log:
             import dataclasses
 
@@ -115,8 +96,9 @@ def main(argv: list[str] | None = None) -> int:
                 rrd_path=rrd,
                 spawn=profile.logging.spawn_viewer if spawn is None else spawn,
                 progress=progress,
+                keep_previous_rrd=True,
             )
-    except (ProfileError, PolicyError, BackendError, FileNotFoundError, FileExistsError) as e:
+    except (ProfileError, PolicyError, BackendError, FileNotFoundError) as e:
         _partial_summary(e)
         print(f"vias-runtime: error: {e}", file=sys.stderr)
         return 2

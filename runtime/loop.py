@@ -13,9 +13,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
 
 import numpy as np
 
+from .backends.base import BackendError
 from .cell import NedCell
 from .config import Profile
 from .controller import ACTION_DIM, ACTION_SEMANTICS, Stopwatch, action_scale
@@ -60,6 +63,7 @@ class RunSummary:
     link: str | None = None  # the hardware backend's one-line link summary
     policies: dict[str, str] = field(default_factory=dict)  # task -> provenance line (file, algorithm, critic, steps)
     warnings: list[str] = field(default_factory=list)  # also printed with --quiet, which silences only progress
+    previous_rrd: str | None = None  # where the recording that was at rrd_path before this run went
 
     @property
     def real_time_factor(self) -> float:
@@ -90,6 +94,8 @@ class RunSummary:
         if self.error:
             lines.append(f"  stopped by      {self.error}")
         lines.append(f"  rerun log       {self.rrd_path or '(logging disabled)'}")
+        if self.previous_rrd:
+            lines.append(f"  earlier log     kept as {self.previous_rrd}")
         lines.extend(f"  warning         {w}" for w in self.warnings)
         return "\n".join(lines)
 
@@ -149,6 +155,26 @@ def load_policies(profile: Profile) -> dict[str, OnnxPolicy]:
     return out
 
 
+def keep_previous_recording(path: Path) -> Path | None:
+    """Move a recording already at ``path`` aside (``<stem>.<its time>.rrd``) so that a new run does
+    not truncate it: rerunning a command must not lose the log of the run before. Only a regular
+    file is moved (a symlink, a device such as /dev/null or a pipe is written to as asked). Returns
+    where it went, or None. A move the file system refuses is a BackendError, one line in the CLI."""
+    if path.is_symlink() or not path.is_file():
+        return None
+    stamp = datetime.fromtimestamp(path.stat().st_mtime).strftime("%Y%m%d-%H%M%S")
+    for k in range(1000):
+        dest = path.with_name(f"{path.stem}.{stamp}{f'-{k}' if k else ''}{path.suffix}")
+        if not dest.exists():
+            try:
+                path.rename(dest)
+            except OSError as e:
+                raise BackendError(f"cannot move the earlier recording {path} aside ({e.strerror or e}); "
+                                   "move it or give another --rrd") from None
+            return dest
+    raise BackendError(f"{path}: 1,000 earlier recordings of the same second beside it; move some away")
+
+
 def run(
     profile: Profile,
     *,
@@ -160,8 +186,11 @@ def run(
     stopwatch: Stopwatch | None = None,
     policies: dict | None = None,
     progress=None,
+    keep_previous_rrd: bool = False,
 ) -> RunSummary:
-    """Run ``episodes`` episodes of the task sequence. Each episode resets the (simulated) cell."""
+    """Run ``episodes`` episodes of the task sequence. Each episode resets the (simulated) cell.
+    ``keep_previous_rrd``: move a recording already at ``rrd_path`` aside first (the CLI does), once
+    the policies and the cell have loaded, so a run refused at start leaves the old log in place."""
     lg = profile.logging
     episodes = profile.task.episodes if episodes is None else episodes
     policies = policies if policies is not None else load_policies(profile)
@@ -171,6 +200,12 @@ def run(
     pace = hw or (profile.backend.realtime if realtime is None else realtime)
     summary = RunSummary(profile.name, cell.backend.name, seed, rrd_path=rrd_path if lg.enabled else None, backend_is_hw=hw,
                          policies={task: policy_provenance(pol) for task, pol in policies.items() if isinstance(pol, OnnxPolicy)})
+    if lg.enabled and rrd_path and keep_previous_rrd:
+        kept = keep_previous_recording(Path(rrd_path))
+        if kept:
+            summary.previous_rrd = str(kept)
+            if progress:
+                progress(f"the recording already at {rrd_path} was kept as {kept}")
     recorder = RunRecorder(rrd_path, recording_id=f"{profile.name}-seed{seed}", flush_ticks=lg.flush_ticks, spawn=spawn,
                            diagnostics=cell.backend.diagnostics if hw else None) if lg.enabled else None
     if recorder and recorder.warning:
@@ -186,7 +221,7 @@ def run(
     try:
         cell.open(seed)
         if recorder:
-            recorder.log_static(_profile_text(profile), [f"joint_{i}" for i in range(1, 7)], list(profile.task.sequence), summary.policies)
+            recorder.log_static(_profile_text(_as_run(profile, seed, episodes, pace, spawn)), [f"joint_{i}" for i in range(1, 7)], list(profile.task.sequence), summary.policies)
         rng = np.random.default_rng(seed)
         if progress:
             progress(f"running {episodes} episode(s) of {' -> '.join(profile.task.sequence)} on '{cell.backend.name}'"
@@ -289,6 +324,15 @@ def run(
 def _tcp_path(cell: NedCell, n: int = 8) -> np.ndarray | None:
     qs = cell.ctrl.tg.sample(n)
     return None if qs is None else np.array([cell.kin.tcp_position(q) for q in qs])
+
+
+def _as_run(profile: Profile, seed: int, episodes: int, pace: bool, spawn: bool) -> Profile:
+    """The profile with this run's command-line values in it (--seed, --episodes, pacing, viewer)."""
+    import dataclasses
+
+    return dataclasses.replace(profile, task=dataclasses.replace(profile.task, seed=seed, episodes=episodes),
+                               backend=dataclasses.replace(profile.backend, realtime=pace),
+                               logging=dataclasses.replace(profile.logging, spawn_viewer=spawn))
 
 
 def _profile_text(profile: Profile) -> str:

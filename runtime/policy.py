@@ -31,7 +31,10 @@ def _layout_size(k) -> int:
 
 
 # The action scale (controller.action_scale) of a file whose metadata has no ``vias.action_scale``:
-# training's envs ran on the ned_sim profile, and these are its values since the first commit (9273180).
+# training's envs ran on the ned_sim profile, and these are its values since 30c8ca4 (13 Dec; the
+# first commit had ee_step 0.01 and gripper_speed 0.1). Every shipped file was trained with them:
+# tests/test_shipped_policies.py replays each file's recorded training-time evaluation (to its digits) under
+# these values, which another step or rate would not reproduce.
 LEGACY_ACTION_SCALE = {"ee_step_m": 0.015, "ctrl_dt_s": 0.04, "gripper_speed_mps": 0.2}
 REQUIRED_METADATA = ("vias.task", "vias.obs_layout", "vias.obs_dim", "vias.action_dim", "vias.action_semantics")
 
@@ -94,8 +97,8 @@ class OnnxPolicy:
             raise PolicyError(f"{self.path}: malformed metadata (obs_layout must be a JSON list of [name, size], "
                               f"obs_dim and action_dim integers): {type(e).__name__}: {e}") from None
         self.action_semantics = meta["vias.action_semantics"]
-        # Files exported before the key existed (the shipped ones among them) were all trained in envs
-        # on ned_sim, whose three values have not changed since the first commit: that is their scale.
+        # Files exported before the key existed (the shipped ones among them) were trained in envs on
+        # ned_sim: LEGACY_ACTION_SCALE, see there.
         self.action_scale: dict[str, float] = dict(LEGACY_ACTION_SCALE)
         if "vias.action_scale" in meta:
             try:

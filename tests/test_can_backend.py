@@ -204,8 +204,9 @@ def test_a_flooded_bus_is_an_error_within_the_timeout_not_an_endless_wait():
 def test_a_write_cut_off_midway_moves_no_drive(drives, monkeypatch):
     """If the bus refuses a frame halfway through a write, the drives before it have latched new
     targets and the rest old ones. None acts on that mixed set: a drive moves toward its target
-    only on SYNC, which goes out with the next read, and a failed write stops the run before one;
-    the drives then go pre-operational, where SYNC moves nothing."""
+    only on SYNC, which the backend sends only in read, and deactivating after the failed write
+    sends none (checked here). That the run then reads no more rests on NedCell.step writing before
+    it reads, so the exception leaves it first; this test does not drive the loop."""
     import time as _time
 
     chain = drives.peer

@@ -403,8 +403,23 @@ def test_a_rerun_keeps_the_previous_recording_and_warns_on_a_folder(tiny_profile
     kept = [p for p in tmp_path.glob("r.*.rrd")]
     assert len(kept) == 1 and kept[0].read_bytes() == before, kept
     assert rrd.exists() and f"was kept as {kept[0]}" in second.stderr
+    assert f"earlier log     kept as {kept[0]}" in second.stdout  # in the summary too, which --quiet keeps
     r = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(tmp_path), "--quiet")
     assert r.returncode == 2 and "is a folder; give the recording's file name" in r.stderr
+    # a run refused at start (here: a policy file that is not there) leaves the recording where it was
+    bad = tmp_path / "bad.toml"
+    bad.write_text(tiny_profile.read_text().replace(str(tiny_profile.parent / "grab.onnx"), str(tmp_path / "nowhere.onnx")))
+    now = rrd.read_bytes()
+    r = cli("--profile", str(bad), "--episodes", "1", "--rrd", str(rrd), "--quiet")
+    assert r.returncode == 2 and "policy file not found" in r.stderr
+    assert rrd.read_bytes() == now and len(list(tmp_path.glob("r.*.rrd"))) == 1
+    # only a regular file is moved: a symlink (like /dev/null, a device) is written through as asked
+    target = tmp_path / "target.rrd"
+    target.write_bytes(b"")
+    link = tmp_path / "link.rrd"
+    link.symlink_to(target)
+    r = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(link), "--quiet")
+    assert r.returncode == 0 and link.is_symlink() and target.stat().st_size > 0 and "earlier log" not in r.stdout
 
 
 def test_a_run_stopped_by_an_error_still_prints_its_summary(tiny_profile, tmp_path):
@@ -467,7 +482,7 @@ def test_a_policy_refuses_a_profile_that_changes_what_its_actions_mean(which, ed
     """The action is a TCP step of ``a * ee_step`` per ``ctrl_dt`` tick and a gripper rate: a profile
     with other values would run the policy at another scale, silently. Files record their training's
     values (``vias.action_scale``); the shipped ones, exported before that, are known to have
-    ned_sim's (unchanged since the first commit)."""
+    ned_sim's (since 30c8ca4; see policy.LEGACY_ACTION_SCALE)."""
     from vias.runtime.policy import LEGACY_ACTION_SCALE, OnnxPolicy, PolicyError
 
     base = PROFILE_DIR / "ned_sim.toml" if which == "shipped" else tiny_profile
@@ -504,6 +519,11 @@ def test_the_logged_profile_holds_the_settings_in_effect_not_only_the_child_file
     effective = _json.loads(text.split("```json\n", 1)[1].rsplit("\n```", 1)[0])
     assert effective["rates"]["ctrl_dt"] == 0.04 and effective["limits"]["ee_step"] == 0.015
     assert effective["policy"]["grab"] == prof.policy.grab
+    # and the run's command-line values (what vias-runtime --seed 3 --episodes 2 --realtime logs)
+    from vias.runtime.loop import _as_run
+
+    ran = _json.loads(_profile_text(_as_run(prof, 3, 2, True, False)).split("```json\n", 1)[1].rsplit("\n```", 1)[0])
+    assert (ran["task"]["seed"], ran["task"]["episodes"], ran["backend"]["realtime"]) == (3, 2, True)
 
 
 def test_the_drives_are_taken_down_before_the_log_is_flushed(tiny_profile, tmp_path, monkeypatch):

@@ -19,7 +19,9 @@ def _scratch(tmp_path: Path) -> Path:
     for name in ("pyproject.toml", "setup.py"):
         shutil.copy(REPO_ROOT / name, root / name)
     (root / ".venv" / "bin").mkdir(parents=True)
-    os.symlink(sys.executable, root / ".venv" / "bin" / "python")
+    # this interpreter, except that a pip install (which would change this checkout's real .venv) is refused
+    _fake(root / ".venv" / "bin", "python",
+          f'case "$*" in *"-m pip install"*) echo "scratch .venv: pip install refused" >&2; exit 97;; esac\nexec "{sys.executable}" "$@"')
     want = subprocess.run(f"cat pyproject.toml setup.py | sha256sum | cut -d' ' -f1", shell=True, cwd=root,
                           capture_output=True, text=True, check=True).stdout.strip()
     (root / ".venv" / ".vias-setup-stamp").write_text(want + "\n")
@@ -42,8 +44,8 @@ def test_a_finished_venv_is_used_whatever_python3_is_now(tmp_path):
     env = {**os.environ, "PYTHON": str(fake / "python3.12"), "PATH": f"{fake}:{os.environ['PATH']}"}
     r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 0, r.stderr
-    # without a finished .venv the same python3 is refused, with the advice
-    (root / ".venv" / ".vias-setup-stamp").unlink()
+    # with no usable .venv to update the same python3 is refused, with the advice
+    (root / ".venv" / "bin" / "python").unlink()
     r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60, env=env)
     assert r.returncode == 2 and "needs Python 3.11" in r.stderr and "PYTHON=" in r.stderr
 
@@ -81,7 +83,7 @@ def test_python_is_checked_before_any_package_is_installed(tmp_path):
     """A machine the set-up will refuse (python3 not 3.11, no finished .venv) used to get the
     system packages installed through apt first, then the refusal."""
     root = _scratch(tmp_path)
-    (root / ".venv" / ".vias-setup-stamp").unlink()
+    (root / ".venv" / "bin" / "python").unlink()  # a .venv to make
     fake = tmp_path / "bin"
     _fake(fake, "python3.12", 'echo "Python 3.12.0"; exit 1')
     _fake(fake, "dpkg-query", "exit 1")  # every package missing
@@ -104,3 +106,20 @@ def test_a_machine_without_dpkg_is_told_what_to_install_and_goes_on(tmp_path):
                        env={**os.environ, "PATH": str(only)})
     assert r.returncode == 0, r.stderr
     assert "no dpkg here (not Debian or Ubuntu)" in r.stdout and "EGL or OSMesa" in r.stdout
+
+
+def test_a_usable_venv_with_a_stale_stamp_is_updated_whatever_python3_is(tmp_path):
+    """pyproject changed (stale stamp) but the .venv is a working 3.11 one: only the pip step is
+    needed, so a python3 of another version must not refuse it (a review found it refused)."""
+    root = _scratch(tmp_path)
+    (root / ".venv" / ".vias-setup-stamp").write_text("stale\n")
+    log = tmp_path / "pip.log"
+    (root / ".venv" / "bin" / "python").unlink()
+    _fake(root / ".venv" / "bin", "python", f'case "$*" in *"-m pip install"*) echo "$*" >> "{log}";; esac; exit 0')
+    fake = tmp_path / "bin"
+    _fake(fake, "python3.12", 'echo "Python 3.12.0"; exit 1')
+    _fake(fake, "dpkg-query", "echo 'install ok installed'")
+    env = {**os.environ, "PYTHON": str(fake / "python3.12"), "PATH": f"{fake}:{os.environ['PATH']}"}
+    r = subprocess.run(["bash", "tools/setup.sh"], cwd=root, capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 0 and "[setup] done" in r.stdout, (r.stdout, r.stderr)
+    assert "install -e .[dev]" in log.read_text() and "creating .venv" not in r.stdout

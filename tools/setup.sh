@@ -17,8 +17,9 @@ py_refused() {
   echo "[setup] error: VIAS needs Python 3.11 (pyproject requires-python); $PY is $("$PY" --version 2>&1 | head -n1). Set PYTHON=/path/to/python3.11" >&2
   exit 2
 }
-# a .venv still to make needs Python 3.11: refused before any package is installed for it
-venv_done || is_py311 "$PY" || py_refused
+# a .venv still to make needs Python 3.11: refused before any package is installed for it (a usable
+# 3.11 .venv whose stamp is out of date only needs the pip step, whatever python3 is now)
+venv_usable || is_py311 "$PY" || py_refused
 
 APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)  # headless MuJoCo rendering: always needed
 venv_done || APT_PKGS+=(python3-venv)  # only to make the .venv

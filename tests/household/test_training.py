@@ -200,13 +200,15 @@ def test_options_an_experiment_would_ignore_are_refused(argv, needle, tmp_path):
 
 
 def test_a_run_without_the_100_episode_evaluation_is_refused_not_relabelled():
-    from vias.training.household.experiments import curves_table
+    from vias.training.household.experiments import curves_table, final_success_100
 
     run = {"task": "setup_table", "agent": "tdqn", "curve": [{"step": 0, "success_rate": 0.0}], "steps_to_0.9": None,
            "final_success": 0.3, "wall_s": 1.0, "critic": None, "args": {"out": "runs/x/seed0"}}
     with pytest.raises(SystemExit, match=r"runs/x/seed0: made before the 100-episode final evaluation"):
         curves_table([run], key=lambda r: r["agent"])
     assert curves_table([{**run, "final_success_100": 0.25}], key=lambda r: r["agent"])[("setup_table", "tdqn")]["final"].tolist() == [0.25]
+    with pytest.raises(SystemExit, match="made before the 100-episode"):  # what table2 reads too
+        final_success_100(run)
 
 
 def test_step_ratio_measured_bound_and_missing():

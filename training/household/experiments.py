@@ -258,16 +258,21 @@ def _short(res: dict) -> str:
 
 
 # --- aggregation --------------------------------------------------------------------------------
+def final_success_100(r: dict) -> float:
+    """A run's final success over the 100 evaluation episodes, which the tables' columns name: never
+    the 10-episode last curve point in its place (a run made before the 100-episode evaluation)."""
+    if "final_success_100" not in r:
+        raise SystemExit(f"{r['args'].get('out', '?')}: made before the 100-episode final evaluation was recorded "
+                         "(final_success_100); rerun it (--force) or use another --out")
+    return r["final_success_100"]
+
+
 def curves_table(results: list[dict], key: Callable[[dict], str]) -> dict[tuple[str, str], dict]:
     """(task, label) -> steps, per-seed success matrix, mean, std, per-seed steps to 0.9."""
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in results:
         groups.setdefault((r["task"], key(r)), []).append(r)
     out = {}
-    for r in results:  # the column says 100 episodes: never the 10-episode last curve point in its place
-        if "final_success_100" not in r:
-            raise SystemExit(f"{r['args'].get('out', '?')}: made before the 100-episode final evaluation was recorded "
-                             "(final_success_100); rerun it (--force) or use another --out")
     for (task, label), rs in groups.items():
         steps = [row["step"] for row in rs[0]["curve"]]
         mat = np.array([[row["success_rate"] for row in r["curve"]] for r in rs])
@@ -276,7 +281,7 @@ def curves_table(results: list[dict], key: Callable[[dict], str]) -> dict[tuple[
             "steps": steps, "success": mat, "mean": mean, "std": mat.std(0),
             "seed_steps_to_0.9": [r["steps_to_0.9"] for r in rs],
             "mean_curve_steps_to_0.9": next((s for s, m in zip(steps, mean) if m >= 0.9), None),
-            "final": np.array([r["final_success_100"] for r in rs]),
+            "final": np.array([final_success_100(r) for r in rs]),
             "wall_s": float(sum(r["wall_s"] for r in rs)), "n": len(rs),
             "critic": rs[0]["critic"],
         }
@@ -518,7 +523,7 @@ def table2(grid: Grid, critics: Sequence[str] | None = None) -> dict:
     results = run_grid(grid, jobs)
     by = {}
     for (c, task, _, _), r in zip(jobs, results):
-        by.setdefault((task, c), []).append(r.get("final_success_100", r["final_success"]))
+        by.setdefault((task, c), []).append(final_success_100(r))
     out = grid.folder("table2")
     out.mkdir(parents=True, exist_ok=True)
     _write_csv_atomic(out / "table2.csv", [
