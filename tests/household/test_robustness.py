@@ -11,7 +11,7 @@ from vias.training.files import write_json_atomic, write_text_atomic
 from vias.training.household import experiments as E
 from vias.training.household.cli import ExperimentArgs, main
 from vias.training.household.experiments import Grid, run_args, run_dir
-from vias.training.household.train import Args, train
+from vias.training.household.train import Args, agent_revision, train
 from vias.training.tdqn import beta_schedule
 
 TINY = dict(total_steps=300, learning_starts=50, eval_every=100, eval_episodes=2, final_eval_episodes=3,
@@ -153,7 +153,8 @@ def _fake_runs(grid, jobs):
     for critic, task, agent, seed in jobs:
         args = run_args(grid, critic, task, agent, seed)
         curve = [{"step": s, "success_rate": 0.5 * s / args.total_steps} for s in (0, args.total_steps)]
-        res = {"task": task, "agent": agent, "seed": seed, "critic": f"simulated:{critic}", "curve": curve,
+        res = {"task": task, "agent": agent, "agent_revision": agent_revision(agent), "seed": seed,
+               "critic": f"simulated:{critic}", "curve": curve,
                "steps_to_0.9": None, "final_success": curve[-1]["success_rate"], "final_success_100": 0.5,
                "wall_s": 1.0, "args": asdict(args)}
         os.makedirs(args.out)
