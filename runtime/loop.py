@@ -12,6 +12,7 @@ and the Rerun recording is flushed and closed either way.
 from __future__ import annotations
 
 import time
+import uuid
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -206,7 +207,10 @@ def run(
             summary.previous_rrd = str(kept)
             if progress:
                 progress(f"the recording already at {rrd_path} was kept as {kept}")
-    recorder = RunRecorder(rrd_path, recording_id=f"{profile.name}-seed{seed}", flush_ticks=lg.flush_ticks, spawn=spawn,
+    # one id per run: Rerun shows files that share an id as one recording, so two runs of a profile
+    # and seed opened together would merge on one timeline (the logged data replay all the same)
+    recording_id = f"{profile.name}-seed{seed}-{uuid.uuid4().hex[:8]}"
+    recorder = RunRecorder(rrd_path, recording_id=recording_id, flush_ticks=lg.flush_ticks, spawn=spawn,
                            diagnostics=cell.backend.diagnostics if hw else None) if lg.enabled else None
     if recorder and recorder.warning:
         summary.warnings.append(recorder.warning)

@@ -7,8 +7,9 @@ the 3-D scene (TCP, target, block, planned TCP path) are rate-limited to ``camer
 and events are logged immediately as text. ``close()`` flushes and closes the file, and the loop
 calls it from ``finally`` so an interrupted run leaves a readable ``.rrd``.
 
-The wall-clock ``log_time`` timeline is disabled, so what is recorded depends only on the run's
-inputs; the recording id is derived from the profile and seed.
+The wall-clock ``log_time`` timeline is disabled, so the logged data depend only on the run's
+inputs (the file's bytes do not: Rerun's chunk ids differ run to run). The recording id is the
+profile and seed plus a per-run suffix, so two runs opened together stay two recordings.
 """
 
 from __future__ import annotations

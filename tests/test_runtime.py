@@ -54,6 +54,11 @@ def test_two_runs_same_seed_give_bit_identical_logged_trajectories(tiny_profile,
         np.testing.assert_array_equal(va, vb)  # bit-identical
     _, vc = read_scalars(tmp_path / "c.rrd", "block/position")
     assert vc.shape != va.shape or not np.array_equal(vc, va)  # another seed is another run
+    # the data replay; the recording ids do not, so the viewer shows two runs opened together as two
+    from rerun.chunk import RrdReader
+
+    ids = [RrdReader(str(tmp_path / f"{k}.rrd")).recordings()[0].recording_id for k in "ab"]
+    assert ids[0] != ids[1] and all(i.startswith(f"{prof.name}-seed0-") for i in ids), ids
 
 
 def test_log_contains_everything(tiny_profile, tmp_path):
