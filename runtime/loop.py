@@ -63,6 +63,7 @@ class RunSummary:
     backend_is_hw: bool = False
     link: str | None = None  # the hardware backend's one-line link summary
     policies: dict[str, str] = field(default_factory=dict)  # task -> provenance line (file, algorithm, critic, steps)
+    robot: str = ""  # the profile's robot.name
     warnings: list[str] = field(default_factory=list)  # also printed with --quiet, which silences only progress
     previous_rrd: str | None = None  # where the recording that was at rrd_path before this run went
 
@@ -75,7 +76,8 @@ class RunSummary:
         return sum(o.success for o in rows), len(rows)
 
     def format(self) -> str:
-        lines = [f"vias-runtime: profile {self.profile} (backend {self.backend}), seed {self.seed}"]
+        robot = f"robot {self.robot}, " if self.robot else ""
+        lines = [f"vias-runtime: profile {self.profile} ({robot}backend {self.backend}), seed {self.seed}"]
         for task, line in self.policies.items():
             lines.append(f"  policy {task:<8} {line}")
         lines.append(f"  episodes        {self.episodes}")
@@ -200,6 +202,7 @@ def run(
     hw = not cell.backend.simulated
     pace = hw or (profile.backend.realtime if realtime is None else realtime)
     summary = RunSummary(profile.name, cell.backend.name, seed, rrd_path=rrd_path if lg.enabled else None, backend_is_hw=hw,
+                         robot=profile.robot.name,
                          policies={task: policy_provenance(pol) for task, pol in policies.items() if isinstance(pol, OnnxPolicy)})
     if lg.enabled and rrd_path and keep_previous_rrd:
         kept = keep_previous_recording(Path(rrd_path))

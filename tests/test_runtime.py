@@ -631,6 +631,7 @@ def test_cli_ned_sim_with_shipped_policies_is_deterministic(tmp_path):
         assert r.returncode == 0, r.stderr
         for word in ("episodes", "success grab", "success put", "ticks", "real-time factor", "faults", str(rrd)):
             assert word in r.stdout, r.stdout
+        assert r.stdout.startswith("vias-runtime: profile ned_sim (robot ned2, backend mujoco), seed 0\n"), r.stdout
         # the summary names the policies and how they were trained; the default ones are VIAS-trained
         assert re.search(r"policy grab +grab_vias_ppo\.onnx, vias_ppo, critic simulated:sim-noisy \(SIMULATED\)", r.stdout), r.stdout
         assert re.search(r"policy put +put_vias_ppo\.onnx, vias_ppo, critic simulated:sim-noisy \(SIMULATED\)", r.stdout), r.stdout
