@@ -137,6 +137,11 @@ def test_cli_fig3_tiny_resumable_and_warm_cache(tmp_path):
                       .read_text())["seed"] == 3
     assert (tmp_path / "res" / "fig3_seeds3-3" / "fig3.md").stat().st_size > 0
     assert (fig / "fig3.md").read_text() == fig3_md
+    # another critic in the same --out: its own output folder too (it replaced fig3/ before)
+    p7 = _cli("fig3", *common, "--critic", "sim-clean", cwd=tmp_path)
+    assert p7.returncode == 0, p7.stderr[-3000:]
+    assert "sim-clean" in (tmp_path / "res" / "fig3_sim-clean" / "fig3.md").read_text()
+    assert (fig / "fig3.md").read_text() == fig3_md
 
 
 def test_fig3_agents_subset_and_runs_of_an_older_agent_revision_are_not_reused(tmp_path):
@@ -187,7 +192,7 @@ def test_llm_policy_counts_its_fallbacks_and_uses_the_runs_discount(tmp_path, mo
     unparsed, decisions = (int(x) for x in row["unparsed_answers"].split(" / "))
     assert decisions == round(row["avg_steps"] * 4)  # one decision per step of the 4 episodes
     assert 0 < unparsed < decisions  # sim-poor leaves 10 % of its answers unparseable
-    md = (tmp_path / "res" / "llm_policy" / "llm_policy.md").read_text()
+    md = (tmp_path / "res" / "llm_policy_sim-poor" / "llm_policy.md").read_text()  # a non-default critic's own folder
     assert "unparsed answers (fallback) / decisions" in md and f"| {unparsed} / {decisions} |" in md
 
 

@@ -71,9 +71,12 @@ class Grid:
         return range(self.seed_start, self.seed_start + self.seeds)
 
     def folder(self, name: str) -> Path:
-        """An experiment's output folder; one run on other seeds than 0.. gets its own (fig3_seeds10-19)."""
+        """An experiment's output folder; one run on other seeds than 0.. gets its own (fig3_seeds10-19),
+        and so does one with another critic than the default (fig3_sim-clean): a second experiment in
+        the same --out must not replace the first one's figures. Table II names its critics itself."""
         tag = "" if self.seed_start == 0 else f"_seeds{self.seed_start}-{self.seed_start + self.seeds - 1}"
-        return Path(self.out) / f"{name}{tag}"
+        crit = "" if self.critic == Grid.critic or name == "table2" else f"_{self.critic}"
+        return Path(self.out) / f"{name}{crit}{tag}"
 
     @property
     def seeds_text(self) -> str:
