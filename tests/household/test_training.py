@@ -216,6 +216,14 @@ def test_a_run_without_the_100_episode_evaluation_is_refused_not_relabelled():
         final_success_100(run)
 
 
+def test_the_household_cli_runs_as_a_module_too(tmp_path):
+    """``python -m vias.training.household.cli`` (the tests' fallback when the console script is not
+    installed) used to import the module and exit 0 without running anything."""
+    p = subprocess.run([sys.executable, "-m", "vias.training.household.cli", "fig3", "--agents", "nobody",
+                        "--out", str(tmp_path)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "fig3 has no agent 'nobody'" in p.stderr, (p.returncode, p.stderr[-2000:])
+
+
 def test_step_ratio_measured_bound_and_missing():
     from vias.training.household.experiments import step_ratio
 

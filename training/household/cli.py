@@ -172,3 +172,6 @@ def _subcommand(argv) -> str:
 
 __all__ = ["main"]
 _ = (Annotated, field)
+
+if __name__ == "__main__":  # python -m vias.training.household.cli, as the other CLIs allow
+    main()
