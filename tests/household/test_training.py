@@ -224,6 +224,17 @@ def test_the_household_cli_runs_as_a_module_too(tmp_path):
     assert p.returncode == 2 and "fig3 has no agent 'nobody'" in p.stderr, (p.returncode, p.stderr[-2000:])
 
 
+def test_table2_takes_a_real_llm_column_for_any_of_its_backend_s_keys(monkeypatch):
+    """The Gemini backend reads GEMINI_API_KEY or GOOGLE_API_KEY; Table II looked for the first only."""
+    from vias.training.household.experiments import table2_critics
+
+    for k in ("OPENAI_API_KEY", "GEMINI_API_KEY", "GOOGLE_API_KEY", "ANTHROPIC_API_KEY"):
+        monkeypatch.delenv(k, raising=False)
+    assert table2_critics() == ["sim-clean", "sim-noisy", "sim-poor"]
+    monkeypatch.setenv("GOOGLE_API_KEY", "x")
+    assert table2_critics() == ["gemini:gemini-1.5-pro", "sim-clean", "sim-noisy", "sim-poor"]
+
+
 def test_step_ratio_measured_bound_and_missing():
     from vias.training.household.experiments import step_ratio
 

@@ -37,10 +37,10 @@ AGENT_LABELS = {"tdqn": "TDQN", "rshape": "R Shaping", "qshape": "Q Shaping", "v
 # Environment-step budgets per task, all agents alike. Chosen so that Fig 3 (5 seeds, 2 workers) fits
 # its 60-minute budget; raised from 8k/12k/12k when one Prepare Food seed was still learning at 12k.
 TASK_STEPS = {"setup_table": 10_000, "prepare_food": 16_000, "turn_on_tv": 14_000}
-REAL_BACKENDS = {  # used in Table II only when the key is in the environment
-    "OPENAI_API_KEY": "openai:gpt-4o",
-    "GEMINI_API_KEY": "gemini:gemini-1.5-pro",
-    "ANTHROPIC_API_KEY": "anthropic:claude-3-5-sonnet-latest",
+REAL_BACKENDS = {  # used in Table II only when one of its keys is in the environment (the backends' own variables)
+    ("OPENAI_API_KEY",): "openai:gpt-4o",
+    ("GEMINI_API_KEY", "GOOGLE_API_KEY"): "gemini:gemini-1.5-pro",
+    ("ANTHROPIC_API_KEY",): "anthropic:claude-3-5-sonnet-latest",
 }
 SIM_CRITICS = ("sim-clean", "sim-noisy", "sim-poor")
 # Args fields that name a run (its folder and what it is labelled): the grid sets them, never an override
@@ -515,7 +515,7 @@ def ratio_experiment(grid: Grid, mult: float = 3.0, all_tasks: bool = False) -> 
 def table2_critics(include_real: bool = True) -> list[str]:
     specs = list(SIM_CRITICS)
     if include_real:
-        specs = [spec for key, spec in REAL_BACKENDS.items() if os.environ.get(key)] + specs
+        specs = [spec for keys, spec in REAL_BACKENDS.items() if any(os.environ.get(k) for k in keys)] + specs
     return specs
 
 
