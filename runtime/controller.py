@@ -26,7 +26,9 @@ import pinocchio as pin
 from .backends.base import BackendError, JointCommand, RobotState
 from .config import Profile
 from .kinematics import ArmKinematics, IKResult, arm_kinematics, down_heading_frame
+from .policy import PolicySpec
 from .safety import FaultEvent, FaultLog, check_setpoint, clamp_workspace, validate_action
+from .tasks.ned import OBS_LAYOUT
 from .trajectory import JointTrajectoryGenerator, TrajectoryStep
 
 ACTION_DIM = 4
@@ -41,6 +43,12 @@ ACTION_SCALE_FIELDS = (("ee_step_m", "limits", "ee_step"), ("ctrl_dt_s", "rates"
 def action_scale(profile: Profile) -> dict[str, float]:
     """The profile's action scale, as recorded in a policy's ``vias.action_scale``."""
     return {key: float(getattr(getattr(profile, table), name)) for key, table, name in ACTION_SCALE_FIELDS}
+
+
+def policy_spec(task: str, profile: Profile) -> PolicySpec:
+    """What a policy for ``task`` must be to run under ``profile``: the observation layout and this
+    controller's action contract, its scale included (checked when the file loads)."""
+    return PolicySpec(task, OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS, action_scale(profile))
 
 
 START_LIMIT_TOL = 0.005  # [rad] a measured start this far past a joint limit is clamped onto it; further is refused

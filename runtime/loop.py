@@ -11,6 +11,8 @@ and the Rerun recording is flushed and closed either way.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -22,10 +24,9 @@ import numpy as np
 from .backends.base import BackendError
 from .cell import NedCell
 from .config import Profile
-from .controller import ACTION_DIM, ACTION_SEMANTICS, Stopwatch, action_scale
-from .policy import OnnxPolicy, PolicySpec
+from .controller import Stopwatch, policy_spec
+from .policy import OnnxPolicy
 from .recorder import RunRecorder
-from .tasks.ned import OBS_LAYOUT
 
 
 HOMING_ACTION = np.array([0.0, 0.0, 0.0, -1.0])  # logged as the action of a homing tick: no motion asked, gripper open
@@ -154,7 +155,7 @@ def load_policies(profile: Profile) -> dict[str, OnnxPolicy]:
     out = {}
     for task in dict.fromkeys(profile.task.sequence):
         path = profile.resolve(getattr(profile.policy, task))
-        out[task] = OnnxPolicy(path, expect=PolicySpec(task, OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS, action_scale(profile)))
+        out[task] = OnnxPolicy(path, expect=policy_spec(task, profile))
     return out
 
 
@@ -335,8 +336,6 @@ def _tcp_path(cell: NedCell, n: int = 8) -> np.ndarray | None:
 
 def _as_run(profile: Profile, seed: int, episodes: int, pace: bool, spawn: bool) -> Profile:
     """The profile with this run's command-line values in it (--seed, --episodes, pacing, viewer)."""
-    import dataclasses
-
     return dataclasses.replace(profile, task=dataclasses.replace(profile.task, seed=seed, episodes=episodes),
                                backend=dataclasses.replace(profile.backend, realtime=pace),
                                logging=dataclasses.replace(profile.logging, spawn_viewer=spawn))
@@ -346,9 +345,6 @@ def _profile_text(profile: Profile) -> str:
     """The log's ``run/profile``: the file as written and the settings in effect. A profile that
     ``extends`` another sets only part of them in its own file (ned_sim_ppo: only the policies), so
     the file alone would leave a log reviewer without the rates and limits the run used."""
-    import dataclasses
-    import json
-
     effective = json.dumps(dataclasses.asdict(profile), indent=1)
     try:
         with open(profile.path) as f:

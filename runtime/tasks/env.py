@@ -14,7 +14,7 @@ import numpy as np
 
 from ..cell import NedCell
 from ..config import Profile, load_profile
-from ..controller import ACTION_DIM, ACTION_SEMANTICS, action_scale
+from ..controller import ACTION_DIM, policy_spec
 from . import ned
 
 PUT_STARTS = ("synthetic", "after_grab", "after_policy_grab")
@@ -61,10 +61,9 @@ class NedSkillEnv(gym.Env):
         self.cell.open()
         self.grab_policy = None
         if task == "put" and put_start == "after_policy_grab":
-            from ..policy import OnnxPolicy, PolicySpec  # noqa: PLC0415
+            from ..policy import OnnxPolicy  # noqa: PLC0415
 
-            spec = PolicySpec("grab", ned.OBS_LAYOUT, ACTION_DIM, ACTION_SEMANTICS, action_scale(self.profile))
-            self.grab_policy = OnnxPolicy(grab_policy_path(self.profile, grab_policy), expect=spec)
+            self.grab_policy = OnnxPolicy(grab_policy_path(self.profile, grab_policy), expect=policy_spec("grab", self.profile))
         hi = np.full(ned.OBS_DIM, np.inf, dtype=np.float32)
         self.observation_space = gym.spaces.Box(-hi, hi, dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
