@@ -214,6 +214,17 @@ def _same_config(a: dict, b: dict) -> bool:
     return {k: v for k, v in a.items() if k not in ignore} == {k: v for k, v in b.items() if k not in ignore}
 
 
+def _not_current(res: dict, args: Args) -> str | None:
+    """Why a complete run's ``result.json`` is not a run of ``args`` as the code trains it now (other
+    settings, or an older revision of its agent, train.AGENT_REVISION), or None when it is."""
+    if not _same_config(res["args"], asdict(args)):
+        return "was made with other settings"
+    if (old := res.get("agent_revision", 1)) != (now := agent_revision(args.agent)):
+        return (f"was made by revision {old} of agent {args.agent!r}, which learns differently from the current "
+                f"revision {now} (train.AGENT_REVISION)")
+    return None
+
+
 def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callable[[str], None] = print) -> list[dict]:
     """Run every (critic, task, agent, seed) job not already complete; return all results."""
     from tqdm import tqdm  # noqa: PLC0415
@@ -224,11 +235,8 @@ def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callabl
         done = Path(args.out) / "result.json"
         if done.exists() and not grid.force:
             res = json.loads(done.read_text())
-            if not _same_config(res["args"], asdict(args)):
-                raise SystemExit(f"{done} was made with other settings; pass --force or another --out")
-            if (old := res.get("agent_revision", 1)) != (now := agent_revision(args.agent)):
-                raise SystemExit(f"{done} was made by revision {old} of agent {args.agent!r}, which learns differently "
-                                 f"from the current revision {now} (train.AGENT_REVISION); pass --force or another --out")
+            if why := _not_current(res, args):
+                raise SystemExit(f"{done} {why}; pass --force or another --out")
             results[job] = res
         else:
             todo.append((job, args))
@@ -600,9 +608,9 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
             if not done.exists():
                 continue  # not trained, or not finished: not a policy to compare
             res = json.loads(done.read_text())
-            if not _same_config(res["args"], asdict(args)):
-                raise SystemExit(f"{done} was made with other settings; pass the settings it was trained with "
-                                 "(--steps-scale, --set) or another --out")
+            if why := _not_current(res, args):
+                raise SystemExit(f"{done} {why}; pass the settings it was trained with (--steps-scale, --set), "
+                                 "retrain it, or use another --out")
             policies[task].append((Path(args.out) / "model.pt", res["args"]["hidden"]))
     seed_everything(0)
     rows = []
