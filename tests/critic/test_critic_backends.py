@@ -478,3 +478,44 @@ def test_parts_of_cut_off_answers_that_cannot_have_been_cut():
     assert complete_choice("2 because") and complete_choice("**2** because") == "**2** because"
     for cut in ("1", "12", "2.", "2.5", "action"):
         assert complete_choice(cut) is None, cut
+
+
+_USAGE = {"openai": {"usage": {"prompt_tokens": 100, "completion_tokens": 0, "total_tokens": 100}},
+          "anthropic": {"usage": {"input_tokens": 100, "output_tokens": 0}},
+          "gemini": {"usageMetadata": {"promptTokenCount": 100, "totalTokenCount": 100}}}
+_OPENAI_HEAD = {"id": "chatcmpl-test", "object": "chat.completion", "created": 0, "model": MODELS["openai"]}
+_WITHHELD = [
+    ("openai", {**_OPENAI_HEAD, "choices": []}, "no choices"),
+    ("openai", {**_OPENAI_HEAD, "choices": [{"index": 0, "message": {"role": "assistant", "content": None},
+                                             "finish_reason": "content_filter"}]}, "content filter"),
+    ("openai", {**_OPENAI_HEAD, "choices": [{"index": 0, "message": {"role": "assistant", "content": None,
+                                                                     "refusal": "I can't help with that."},
+                                             "finish_reason": "stop"}]}, "refused"),
+    ("anthropic", {"id": "msg_test", "type": "message", "role": "assistant", "model": MODELS["anthropic"],
+                   "content": [], "stop_reason": "refusal", "stop_sequence": None}, "refused"),
+    ("gemini", {"promptFeedback": {"blockReason": "SAFETY"}}, "blocked"),
+    ("gemini", {"candidates": [{"content": {"role": "model", "parts": []}, "finishReason": "SAFETY"}]}, "withheld"),
+    ("gemini", {"candidates": []}, "no candidates"),
+]
+
+
+@pytest.mark.parametrize("provider, body, reason", _WITHHELD)
+def test_a_response_without_the_models_answer_is_a_failed_request_not_feedback(provider, body, reason, server, domain,
+                                                                                 tmp_path):
+    """A filtered, refused or blocked response (HTTP 200, no answer of the model's) came back as the
+    answer "" and was cached, counted as invalid and shaped on as f = 0. It says nothing about the
+    state: it is a failed request, never cached, never feedback, asked again next time."""
+    from vias.training.vias_ppo import feedback_mask
+
+    server.script = [Reply(raw_body=json.dumps({**body, **_USAGE[provider]}).encode())]
+    critic = critic_for(provider, server, domain, max_retries=0, cache_path=tmp_path / "c.sqlite")
+    item = domain.items(CriticMode.V)[4]
+    res = critic.evaluate([item])
+    prov = res.provenance[0]
+    assert not prov.parsed and prov.raw_answer is None and "no answer" in prov.reason and reason in prov.reason
+    assert critic.stats()["failed_requests"] == 1 and critic.stats()["tokens_in"] == 100
+    assert critic.cache.count() == 0
+    for mode in ("fallback", "skip"):
+        assert not feedback_mask(res, mode).any()
+    again = critic.evaluate([item]).provenance[0]  # the default reply: a whole answer, asked for anew
+    assert again.parsed and not again.cache_hit and server.hits == 2

@@ -47,6 +47,13 @@ class Completion:
     extra_calls: int = 0  # HTTP requests beyond the one this attempt stands for (a resend), for the stats
 
 
+def withheld(why: str, tokens_in: int = 0, tokens_out: int = 0) -> RequestFailed:
+    """The failure for a response that came back without the model's answer: no choices or
+    candidates, a content filter, a blocked prompt, a refusal. It says nothing about the state, so
+    it is a failed request (never cached, never feedback), not a non-numeric answer."""
+    return RequestFailed(f"the backend returned no answer: {why}", tokens_in, tokens_out)
+
+
 def cut_off(text: str, limit: int, tokens_in: int, tokens_out: int) -> RequestFailed:
     """The failure for an answer the backend stopped at the token limit: a cut-off "1: 0" of "1: 0.65"
     would parse as 0, and a cut-off answer is no answer, never cached or used as feedback."""

@@ -22,6 +22,7 @@ from vias.training.critic.backends import (
     TransientError,
     classify_status,
     cut_off,
+    withheld,
     require_package,
     resolve_key,
 )
@@ -83,6 +84,9 @@ class AnthropicBackend:
             tokens = int(u.input_tokens or 0), int(u.output_tokens or 0)
         except (AttributeError, KeyError, TypeError, ValueError) as exc:
             raise RequestFailed(f"malformed message: {type(exc).__name__}: {exc}") from exc
-        if getattr(r, "stop_reason", None) == "max_tokens":
+        stop = getattr(r, "stop_reason", None)
+        if stop == "max_tokens":
             raise cut_off(text, max_tokens, *tokens)
+        if stop == "refusal":
+            raise withheld("the model refused to answer (stop_reason refusal)", *tokens)
         return Completion(text, *tokens)

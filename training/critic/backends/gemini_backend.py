@@ -11,6 +11,7 @@ from vias.training.critic.backends import (
     TransientError,
     classify_status,
     cut_off,
+    withheld,
     require_package,
     resolve_key,
 )
@@ -65,10 +66,18 @@ class GeminiBackend:
             tokens_out = (int(getattr(u, "candidates_token_count", 0) or 0) + int(getattr(u, "thoughts_token_count", 0) or 0)) if u else 0
         except (AttributeError, TypeError, ValueError) as exc:
             raise RequestFailed(f"malformed generateContent response: {type(exc).__name__}: {exc}") from exc
-        if _finish_reason(r) == "MAX_TOKENS":
+        finish = _finish_reason(r)
+        if finish == "MAX_TOKENS":
             # cut off, before any text (e.g. spent on thinking) or within the answer: billed all the
             # same, but no answer to cache as "non-numeric" or parse in part
             raise cut_off(text, max_tokens + extra, tokens_in, tokens_out)
+        blocked = _block_reason(r)
+        if blocked:
+            raise withheld(f"the prompt was blocked (blockReason {blocked})", tokens_in, tokens_out)
+        if not getattr(r, "candidates", None):
+            raise withheld("the response has no candidates", tokens_in, tokens_out)
+        if finish in WITHHELD_FINISH_REASONS:
+            raise withheld(f"the answer was withheld (finishReason {finish})", tokens_in, tokens_out)
         return Completion(text, tokens_in, tokens_out)
 
 
@@ -99,6 +108,19 @@ def retry_delay_s(details) -> float | None:
     except (AttributeError, TypeError, ValueError):
         return None
     return None
+
+
+# finish reasons under which Gemini returns no answer of the model's own (a filter or policy stopped it)
+WITHHELD_FINISH_REASONS = frozenset({"SAFETY", "RECITATION", "BLOCKLIST", "PROHIBITED_CONTENT", "SPII",
+                                     "IMAGE_SAFETY", "LANGUAGE", "MALFORMED_FUNCTION_CALL"})
+
+
+def _block_reason(r) -> str:
+    try:
+        reason = r.prompt_feedback.block_reason
+    except AttributeError:
+        return ""
+    return str(getattr(reason, "name", reason) or "") if reason else ""
 
 
 def _finish_reason(r) -> str:

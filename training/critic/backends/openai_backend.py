@@ -11,6 +11,7 @@ from vias.training.critic.backends import (
     TransientError,
     classify_status,
     cut_off,
+    withheld,
     require_package,
     resolve_key,
 )
@@ -56,13 +57,21 @@ class OpenAIBackend:
         except (openai.APIError, ValueError) as exc:  # e.g. a body that is not the expected JSON
             raise RequestFailed(f"{type(exc).__name__}: {exc}") from exc
         try:
-            text = (r.choices[0].message.content or "") if r.choices else ""
-            finish = getattr(r.choices[0], "finish_reason", None) if r.choices else None
             tokens = _usage(r)
+            if not r.choices:
+                raise withheld("the chat completion has no choices", *tokens)
+            message = r.choices[0].message
+            text = message.content or ""
+            finish = getattr(r.choices[0], "finish_reason", None)
+            refusal = getattr(message, "refusal", None)
         except (AttributeError, IndexError, KeyError, TypeError, ValueError) as exc:
             raise RequestFailed(f"malformed chat completion: {type(exc).__name__}: {exc}") from exc
         if finish == "length":
             raise cut_off(text, max_tokens, *tokens)
+        if finish == "content_filter":
+            raise withheld("the answer was withheld by a content filter (finish_reason content_filter)", *tokens)
+        if refusal:
+            raise withheld(f"the model refused ({str(refusal)[:80]!r})", *tokens)
         return Completion(text, *tokens)
 
 
