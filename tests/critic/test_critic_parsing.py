@@ -8,9 +8,10 @@ import re
 import unicodedata
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
+from vias.training.critic import CriticMode
 from vias.training.critic.parsing import parse_batch, parse_choice, parse_value
 
 SETTINGS = settings(max_examples=200, deadline=None, derandomize=True)
@@ -24,6 +25,10 @@ SETTINGS = settings(max_examples=200, deadline=None, derandomize=True)
     ("s1: 0.5", 0.5), ("v_1 = 0.7", 0.7), ("GPT-4 says 0.7", 0.7), ("V=0.5", 0.5),
     # the few-shot examples' own form: a value, then a remark in parentheses (it used to be "ambiguous")
     ("0.73  (3 steps from the goal)", 0.73), ("Value: 0.66 (4 steps from the goal).", 0.66), ("0.5 (about 7 steps) ", 0.5),
+    # a whole count of steps, moves, ticks or cm in the remark is no rival value (the household
+    # examples' "(1 steps from the goal)" and the corridor's "(4 step(s) from the door)" were refused)
+    ("0.90  (1 steps from the goal)", 0.9), ("0.66  (4 step(s) from the door)", 0.66), ("0.5 (about 1 step)", 0.5),
+    ("0.81  (the block is held 2 cm up: one more short lift)", 0.81), ("0.9 (leaves 1 steps to the goal)", 0.9),
     ("(0.5)", 0.5),  # a remark with nothing before it is the answer itself, read whole as before
     ("0.5" + " (x)" * 1000, 0.5),  # many remarks: linear, no recursion (it raised RecursionError)
 ])
@@ -52,7 +57,8 @@ def test_valid_values(text, value):
     ("1.5 (3 steps)", "out of range"),
     # a remark holding a rival value is not set aside: a label or count before it is never read as the value
     ("Item 1 (0.42)", "ambiguous"), ("1 step away (0.9)", "ambiguous"), ("0 obstacles left (value 0.85)", "ambiguous"),
-    ("(0.5) (0.6)", "ambiguous"), ("0.5 (about 1 step)", "ambiguous"), ("0.5 (0.3-0.4)", "not a plain number"),
+    ("(0.5) (0.6)", "ambiguous"), ("0.5 (or 1 if held)", "ambiguous"),
+    ("0.5 (1.0 steps)", "ambiguous"), ("0.5 (1 (or 0.9))", "ambiguous"), ("0.5 (0.3-0.4)", "not a plain number"),
 ])
 def test_invalid_values(text, reason):
     p = parse_value(text)
@@ -74,6 +80,11 @@ def test_batch_examples():
     assert parse_batch("0 - the robot is far from the goal", 1)[0].value == 0.0
     assert parse_batch("1: 0.73  (3 steps from the goal)\n2: 0.5 (4 steps)", 2)[0].value == 0.73
     assert not parse_batch("1: far from the goal", 1)[0].ok  # numbered 1 with no value: no guess
+    # markdown marks around the index are allowed; inside the value they are not dropped (they were:
+    # "1: 0.5*1" read 0.51 and "1: 0.`7`5" read 0.75, numbers never written)
+    assert [p.value for p in parse_batch("**1**: 0.4\n`2`: **0.5**\n* 3: 0.6", 3)] == [0.4, 0.5, 0.6]
+    for text in ("1: 0.5*1", "1: 0*0.5", "1: 0.`7`5"):
+        assert not parse_batch(text, 1)[0].ok, text
     one_bad = parse_batch("1: 0.2\n2: lots", 2)
     assert one_bad[0].value == 0.2 and not one_bad[1].ok and "non-numeric" in one_bad[1].reason
 
@@ -166,6 +177,20 @@ def test_a_parsed_value_is_a_number_written_in_the_answer(text):
 
 
 @SETTINGS
+@given(st.text(alphabet=st.sampled_from("0123456789.*`: -\n"), max_size=24) | st.text(max_size=24))
+@example("0.5*1")
+@example("0.`7`5")
+@example("0*0.5")
+def test_a_parsed_batch_value_is_a_number_written_in_its_line(rest):
+    """The same for a batch line: an accepted value is a number written in the line, as written
+    (the markdown marks were once dropped from the whole line, gluing "0.5*1" into 0.51)."""
+    (p,) = parse_batch(f"1: {rest}", 1)
+    if p.ok:
+        written = {float(t) for t in re.findall(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?", rest)}
+        assert p.value in written
+
+
+@SETTINGS
 @given(_NON_NUMERIC, st.floats(allow_nan=False, allow_infinity=False).filter(lambda x: not 0.0 <= x <= 1.0),
        _NON_NUMERIC)
 def test_an_out_of_range_number_is_never_accepted(before, x, after):
@@ -194,3 +219,27 @@ def _not_a_percent_word(text: str) -> bool:
 @given(_NON_NUMERIC, st.integers(min_value=0, max_value=1000), _NON_NUMERIC.filter(_not_a_percent_word))
 def test_a_lone_in_range_number_in_prose_is_accepted(before, millis, after):
     assert parse_value(f"{before} {millis / 1000:.3f} {after}").value == pytest.approx(millis / 1000)
+
+
+def _domains():
+    from vias.training.critic.toy_domain import CorridorDomain
+    from vias.training.household.domain import HouseholdDomain
+    from vias.training.household.world import TASKS
+    from vias.training.ned_domain import NedDomain
+
+    yield from ((d, m) for d in [CorridorDomain()] for m in CriticMode)
+    yield from ((HouseholdDomain(t), m) for t in TASKS for m in CriticMode)
+    yield from ((NedDomain(t), CriticMode.V) for t in ("grab", "put"))
+
+
+@pytest.mark.parametrize("domain, mode", list(_domains()), ids=lambda x: getattr(x, "name", str(x)))
+def test_every_few_shot_answer_parses_to_its_value(domain, mode):
+    """An LLM that copies the examples' answer form must be read: the value line of each few-shot
+    example, as the prompt shows it, parses to that example's value, alone and as a batch line."""
+    from vias.training.critic.prompts import _render_example
+
+    for ex in domain.few_shot_examples(mode):
+        (line,) = [ln for ln in _render_example(ex, mode).splitlines() if ln.startswith("Value: ")]
+        answer = line.removeprefix("Value: ")
+        assert parse_value(answer).value == pytest.approx(round(float(ex.value), 2)), answer
+        assert parse_batch(f"1: {answer}", 1)[0].value == pytest.approx(round(float(ex.value), 2)), answer

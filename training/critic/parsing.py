@@ -61,10 +61,13 @@ def _is_percent(after: str) -> bool:
     return tail.startswith(_PERCENT)
 
 
-# "1: 0.4", "Item 2 = 0.9", "3) 0.1", "4. 0.5", "- 5: 0.2"; a bare "0.7" is not an index line
-# because a period only separates when whitespace follows it.
+# "1: 0.4", "Item 2 = 0.9", "3) 0.1", "4. 0.5", "- 5: 0.2", "**Item 2:** 0.5", "`3`: 0.1"; a bare "0.7"
+# is not an index line because a period only separates when whitespace follows it. Markdown marks
+# (* and `) are allowed around the index only: the rest of the line, the value, is parsed as
+# written, so "1: 0.5*1" is two numbers, never 0.51.
+_MARKS = r"[*`]*"
 _INDEX_LINE = re.compile(
-    r"^\s*(?:[-*]\s*)?(?:item\s*)?#?([0-9]{1,6})\s*(?::|\)|=|\.(?=\s)|-(?=\s))\s*(.*)$",
+    rf"^\s*(?:[-*]\s*)?{_MARKS}(?:item\s*)?#?([0-9]{{1,6}}){_MARKS}\s*(?::|\)|=|\.(?=\s)|-(?=\s)){_MARKS}\s*(.*)$",
     re.ASCII | re.IGNORECASE,
 )
 
@@ -82,17 +85,30 @@ class ParsedValue:
 
 # "0.66  (4 steps from the goal)": the few-shot examples write each value followed by a remark in
 # parentheses, so an answer may copy that form. One remark at the end, after a number, is set aside
-# when it holds no rival value: every number in it is a plain number outside [0, 1] (a count of
-# steps). "0.73  (3 steps from the goal)" reads 0.73; "Item 1 (0.42)", "1 step away (0.9)" or
-# "0.5 (about 1 step)" are read whole, as before, and so refused as ambiguous; a remark alone,
-# "(0.5)", is the answer itself.
-_REMARK = re.compile(r"^(?P<head>.*?\S)\s*\((?P<remark>[^()]*)\)[\s.]*$", re.DOTALL)
+# when it holds no rival value: every number in it is either outside [0, 1] or a whole count of
+# steps, moves, actions, ticks or centimetres ("1 steps", "1 step(s)", "2 cm"), which the
+# examples write next to their values. The remark may hold one level of parentheses of its own
+# ("(4 step(s) from the door)"). "0.73  (3 steps from the goal)" and "0.90  (1 steps from the
+# goal)" read 0.73 and 0.90; "Item 1 (0.42)", "1 step away (0.9)" or "0.5 (or 1 if held)" are read
+# whole, and so refused as ambiguous; a remark alone, "(0.5)", is the answer itself.
+_REMARK = re.compile(r"^(?P<head>.*?\S)\s*\((?P<remark>(?:[^()]|\([^()]*\))*)\)[\s.]*$", re.DOTALL)
+_COUNT_UNIT = re.compile(r"\s*(?:steps?|step\(s\)|moves?|move\(s\)|actions?|action\(s\)|ticks?|tick\(s\)|cm|mm)\b",
+                         re.IGNORECASE)
+_WHOLE = re.compile(r"[0-9]+", re.ASCII)
 
 
 def _rival_value(remark: str) -> bool:
     """Whether a remark holds something that could be the value instead (or an unreadable number)."""
     numbers, bad = _numbers(remark)
-    return bad is not None or any(0.0 <= _to_float(n.token) <= 1.0 for n in numbers)
+    if bad is not None:
+        return True
+    for n in numbers:
+        if not 0.0 <= _to_float(n.token) <= 1.0:
+            continue
+        if _WHOLE.fullmatch(n.token) and _COUNT_UNIT.match(remark, n.end):
+            continue  # "1 steps": a count, not a value
+        return True
+    return False
 
 
 def parse_value(text: str | None) -> ParsedValue:
@@ -140,7 +156,7 @@ def parse_batch(text: str | None, n_items: int) -> list[ParsedValue]:
     text = "" if text is None else text
     indexed: dict[int, list[str]] = {}
     for line in text.splitlines():
-        m = _INDEX_LINE.match(line.replace("*", "").replace("`", ""))
+        m = _INDEX_LINE.match(line)
         if m:
             indexed.setdefault(int(m.group(1)), []).append(m.group(2))
     if n_items == 1 and 1 not in indexed:
