@@ -478,3 +478,77 @@ def test_row_checks_know_chooser_rows_hold_an_index(version, value, ok):
     else:
         with pytest.raises(CacheError, match="here: value"):
             check_row(row, "here")
+
+
+def test_a_full_disk_is_reported_as_such_and_leaves_the_cache_intact(tmp_path):
+    """SQLite rolls back by itself on SQLITE_FULL; the cache's own ROLLBACK then raised "no
+    transaction is active", reported as "corrupt ... delete it", advice that would throw away a
+    healthy cache. PRAGMA max_page_count stands in for the full disk."""
+    path = tmp_path / "c.sqlite"
+    cache = CriticCache(path)
+    cache.put_many(rows(3))
+    pages = cache._conn.execute("PRAGMA page_count").fetchone()[0]
+    cache._conn.execute(f"PRAGMA max_page_count={pages}")
+    big = [CacheRow.make("openai", "gpt-4o", "v1", f"long prompt {i} " + "x" * 4000, "0.5", 0.5) for i in range(50)]
+    with pytest.raises(CacheError, match="disk is full") as err:
+        cache.put_many(big)
+    assert "corrupt" not in str(err.value) and "delete" not in str(err.value)
+    assert cache.count() == 3  # nothing of the failed write, everything from before
+    cache.close()
+    with CriticCache(path) as again:
+        assert again.verify() == 3
+
+
+def test_a_closed_cache_or_a_folder_is_not_called_corrupt(tmp_path):
+    cache = CriticCache(tmp_path / "c.sqlite")
+    cache.close()
+    with pytest.raises(CacheError, match="after it was closed") as err:
+        cache.count()
+    assert "corrupt" not in str(err.value)
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    with pytest.raises(CacheError, match="could not be opened") as err:
+        CriticCache(folder)
+    assert "corrupt" not in str(err.value)
+
+
+def test_a_refused_cache_file_leaves_no_open_handle(tmp_path):
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"garbage" * 1000)
+    before = len(os.listdir("/proc/self/fd"))
+    for _ in range(5):
+        with pytest.raises(CacheError, match="corrupt"):
+            CriticCache(junk)
+    assert len(os.listdir("/proc/self/fd")) == before
+
+
+def test_cli_paths_that_are_folders_are_one_line_errors_and_leave_no_partial_file(domain, tmp_path, capsys):
+    src = tmp_path / "a.sqlite"
+    make_critic("sim-noisy", domain, CriticMode.V, cache_path=src).evaluate(domain.items(CriticMode.V)[:3])
+    folder = tmp_path / "out"
+    folder.mkdir()
+    for argv in (["cache", "export", "--cache", str(src), str(folder)], ["cache", "import", "--cache", str(src), str(folder)],
+                 ["cache", "info", "--cache", str(folder)]):
+        assert cli_main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("vias-critic: error: ") and err.count("\n") == 1 and "corrupt" not in err, err
+    assert not list(tmp_path.glob("*.partial"))  # the failed export left its .partial file behind
+
+
+def test_a_warm_rerun_at_value_initialisation_size_makes_no_calls(tmp_path):
+    """The cache reads its rows in chunks of 500 keys; household VI asks about 6,000 items in one
+    call, and no test asked about more than 400 at once, so a lookup that stopped after the first
+    chunk went unnoticed (a review's mutant). 1,300 items span three chunks."""
+    from vias.training.critic.toy_domain import CorridorDomain
+
+    d = CorridorDomain(n_cells=1300)
+    items = d.items(CriticMode.V)
+    assert len(items) > 1000
+    path = tmp_path / "c.sqlite"
+    cold = make_critic("sim-noisy", d, CriticMode.V, cache_path=path, batch_size=64)
+    a = cold.evaluate(items)
+    cold.close()
+    warm = make_critic("sim-noisy", d, CriticMode.V, cache_path=path, batch_size=64)
+    b = warm.evaluate(items)
+    assert warm.stats()["backend_calls"] == 0 and warm.stats()["cache_hits"] == len(items)
+    np.testing.assert_array_equal(a.values, b.values)

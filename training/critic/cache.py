@@ -171,9 +171,16 @@ class CriticCache:
                 raise CacheError(f"critic cache {where} failed PRAGMA quick_check: {check}")
             self._conn.executescript(_SCHEMA)
             self._check_schema(where)
-        except sqlite3.DatabaseError as exc:
+        except BaseException as exc:
+            if hasattr(self, "_conn"):
+                self._conn.close()  # a refused file leaves no open handle behind
+            if not isinstance(exc, sqlite3.DatabaseError):
+                raise
             if isinstance(exc, sqlite3.OperationalError) and _is_lock_error(exc):
                 raise CacheError(f"critic cache {where} stayed locked by another process for {LOCK_TIMEOUT_S:.0f} s ({exc})") from exc
+            if (getattr(exc, "sqlite_errorname", "") or "").startswith(("SQLITE_CANTOPEN", "SQLITE_READONLY", "SQLITE_IOERR", "SQLITE_PERM", "SQLITE_FULL")):
+                raise CacheError(f"critic cache {where} could not be opened ({exc.sqlite_errorname}: {exc}); "
+                                 "check the path, its permissions and the disk") from exc
             raise CacheError(
                 f"critic cache {where} is corrupt or not a SQLite database ({exc}); "
                 "move it aside or delete it to start a fresh cache"
@@ -230,10 +237,27 @@ class CriticCache:
             self._conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
             self._conn.execute("COMMIT")
         except BaseException:
-            self._conn.execute("ROLLBACK")
+            self._rollback()
             raise
 
-    def _corrupt(self, exc: Exception) -> CacheError:
+    def _rollback(self) -> None:
+        """Roll back the open transaction, if SQLite has not already: on some errors (a full disk,
+        an I/O error) it rolls back by itself, and a second ROLLBACK would raise "no transaction is
+        active" and hide the real error."""
+        if self._conn.in_transaction:
+            self._conn.execute("ROLLBACK")
+
+    def _corrupt(self, exc: Exception | str) -> CacheError:
+        """The error to raise for a database error: only a damaged file gets the advice to delete it."""
+        name = getattr(exc, "sqlite_errorname", "") or ""
+        if isinstance(exc, sqlite3.ProgrammingError) and "closed" in str(exc).lower():
+            return CacheError(f"critic cache {self.where} was used after it was closed ({exc})")
+        if name.startswith("SQLITE_FULL") or "disk is full" in str(exc):
+            return CacheError(f"critic cache {self.where}: the disk is full ({exc}); nothing of this write was "
+                              "stored, the cache itself is intact: free some space and run again")
+        if name.startswith(("SQLITE_READONLY", "SQLITE_IOERR", "SQLITE_CANTOPEN", "SQLITE_PERM")):
+            return CacheError(f"critic cache {self.where} could not be read or written ({name}: {exc}); "
+                              "check the file's permissions and the disk")
         return CacheError(
             f"critic cache {self.where} is corrupt ({exc}); move it aside or delete it to start a fresh cache"
         )
@@ -320,7 +344,7 @@ class CriticCache:
             yield
         except BaseException:
             self._pending = {}
-            self._conn.execute("ROLLBACK")
+            self._rollback()
             raise
         self._conn.execute("COMMIT")
         self._systems.update(self._pending)
@@ -394,10 +418,10 @@ class CriticCache:
                 for row in self.iter_rows():
                     fh.write(json.dumps(asdict(row), ensure_ascii=False, sort_keys=True) + "\n")
                     n += 1
+            tmp.replace(out_path)  # a crashed export never looks like a complete one
         except BaseException:
-            tmp.unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)  # also when the final rename fails (the target is a folder)
             raise
-        tmp.replace(out_path)  # a crashed export never looks like a complete one
         return n
 
     def import_jsonl(self, in_path: str | os.PathLike) -> tuple[int, int]:

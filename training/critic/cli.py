@@ -142,7 +142,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))
-    except (CacheError, BackendConfigError, TemplateError, FileNotFoundError, ValueError) as exc:
+    except (CacheError, BackendConfigError, TemplateError, OSError, ValueError) as exc:
+        # OSError: a path that is a folder, unreadable or on a full disk (FileNotFoundError is one)
         print(f"vias-critic: error: {exc}", file=sys.stderr)
         return 2
 
