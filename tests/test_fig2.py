@@ -38,11 +38,13 @@ def test_fig2_smoke_and_resume(tmp_path):
 
 
 def test_aggregate_only_trains_nothing(tmp_path):
+    """With no finished run there is nothing to aggregate: one error line, no run folder, no empty
+    summary (it used to write empty fig2.{md,csv,png})."""
     r = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--aggregate-only", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert not any(p.is_dir() for p in tmp_path.iterdir())  # no run directories were created
-    assert (tmp_path / "fig2.md").exists()
+    assert r.returncode == 1 and r.stderr.startswith("vias-fig2: no complete seed with these settings"), r.stderr[-2000:]
+    assert r.stderr.count("\n") == 1
+    assert not list(tmp_path.iterdir())  # no run directories, no summary
 
 
 def test_a_completed_run_with_other_settings_is_not_reused(tmp_path):
@@ -55,13 +57,15 @@ def test_a_completed_run_with_other_settings_is_not_reused(tmp_path):
     assert "was made with other settings" in out and "skipped (done)" not in out
     assert other.returncode == 1 and "1 of 1 runs failed" in other.stderr  # a failed run fails the command
     assert "made with other settings: use another --out or delete those run folders" in other.stderr
-    # and the figure written under the new settings does not show the old run as if it were theirs
-    md = (tmp_path / "fig2.md").read_text()
-    assert "gae_lambda 0.9" in md and "| grab | ppo | 1 |" not in md
-    assert "Left out, made with other settings than the ones above:** grab/ppo/seed0" in md
+    # nothing was made with the new settings: the summary of the finished run is kept, not replaced
+    # by an empty one (it was), and the output names the run left out
+    assert "no complete seed with these settings" in other.stdout and "left out, made with other settings: grab/ppo/seed0" in other.stdout
+    kept = {name: (tmp_path / name).read_bytes() for name in ("fig2.md", "fig2.csv", "fig2.png")}
+    assert b"gae_lambda 0.95;" in kept["fig2.md"]  # the first run's settings (the default), not 0.9
     again = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--aggregate-only", "--tasks", "grab", "--agents", "ppo",
                             "--seeds", "1", "--gae-lambda", "0.9", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
-    assert again.returncode == 0 and "| grab | ppo | 1 |" not in (tmp_path / "fig2.md").read_text()
+    assert again.returncode == 1 and "grab/ppo/seed0" in again.stderr
+    assert {name: (tmp_path / name).read_bytes() for name in kept} == kept
 
 
 def test_reward_options_enter_the_settings_only_off_their_defaults():
@@ -196,7 +200,9 @@ def test_a_run_stopped_before_fig2_recorded_its_settings_is_retrained_not_refuse
     """Training writes its own result.json first; fig2 adds the settings after. A run killed between
     the two is unfinished: retrained on resume, and neither aggregated nor reported as made with
     other settings."""
-    from vias.training.fig2 import Args, aggregate, complete_seeds, run_one
+    import pytest
+
+    from vias.training.fig2 import Args, NothingToAggregate, aggregate, complete_seeds, run_one
 
     a = Args(tasks=("grab",), agents=("ppo",), seeds=1, total_timesteps=256, n_envs=2, workers=1, out=str(tmp_path))
     d = tmp_path / "grab_ppo_seed0"
@@ -204,7 +210,9 @@ def test_a_run_stopped_before_fig2_recorded_its_settings_is_retrained_not_refuse
     (d / "result.json").write_text(json.dumps({"task": "grab", "algo": "ppo", "seed": 0}))  # as train() leaves it
     other = []
     assert complete_seeds(tmp_path, "grab", a, other) == [] and other == []
-    assert "Left out" not in aggregate(a)
+    with pytest.raises(NothingToAggregate) as nothing:  # unfinished: nothing to aggregate, and not "other settings"
+        aggregate(a)
+    assert "left out" not in str(nothing.value)
     res = run_one("grab", "ppo", 0, a)
     assert not res.get("skipped") and res["settings"]["total_timesteps"] == 256
     assert json.loads((d / "result.json").read_text())["settings"] == res["settings"]
@@ -277,12 +285,17 @@ def test_the_final_returns_spread_is_over_the_seeds_smoothed_finals_and_the_head
     # sim-clean has no noise beyond rounding; the arm's domain has no confusable states
     assert "`sim-clean` (SIMULATED from privileged simulator state, not an LLM: sigma 0, bias +0, answers rounded to 0.01" in head
     assert "noise" not in head and "confusion" not in head
-    noisy = aggregate(Args(tasks=("put",), agents=("vias",), seeds=2, out=str(tmp_path))).splitlines()[0]
+
+    def summary(name, **kw):  # a run made with these settings, in a folder of its own, aggregated
+        a = Args(tasks=("put",), agents=("vias",), seeds=1, out=str(tmp_path / name), **kw)
+        _fake_run(tmp_path / name, "put", "vias", [0.1] * 20, args=a)
+        return aggregate(a)
+
+    noisy = summary("noisy").splitlines()[0]
     assert "sigma 0.1" in noisy and "confusion rate (5%) has no effect on the arm" in noisy
-    llm = aggregate(Args(tasks=("put",), agents=("vias",), seeds=2, critic="openai:gpt-4o", out=str(tmp_path)))
-    assert "`openai:gpt-4o` (an LLM backend)" in llm.splitlines()[0] and "SIMULATED" not in llm.splitlines()[0]
-    wide = aggregate(Args(tasks=("put",), agents=("vias",), seeds=2, n_envs=8, out=str(tmp_path)))
-    assert "every 2,048 steps" in wide
+    llm = summary("llm", critic="openai:gpt-4o").splitlines()[0]
+    assert "`openai:gpt-4o` (an LLM backend)" in llm and "SIMULATED" not in llm
+    assert "every 2,048 steps" in summary("wide", n_envs=8)
 
 
 def test_plot_curves_overlays_groups_and_prints_their_figures(tmp_path):
@@ -337,3 +350,47 @@ def test_the_summary_names_the_machines_the_runs_were_trained_on(tmp_path):
         res.write_text(json.dumps(json.loads(res.read_text()) | {"platform": machine}))
     md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path)))
     assert "Machine of the runs (`platform`): cpu A, AVX512 (1 runs), cpu B, AVX2 (1 runs) -- **more than one" in md
+
+
+def test_the_headline_columns_from_known_curves(tmp_path):
+    """Steps to PPO's final mean return, steps to half of PPO's gain and both ratios, worked out by
+    hand. 3-point trailing average. PPO's return is 0.5 i at rollout i = 0..19: smoothed final 9.0,
+    half of the gain 4.5, reached at i = 19 and i = 10. VIAS's is min(i, 10): smoothed 9.0 first at
+    i = 10 (8, 9, 10), 4.5 at i = 6 (4, 5, 6). Raw points would give i = 9 and i = 5."""
+    from vias.training.fig2 import Args, aggregate
+
+    _fake_run(tmp_path, "grab", "ppo", [0.05 * i for i in range(20)])
+    _fake_run(tmp_path, "grab", "vias", [min(i, 10) / 10 for i in range(20)])
+    md = aggregate(Args(tasks=("grab",), seeds=1, smooth_points=3, out=str(tmp_path)))
+    step = lambda i: (i + 1) * 1024  # noqa: E731 - rollout i ends at this step
+    assert f"| grab | ppo | 1 | 9.00 +- 0.00 | 0.95 | {step(19)} | 1.00 | {step(10)} (4.50) | 1.00 |" in md
+    vias_row = f"| grab | vias | 1 | 10.00 +- 0.00 | 1.00 | {step(10)} | {step(10) / step(19):.2f} | {step(6)} (4.50) | {step(6) / step(10):.2f} |"
+    assert vias_row in md, md
+    assert vias_row == "| grab | vias | 1 | 10.00 +- 0.00 | 1.00 | 11264 | 0.55 | 7168 (4.50) | 0.64 |"
+    # an agent that never reaches PPO's final return: "never", and no ratio
+    _fake_run(tmp_path, "put", "ppo", [0.05 * i for i in range(20)])
+    _fake_run(tmp_path, "put", "vias", [0.02 * i for i in range(20)])
+    md = aggregate(Args(tasks=("put",), seeds=1, smooth_points=3, out=str(tmp_path)))
+    assert f"| put | vias | 1 | 3.60 +- 0.00 | 0.38 | never (> {step(19)}) | - |" in md
+
+
+def test_a_simulated_critic_spec_is_never_labelled_an_llm(tmp_path):
+    from vias.training.fig2 import critic_text
+
+    assert "SIMULATED" in critic_text("simulated") and "LLM backend" not in critic_text("simulated")
+    assert "(an LLM backend)" in critic_text("anthropic:claude-x")
+
+
+def test_a_critic_that_cannot_be_made_is_refused_before_any_run(tmp_path, monkeypatch):
+    """A typo in --critic, or an LLM critic without its key, failed every VIAS run after the PPO runs
+    had trained (vias-fig2), or left an empty run folder and a traceback (vias-train-vias-ppo)."""
+    env = {k: v for k, v in __import__("os").environ.items() if k != "OPENAI_API_KEY"}
+    for spec, says in (("sim-nosy", "unknown critic spec 'sim-nosy'"), ("openai:gpt-4o", "needs an API key")):
+        r = subprocess.run([sys.executable, "-m", "vias.training.vias_ppo", "--critic", spec, "--run-dir", str(tmp_path / "run")],
+                           capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, env=env)
+        assert r.returncode == 1 and r.stderr.startswith(f"vias-train-vias-ppo: --critic {spec}: ") and says in r.stderr, r.stderr[-800:]
+        assert "Traceback" not in r.stderr and not (tmp_path / "run").exists()
+        r = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--critic", spec, "--seeds", "1", "--total-timesteps", "256",
+                            "--out", str(tmp_path / "fig")], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, env=env)
+        assert r.returncode == 1 and f"vias-fig2: --critic {spec}: " in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
+        assert not any((tmp_path / "fig").glob("*_seed0"))  # no run was trained

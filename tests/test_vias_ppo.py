@@ -465,3 +465,136 @@ def test_the_feedback_shaping_a_buffer_row_is_about_the_state_stored_in_that_row
         mean, var, eps, clip = stats[pos]  # row pos was returned by step pos - 1, or by the reset for pos 0
         expected = np.clip((asked[k] - mean) / np.sqrt(var + eps), -clip, clip).astype(np.float32)
         np.testing.assert_allclose(seen["obs"][pos], expected, rtol=1e-5, atol=1e-5)
+
+
+def _every_rollout(tmp_path, **overrides):
+    """A short VIAS training of several rollouts; for each rollout end, the value targets just before
+    and just after AdaptiveShaping, the (buffer pos, critic result) pairs it shaped with, the
+    progress value it read beta from, and the return range and calibration it left behind."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vias.training import vias_ppo
+    from vias.training.ppo_ned import train as ppo_train
+
+    rolls = []
+
+    class Probe(BaseCallback):
+        def __init__(self, key):
+            super().__init__()
+            self.key = key
+
+        def _on_step(self):
+            return True
+
+        def _on_rollout_end(self):
+            if self.key == "before":
+                rolls.append({"before": self.model.rollout_buffer.returns.copy()})
+                return
+            rolls[-1].update(after=self.model.rollout_buffer.returns.copy(), pending=[(pos, res) for pos, res, _, _ in cb.pending],
+                             progress=self.model._current_progress_remaining, lo=cb.lo, hi=cb.hi,
+                             means=None if cb.calibration is None else cb.calibration.means.copy())
+
+    args = Args(**(dict(task="grab", total_timesteps=3 * 128, n_envs=2, n_steps=64, batch_size=64, n_epochs=1, max_ticks=20, eval_every=0,
+                        progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-noisy", every_m=2, beta0=2.0,
+                        beta_decay_fraction=1.0, rerun=False) | overrides))
+    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
+    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
+    ppo_train(args, algo_name="vias_ppo", callbacks=[Probe("before"), cb, Probe("after")])
+    assert len(rolls) == 3 and all("after" in r for r in rolls)
+    return args, cb, rolls
+
+
+def test_the_return_range_is_a_running_average_over_rollouts(tmp_path):
+    """--f-map affine: lo, hi are EMAs (weight 0.1 on the newest) of each rollout's 5th / 95th
+    percentile of the unshaped targets R, and every rollout after the first is shaped with the
+    blended range, not its own (the first-rollout test above cannot tell the two apart)."""
+    args, cb, rolls = _every_rollout(tmp_path)
+    lo = hi = None
+    for k, r in enumerate(rolls):
+        p5, p95 = np.percentile(r["before"], 5), np.percentile(r["before"], 95)
+        lo = p5 if lo is None else 0.9 * lo + 0.1 * p5
+        hi = p95 if hi is None else 0.9 * hi + 0.1 * p95
+        assert (r["lo"], r["hi"]) == (pytest.approx(lo, rel=1e-9, abs=1e-12), pytest.approx(hi, rel=1e-9, abs=1e-12)), k
+        if k:  # the blend is not this rollout's own range (so the check above can fail)
+            assert abs(lo - p5) > 1e-3 and abs(hi - p95) > 1e-3, (k, lo, p5, hi, p95)
+        beta = linear_beta(args)(r["progress"])
+        assert beta > 0.1 and cb.history[k]["beta"] == pytest.approx(beta)
+        assert r["pending"]
+        for pos, res in r["pending"]:
+            f = res.values.astype(np.float64)
+            np.testing.assert_allclose(r["after"][pos], (r["before"][pos] + beta * (lo + f * (hi - lo))) / (1 + beta), rtol=1e-6, atol=1e-6)
+
+
+def test_f_calibration_keeps_a_running_mean_per_bin():
+    """FCalibration with ema < 1: a bin's mean is (1 - ema) * old + ema * (this update's mean of R
+    there); a bin seen for the first time takes its mean as it is; a bin not in an update keeps its
+    value. By hand, bins [0, 1/3), [1/3, 2/3), [2/3, 1]."""
+    from vias.training.vias_ppo import FCalibration
+
+    cal = FCalibration(bins=3, ema=0.25)
+    cal.update(np.array([0.1, 0.2, 0.9]), np.array([1.0, 3.0, 10.0]))  # bin 0: mean 2, bin 2: 10, bin 1 unseen
+    np.testing.assert_allclose(cal.means, [2.0, np.nan, 10.0])
+    cal.update(np.array([0.3, 0.5, 0.95, 0.99]), np.array([6.0, 4.0, 2.0, 4.0]))  # bin 0: 6, bin 1: 4 (new), bin 2: 3
+    np.testing.assert_allclose(cal.means, [0.75 * 2.0 + 0.25 * 6.0, 4.0, 0.75 * 10.0 + 0.25 * 3.0])  # [3, 4, 8.25]
+    cal.update(np.array([0.4]), np.array([0.0]))  # bin 1 only
+    np.testing.assert_allclose(cal.means, [3.0, 3.0, 8.25])
+    centres = np.array([1 / 6, 0.5, 5 / 6])
+    np.testing.assert_allclose(cal(centres), [3.0, 3.0, 8.25])  # already non-decreasing: the means themselves
+    np.testing.assert_allclose(cal(np.array([2 / 3])), [3.0 + 0.5 * (8.25 - 3.0)])  # linear between centres
+    assert FCalibration().ema == 0.1  # the weight AdaptiveShaping's calibration runs with
+
+
+def test_calibrated_f_map_averages_the_bin_means_over_rollouts(tmp_path):
+    """--f-map calibrated in training: after each rollout the calibration's bin means are the EMA
+    (weight 0.1) of the rollouts' bin means of the unshaped R at the queried states, and that
+    rollout's targets are shaped with the map through the blended means."""
+    from vias.training.vias_ppo import feedback_mask
+
+    args, cb, rolls = _every_rollout(tmp_path, f_map="calibrated")
+    edges = np.linspace(0.0, 1.0, 11)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    means = np.full(10, np.nan)
+    blended = False
+    for k, r in enumerate(rolls):
+        masks = [feedback_mask(res, args.invalid_feedback) for _, res in r["pending"]]
+        f = np.concatenate([res.values[m] for (_, res), m in zip(r["pending"], masks)]).astype(np.float64)
+        R = np.concatenate([r["before"][pos][m] for (pos, _), m in zip(r["pending"], masks)]).astype(np.float64)
+        b = np.clip(np.digitize(f, edges[1:-1]), 0, 9)
+        for i in np.unique(b):
+            new = R[b == i].mean()
+            blended |= bool(not np.isnan(means[i]) and abs(new - means[i]) > 1e-3)  # a bin where old and new differ
+            means[i] = new if np.isnan(means[i]) else 0.9 * means[i] + 0.1 * new
+        np.testing.assert_allclose(r["means"], means, rtol=1e-9, atol=1e-12)
+        seen = ~np.isnan(means)
+        beta = linear_beta(args)(r["progress"])
+        for (pos, res), m in zip(r["pending"], masks):
+            f_hat = np.interp(res.values.astype(np.float64), centres[seen], np.maximum.accumulate(means[seen]))
+            want = np.where(m, (r["before"][pos] + beta * f_hat) / (1 + beta), r["before"][pos])
+            np.testing.assert_allclose(r["after"][pos], want, rtol=1e-6, atol=1e-6)
+    assert blended  # some bin got a second, different rollout mean: the last value alone would differ
+
+
+def test_critic_history_is_written_after_every_rollout_so_an_interrupted_run_keeps_it(tmp_path):
+    """critic_history.json was written once, at the end: a run stopped mid-way had none. Now each
+    rollout end rewrites it (atomically); stopped in rollout 3 of 3, it holds rollouts 1 and 2."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from vias.training import vias_ppo
+    from vias.training.ppo_ned import train as ppo_train
+
+    class StopInThirdRollout(BaseCallback):
+        def _on_step(self):
+            if self.num_timesteps > 2 * 128:
+                raise KeyboardInterrupt
+            return True
+
+    args = Args(task="grab", total_timesteps=3 * 128, n_envs=2, n_steps=64, batch_size=64, n_epochs=1, max_ticks=20, eval_every=0,
+                progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-noisy", rerun=False)
+    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
+    history = tmp_path / "critic_history.json"
+    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path, history_path=history)
+    with pytest.raises(KeyboardInterrupt):
+        ppo_train(args, algo_name="vias_ppo", callbacks=[cb, StopInThirdRollout()])
+    rows = json.loads(history.read_text())
+    assert [r["timesteps"] for r in rows] == [128, 256] and rows == cb.history
+    assert not list(tmp_path.glob("*.tmp"))

@@ -25,6 +25,7 @@ noise), not an LLM.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import time
 from collections import Counter
@@ -38,9 +39,9 @@ import numpy as np
 import tyro
 
 from .ned_domain import gamma_c_problem
-from .files import write_json_atomic
+from .files import replacing, write_json_atomic, write_text_atomic
 from .vias_ppo import Args as VArgs
-from .vias_ppo import f_map_text, vias_args_problem
+from .vias_ppo import critic_problem, f_map_text, vias_args_problem
 
 
 @dataclass
@@ -258,6 +259,10 @@ class CurveMismatch(ValueError):
     """Seeds' curves that cannot be averaged point by point."""
 
 
+class NothingToAggregate(ValueError):
+    """No complete seed of the requested settings in --out: no summary to write."""
+
+
 def common_steps(step_columns: list[np.ndarray], names: list[str] | None = None) -> tuple[np.ndarray, int]:
     """The steps shared by several seeds' curves, cut to the shortest, and its length. The curves
     are averaged row by row, so row k must be the same step in every seed: a rollout in which no
@@ -326,11 +331,12 @@ def _reach_cells(steps, mean, steps_p, mean_p, level: float, k: int, is_ppo: boo
 
 def critic_text(spec: str) -> str:
     """What the summary says the critic is: a simulated preset with its noise, or an LLM backend."""
-    from .critic.noise import PRESETS
+    from .critic.factory import is_simulated_spec
+    from .critic.noise import PRESETS, NoiseModel
 
-    if spec not in PRESETS:
+    if not is_simulated_spec(spec):
         return f"`{spec}` (an LLM backend)"
-    noise = PRESETS[spec]
+    noise = PRESETS.get(spec, NoiseModel())  # "simulated" without overrides: no noise
     parts = [f"sigma {noise.sigma:g}", f"bias {noise.bias:+g}", f"answers rounded to {noise.quant_step:g}",
              f"{noise.invalid_rate:.0%} unparseable answers"]
     text = f"`{spec}` (SIMULATED from privileged simulator state, not an LLM: {', '.join(parts)}"
@@ -431,17 +437,27 @@ def aggregate(a: Args) -> str:
                      + " | ".join(f"steps to success {lv}" for lv in SUCCESS_LEVELS) + " |")
         lines.append("|---|---|---|---|---|" + "---|" * len(SUCCESS_LEVELS))
         lines += success_rows
-    from .critic.noise import PRESETS
+    from .critic.factory import is_simulated_spec
 
-    fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic}" + (" (simulated)" if a.critic in PRESETS else "")
+    fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic}" + (" (simulated)" if is_simulated_spec(a.critic) else "")
                  + (f", {a.reward} reward" if a.reward != "dense" else ""))
+    if not aggregated:
+        # nothing of these settings in --out (e.g. a mistyped flag): keep the summary that is there
+        plt.close(fig)
+        left = (f"; left out, made with other settings: {', '.join(n.replace('_', '/') for n in other_settings)}"
+                if other_settings else "")
+        raise NothingToAggregate(f"no complete seed with these settings in {out}{left}; "
+                                 "fig2.{md,csv,png} there, if any, were left as they are")
     fig.tight_layout()
-    fig.savefig(out / "fig2.png", dpi=120)
-    with (out / "fig2.csv").open("w", newline="") as f:
-        if rows:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+    with replacing(out / "fig2.png", "fig2.tmp.png") as tmp:
+        fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    buf = io.StringIO(newline="")
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    write_text_atomic(out / "fig2.csv", buf.getvalue(), newline="")
     if other_settings:
         shown = ", ".join(name.replace("_", "/") for name in other_settings)  # grab_ppo_seed0 -> grab/ppo/seed0
         lines.append(f"\n**Left out, made with other settings than the ones above:** {shown} "
@@ -461,7 +477,7 @@ def aggregate(a: Args) -> str:
             shown = ", ".join(f"{v} ({n} runs)" for v, n in sorted(counts.items()))
             lines.append(f"\n{what}: {shown}" + (f" -- **more than one: {mixed}**." if len(counts) > 1 else "."))
     md = "\n".join(lines) + "\n"
-    (out / "fig2.md").write_text(md)
+    write_text_atomic(out / "fig2.md", md)
     return md
 
 
@@ -482,10 +498,11 @@ def args_problem(a: Args) -> str | None:
 
 
 def _aggregate_or_exit(a: Args) -> str:
-    """aggregate(), with curves that cannot be averaged as one error line (the runs are kept)."""
+    """aggregate(), with curves that cannot be averaged, or nothing to aggregate, as one error line
+    (the runs, and a summary already there, are kept)."""
     try:
         return aggregate(a)
-    except CurveMismatch as e:
+    except (CurveMismatch, NothingToAggregate) as e:
         raise SystemExit(f"vias-fig2: {e}") from None
 
 
@@ -497,6 +514,8 @@ def main() -> None:
     if a.aggregate_only:
         print(_aggregate_or_exit(a))
         return
+    if "vias" in a.agents and (problem := critic_problem(a.critic, a.critic_gamma)):  # not needed to aggregate
+        raise SystemExit(f"vias-fig2: {problem}")
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
     jobs = [(t, ag, s) for s in seed_range(a) for t in a.tasks for ag in a.agents]
     t0 = time.perf_counter()
@@ -519,12 +538,21 @@ def main() -> None:
                 status = "skipped (done)" if res.get("skipped") else f"{res.get('wall_seconds', 0.0):.0f} s"
                 bar.write(f"{t}/{ag}/seed{s}: {status}")
                 bar.update()
-    print(_aggregate_or_exit(a))
+    try:
+        md = aggregate(a)
+    except NothingToAggregate as e:  # every run failed: the failures below say why
+        md = None
+        print(f"vias-fig2: {e}")
+    except CurveMismatch as e:
+        raise SystemExit(f"vias-fig2: {e}") from None
+    if md is not None:
+        print(md)
     for t, ag, s, e in failed:
         print(f"run {t}/{ag}/seed{s} failed: {e}")
     wall = time.perf_counter() - t0
-    with (Path(a.out) / "fig2.md").open("a") as f:
-        f.write(f"Wall time of this invocation: {wall:.0f} s = {wall / 60:.1f} min with {a.workers} worker(s) (runs already complete were not rerun).\n")
+    if md is not None:
+        write_text_atomic(Path(a.out) / "fig2.md", md + f"Wall time of this invocation: {wall:.0f} s = {wall / 60:.1f} min with "
+                          f"{a.workers} worker(s) (runs already complete were not rerun).\n")
     print(f"fig2 wall time {wall:.0f} s; outputs in {a.out}/fig2.{{csv,png,md}}")
     if failed:
         # a figure with runs missing is not a finished job: say so in the exit status, so a script

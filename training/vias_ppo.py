@@ -23,7 +23,10 @@ on V, as the paper prescribes for GAE, and reaches the policy through better V i
 The regression over many states also averages the critic's per-state noise.
 
 ``--shape-gae`` is the other reading: put the shaped estimate ``V' = (V + beta f_hat)/(1 + beta)``
-of the queried states into GAE at once (advantages recomputed, targets A' + V'). It acts on this
+of the queried states into GAE at once (advantages recomputed, targets A' + V'). Since
+``A'_t = r_t + gamma V'_{t+1} + gamma lambda A'_{t+1} - V'_t``, the V'_t term cancels out of state
+t's own target ``A'_t + V'_t``: f_t reaches the target of state t - 1 (one step earlier) and the
+advantages, and the first state of an episode's f reaches no value target at all. It acts on this
 rollout's policy gradient, noise included; in our pilot (Grab, seed 0, 150k steps) it ended below
 the default (smoothed return 0.3 vs 0.9 with beta0 1), so it is off by default.
 
@@ -59,7 +62,6 @@ printed every rollout, written to a critic log (``vias-critic audit`` reads it),
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,8 +104,10 @@ class Args(PPOArgs):
     "skip" shapes nothing at that state (as the household learners do). A failed request, where
     no answer came at all, is never feedback"""
     shape_gae: bool = False
-    """also use the shaped value estimate V' = (V + beta f_hat) / (1 + beta) of the states with
-    feedback inside GAE (advantages recomputed, targets = A' + V'), not only as V's regression target"""
+    """instead of shaping V's regression target, put the shaped value estimate
+    V' = (V + beta f_hat) / (1 + beta) of the states with feedback into GAE (advantages recomputed,
+    targets = A' + V'). V'_t cancels out of state t's own target A'_t + V'_t: f reaches the
+    previous state's target (through gamma V'_t) and this rollout's advantages, not its own state's"""
     vi_samples: int = 0
     """Value Initialization states (0: off, as in the paper for on-policy PPO)"""
     vi_scale: float = 1.0
@@ -172,9 +176,10 @@ def shaped_target(x: np.ndarray, f_hat: np.ndarray, beta: float) -> np.ndarray:
 class AdaptiveShaping(BaseCallback):
     """AS on V: query f every M steps, shape the value targets at rollout end."""
 
-    def __init__(self, args: Args, critic, run_dir: Path) -> None:
+    def __init__(self, args: Args, critic, run_dir: Path, history_path: Path | None = None) -> None:
         super().__init__()
         self.args, self.critic = args, critic
+        self.history_path = history_path  # critic_history.json, rewritten (atomically) after every rollout
         self.beta = linear_beta(args)
         self.lo = self.hi = None
         self.calibration = FCalibration() if args.f_map == "calibrated" else None
@@ -247,6 +252,7 @@ class AdaptiveShaping(BaseCallback):
             row["mean_f_hat"] = float(np.concatenate(f_hats).mean())
             row["mean_V"] = float(v_all.mean())
         self.history.append(row)
+        self.write_history()  # an interrupted run keeps the statistics of its finished rollouts
         if self.args.progress:
             print(f"[{self.args.task}/vias] step {self.num_timesteps:>8d}  beta {beta:.3f}  critic queries {row['queries']:.0f} "
                   f"hits {row['cache_hits']:.0f} invalid {row['invalid']:.0f}  corr(f, V) {row.get('corr_f_V', float('nan')):+.2f}  "
@@ -258,6 +264,10 @@ class AdaptiveShaping(BaseCallback):
             for k, val in row.items():
                 if k != "timesteps" and np.isfinite(val):
                     self.rr.log(f"critic/{k}", rr.Scalars(float(val)))
+
+    def write_history(self) -> None:
+        if self.history_path is not None:
+            write_json_atomic(self.history_path, self.history, indent=1)
 
     def _f_hat(self, f: np.ndarray) -> np.ndarray:
         if self.calibration is not None:
@@ -336,7 +346,7 @@ def train_vias(args: Args) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     args.run_dir = str(run_dir)
     critic = make_critic(args.critic, NedDomain(args.task, args.critic_gamma), CriticMode.V, seed=args.critic_seed, cache_path=args.cache or run_dir / "critic.sqlite")
-    shaping = AdaptiveShaping(args, critic, run_dir)
+    shaping = AdaptiveShaping(args, critic, run_dir, history_path=run_dir / "critic_history.json")
     callbacks = [shaping]
     vi = None
     if args.vi_samples > 0:
@@ -352,7 +362,7 @@ def train_vias(args: Args) -> dict:
     result["critic_stats"] = critic.stats()
     if vi is not None:
         result.update(vi.result)
-    (run_dir / "critic_history.json").write_text(json.dumps(shaping.history, indent=1))
+    shaping.write_history()
     write_json_atomic(run_dir / "result.json", result)
     print(critic.summary_table())
     if hasattr(critic, "close"):
@@ -390,10 +400,25 @@ def vias_args_problem(a) -> str | None:
     return shaping_problem(a.f_map, a.reward, a.norm_reward)
 
 
+def critic_problem(spec: str, critic_gamma: float = GAMMA_C) -> str | None:
+    """Why the critic ``spec`` cannot be made (unknown spec, missing key or SDK), or None. The critic
+    is built once, with no cache file and no request sent, so a typo or a missing key is one line
+    before any run folder is made or any PPO run trains."""
+    from vias.training.critic import BackendConfigError
+
+    try:
+        critic = make_critic(spec, NedDomain("grab", critic_gamma), CriticMode.V, cache_path=None)
+    except (ValueError, TypeError, BackendConfigError) as e:
+        return f"--critic {spec}: {e}"
+    critic.close()
+    return None
+
+
 def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = tyro.cli(Args)
-    if problem := vias_args_problem(args):  # before any run folder is made
+    # before any run folder is made
+    if problem := vias_args_problem(args) or critic_problem(args.critic, args.critic_gamma):
         raise SystemExit(f"vias-train-vias-ppo: {problem}")
     train_vias(args)
 

@@ -116,6 +116,19 @@ def test_cli_train_bad_setting_is_a_one_line_error(capsys, tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_cli_train_with_a_critic_that_cannot_be_made_keeps_the_finished_run(capsys, tmp_path, monkeypatch):
+    """A typo in --critic or an LLM critic without its key was a traceback, after the run folder's
+    result.json (a finished run's completion mark) had been deleted."""
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    run = tmp_path / "r"
+    run.mkdir()
+    write_json_atomic(run / "result.json", {"finished": True})
+    for spec, says in (("openai:gpt-4o", "needs an API key"), ("sim-nosy", "unknown critic spec")):
+        _one_line_error(capsys, ["train", "--agent", "vias", "--critic", spec, "--out", str(run)], f"--critic {spec}", says)
+        assert json.loads((run / "result.json").read_text()) == {"finished": True}
+        assert sorted(p.name for p in run.iterdir()) == ["result.json"]
+
+
 def test_unknown_task_is_a_one_line_error(capsys, tmp_path):
     with pytest.raises(ValueError, match="setup-table"):
         Grid(tasks=("setup-table",))

@@ -31,6 +31,11 @@ SPEC_HELP = (
 )
 
 
+def is_simulated_spec(spec: str) -> bool:
+    """Whether ``spec`` names a SIMULATED critic (a preset, or ``simulated`` with noise overrides)."""
+    return spec in PRESETS or spec == "simulated"
+
+
 def _simulated_setup(spec: str, overrides: dict[str, Any]) -> tuple[NoiseModel, str]:
     unknown = sorted(set(overrides) - set(NOISE_FIELDS))
     if unknown:
@@ -98,7 +103,7 @@ def make_critic(
     ``backoff_max_s``, ``price_per_mtok_usd=(in, out)``.
     """
     mode = CriticMode(mode)
-    if spec in PRESETS or spec == "simulated":
+    if is_simulated_spec(spec):
         noise, name = _simulated_setup(spec, overrides)
         stats = CriticStats(backend=name, price_per_mtok_usd=(0.0, 0.0))
         answerer = SimulatedAnswerer(domain, mode, noise, seed, name, stats)
@@ -123,7 +128,7 @@ def make_action_chooser(
     **overrides: Any,
 ) -> SimulatedActionChooser | LLMActionChooser:
     """An :class:`~vias.training.critic.base.ActionChooser` (LLM as policy) for ``spec``."""
-    if spec in PRESETS or spec == "simulated":
+    if is_simulated_spec(spec):
         noise, name = _simulated_setup(spec, overrides)
         stats = CriticStats(backend=name, price_per_mtok_usd=(0.0, 0.0))
         _announce_simulated(name, "action chooser", domain, None, seed)

@@ -6,8 +6,12 @@ Format: JSON Lines, one object per critic value used in training, file name ``cr
     step             int    learner step at which the value was used
     f                float  critic feedback in [0, 1] (the fallback if the answer was invalid)
     learned_value    float|null  the learner's own V(s) or Q(s, a) for the same item at that step
-    observed_return  float|null  the discounted return actually observed from that state (fill in
-                                 at episode end; null if unknown, e.g. a truncated episode)
+    observed_return  float|null  a return from that state to compare f with, null if unknown. The
+                                 household learners write none; `vias-critic demo` writes the toy
+                                 corridor's true value; VIAS-PPO writes the rollout's unshaped
+                                 lambda-return target R, which bootstraps from V and is in
+                                 VecNormalize-scaled units when rewards are normalised (so a pooled
+                                 correlation over a long run mixes scales as the scale adapts)
     cache_hit        bool   answered from the cache
     parsed           bool   False: the fallback was substituted
     backend          str    e.g. "simulated:sim-noisy", "openai:gpt-4o"

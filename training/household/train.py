@@ -415,11 +415,6 @@ def train(args: Args, critic=None, progress=None) -> dict:
     seed_everything(args.seed)
     rng = np.random.default_rng([args.seed, 1])
     out = Path(args.out) if args.out else None
-    if out:
-        out.mkdir(parents=True, exist_ok=True)
-        # first: the folder is complete only once this run writes its own result.json (last, below), so
-        # an interrupted rerun over a complete folder never leaves the old one beside this run's files
-        (out / "result.json").unlink(missing_ok=True)
 
     env = HouseholdEnv(args.task, subgoal_reward=args.subgoal_reward)
     eval_env = HouseholdEnv(args.task, tokenizer=env.tokenizer)
@@ -429,10 +424,18 @@ def train(args: Args, critic=None, progress=None) -> dict:
     mode = critic_mode(args.agent)
     log = None
     if mode is not None and critic is None:
-        from vias.training.critic import make_critic  # noqa: PLC0415
+        from vias.training.critic import BackendConfigError, CacheError, make_critic  # noqa: PLC0415
 
-        critic = make_critic(args.critic, domain, mode, seed=args.seed, cache_path=args.critic_cache,
-                             batch_size=args.critic_batch)
+        try:  # before the run folder is touched: a bad spec or a missing key leaves a finished run as it is
+            critic = make_critic(args.critic, domain, mode, seed=args.seed, cache_path=args.critic_cache,
+                                 batch_size=args.critic_batch)
+        except (ValueError, TypeError, BackendConfigError, CacheError) as e:
+            raise ArgsError(f"--critic {args.critic}: {e}") from None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+        # first: the folder is complete only once this run writes its own result.json (last, below), so
+        # an interrupted rerun over a complete folder never leaves the old one beside this run's files
+        (out / "result.json").unlink(missing_ok=True)
     if mode is not None and out:
         from vias.training.critic import CriticLogWriter  # noqa: PLC0415
 
