@@ -346,3 +346,61 @@ def test_export_refuses_an_action_space_other_than_the_clip_it_writes(tmp_path):
     with pytest.raises(ValueError, match=r"clips actions to \[-1, 1\]"):
         export_ppo(model, None, tmp_path / "x.onnx", {})
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_a_different_seed_gives_different_weights(two_runs, tmp_path, monkeypatch):
+    """The seed reaches the training (a mutation audit hard-coded seed=0 in ppo_ned and every test
+    passed: the determinism test above only compares seed 0 with seed 0). Same-seed identity is
+    that test's; here seed 1 must train another network than seed 0, and each place the seed goes
+    gets it: the seeding of torch / numpy, SB3's PPO (initial weights, action sampling), and the
+    env resets (env i of the vec env starts from reset(seed=seed + i))."""
+    from vias.training import ppo_ned
+
+    _, a, _ = two_runs
+    seeded = []
+    real_seed_everything = ppo_ned.seed_everything
+    monkeypatch.setattr(ppo_ned, "seed_everything", lambda s: (seeded.append(s), real_seed_everything(s)))
+    c = train(tiny(tmp_path, "seed1", seed=1, export=False))
+    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu")  # noqa: E731
+    pa, model_c = sd(a).policy.state_dict(), sd(c)
+    pc = model_c.policy.state_dict()
+    assert pa.keys() == pc.keys()
+    differ = [k for k in pa if not torch.equal(pa[k], pc[k])]
+    assert any(k.startswith("action_net") for k in differ) and any(k.startswith("value_net") for k in differ), differ
+    assert seeded == [1]  # torch / numpy
+    assert c["seed"] == 1 and model_c.seed == 1  # SB3's own seed
+    from vias.runtime.tasks.env import NedSkillEnv
+
+    args = tiny(tmp_path, "env", seed=7)
+    obs = ppo_ned.make_env(args).reset()
+    for i in range(args.n_envs):
+        np.testing.assert_array_equal(obs[i], NedSkillEnv("grab", max_ticks=args.max_ticks, **ppo_ned.env_options(args)).reset(seed=7 + i)[0])
+    assert not np.array_equal(obs[0], NedSkillEnv("grab", max_ticks=args.max_ticks).reset(seed=0)[0])  # the seed matters to a reset
+
+
+def test_the_exported_graph_clips_actions_outside_the_box(two_runs, tmp_path):
+    """The clip to [-1, 1] inside the graph. The trained tiny policy's actions are ~0.03, far inside
+    the box, so the ONNX-vs-torch test cannot see the clip; here the action net is scaled up until
+    many raw actions leave the box, and the file must give exactly the clipped torch action."""
+    import onnxruntime as ort
+
+    from vias.training.export import export_ppo
+
+    _, a, _ = two_runs
+    model = PPO.load(f"{a['run_dir']}/model.zip", device="cpu")
+    vn = VecNormalize.load(f"{a['run_dir']}/vecnormalize.pkl", _env())
+    with torch.no_grad():
+        model.policy.action_net.weight.mul_(200.0)
+        model.policy.action_net.bias.copy_(torch.tensor([1.5, -1.5, 0.0, 0.3]))
+    path = export_ppo(model, vn, tmp_path / "loud.onnx", {"vias.task": "grab"})
+    rng = np.random.default_rng(1)
+    obs = (vn.obs_rms.mean + rng.normal(size=(128, 23)) * np.sqrt(vn.obs_rms.var)).astype(np.float32)
+    with torch.no_grad():
+        raw, _, _ = model.policy(torch.as_tensor(vn.normalize_obs(obs), dtype=torch.float32), deterministic=True)
+    raw = raw.numpy()
+    # the check can fail: many raw actions are well outside the box, and many inside it (not all saturated)
+    assert (raw > 1.2).mean() > 0.1 and (raw < -1.2).mean() > 0.1 and (np.abs(raw) < 0.9).mean() > 0.1
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(["actions"], {"obs": obs})[0]
+    np.testing.assert_allclose(got, np.clip(raw, -1.0, 1.0), atol=1e-5)
+    np.testing.assert_allclose(got, torch_actions(model, vn, obs), atol=1e-5)
+    assert got.max() == pytest.approx(1.0) and got.min() == pytest.approx(-1.0)
