@@ -547,3 +547,26 @@ def test_disconnect_closes_the_link_even_if_deactivating_is_interrupted():
     with pytest.raises(KeyboardInterrupt):
         b.disconnect()
     assert not b.is_connected and not b.is_active and b.bus is None and not peer._thread.is_alive()
+
+
+def test_wire_byte_layout_is_the_documented_little_endian_one():
+    """The frames' bytes as can_wire's table documents them, written out by hand (little-endian,
+    int32 micro-units, TIME as u32 ms after midnight then u16 days, fields in table order), so a
+    change of layout that both bus ends would share still fails here."""
+    # RPDO1 node 3: target 0.5 rad = 500,000 urad = 0x0007A120, then controlword 0x000F
+    assert w.rpdo1(3, 0.5) == (0x203, bytes([0x20, 0xA1, 0x07, 0x00, 0x0F, 0x00]))
+    # a negative target: -1 rad = -1,000,000 = 0xFFF0BDC0 (two's complement)
+    assert w.rpdo1(1, -1.0) == (0x201, bytes([0xC0, 0xBD, 0xF0, 0xFF, 0x0F, 0x00]))
+    # TPDO1 node 5: position -1 rad, then velocity 0.25 rad/s = 250,000 = 0x0003D090
+    assert w.tpdo1(5, -1.0, 0.25) == (0x185, bytes([0xC0, 0xBD, 0xF0, 0xFF, 0x90, 0xD0, 0x03, 0x00]))
+    # TIME: one day and 4.64 s = 4,640 ms = 0x00001220 after midnight, day 1
+    assert w.time_of_day(86_400.0 + 4.64) == (0x100, bytes([0x20, 0x12, 0x00, 0x00, 0x01, 0x00]))
+    # EMCY node 2: code 0x6320, error register 0x01, five zero bytes
+    assert w.emcy(2, w.EMCY_TARGET_OUT_OF_RANGE) == (0x082, bytes([0x20, 0x63, 0x01, 0, 0, 0, 0, 0]))
+    # and hand-written bytes decode to what the layout says they carry
+    assert w.decode_rpdo1(bytes([0x40, 0x42, 0x0F, 0x00, 0x0F, 0x00])) == (1.0, 0x000F)  # 1,000,000 urad
+    assert w.decode_rpdo1(bytes([0x98, 0x3A, 0x00, 0x00, 0x06, 0x00])) == (0.015, 0x0006)  # 15,000 um; controlword 6
+    assert w.decode_tpdo1(bytes([0x01, 0x00, 0x00, 0x00, 0xFF, 0xFF, 0xFF, 0xFF])) == (1e-6, -1e-6)
+    assert w.decode_tpdo1(bytes([0x60, 0x79, 0xFE, 0xFF, 0xA0, 0x86, 0x01, 0x00])) == (-0.1, 0.1)  # -/+100,000
+    assert w.decode_time(bytes([0x28, 0x00, 0x00, 0x00, 0x00, 0x00])) == 0.04  # 40 ms, day 0
+    assert w.decode_time(bytes([0x18, 0x58, 0x26, 0x05, 0x02, 0x00])) == 2 * 86_400.0 + 86_399.0  # 86,399,000 = 0x05265818 ms, day 2

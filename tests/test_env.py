@@ -305,3 +305,55 @@ def test_a_measured_start_just_past_a_limit_starts_from_the_limit_and_says_so():
     assert np.all(r.tick.command.joint_pos <= cell.kin.q_max) and np.all(r.tick.command.joint_pos >= cell.kin.q_min)
     assert cell.hold().tick.faults == []  # reported once
     assert cell.ctrl.faults.counts() == {"start_clamped": 1}
+
+
+def _put_released_at(offset: float, seed: int = 3):
+    """A Put episode whose block is lowered held to just above the table, the placement point then
+    moved to ``offset`` [m] from it (sideways, along the fingers' pads), and the block let go, the
+    arm rising away from it. Returns the env and the (obs, reward, terminated, truncated, info) of
+    every tick after the release, up to the end of the episode or 30 ticks."""
+    env = NedSkillEnv("put")
+    obs, _ = env.reset(seed=seed)
+    for _ in range(20):  # down, gripper kept closed on the block
+        obs, _, term, _, _ = env.step(np.array([0.0, 0.0, -1.0, 1.0], np.float32))
+        assert not term and ned.is_held(obs)
+        if ned.split_observation(obs)["block_pos"][2] < ned.BLOCK_HALF + 0.006:
+            break
+    b = ned.split_observation(obs)["block_pos"].astype(float)
+    yaw = np.arctan2(b[1], b[0])
+    env.cell.backend.set_place_point(np.array([b[0] - offset * np.sin(yaw), b[1] + offset * np.cos(yaw), 0.0005]))
+    ticks = []
+    for k in range(30):  # open; after 5 ticks, rise away from the released block
+        ticks.append(env.step(np.array([0.0, 0.0, 0.0 if k < 5 else 1.0, -1.0], np.float32)))
+        if ticks[-1][2] or ticks[-1][3]:
+            break
+    return env, ticks
+
+
+def test_put_a_block_let_go_between_the_success_and_drop_radii_does_not_end_the_episode():
+    """The documented band: a block resting, let go, more than PLACE_RADIUS (2 cm) but less than
+    2 * PLACE_RADIUS (4 cm) from the point is neither a success nor a drop; the episode goes on,
+    without the penalty."""
+    env, ticks = _put_released_at(0.03)
+    assert len(ticks) == 30  # never terminated nor truncated
+    for obs, reward, term, trunc, info in ticks:
+        assert not term and not trunc and not info["failed"] and not info["success"]
+        assert not ned.put_dropped(obs) and reward > -1.0  # -distance, no FAIL_PENALTY
+    obs = ticks[-1][0]
+    o = ned.split_observation(obs)
+    d = float(np.linalg.norm(o["block_pos"][:2] - o["place_pos"][:2]))
+    # the state really is in the band: resting on the table, let go, gripper open, 3 cm out
+    assert o["block_pos"][2] < ned.BLOCK_HALF + 0.004 and not ned.is_held(obs) and o["gripper"][0] > 0.015
+    assert ned.PLACE_RADIUS + 0.005 < d < 2 * ned.PLACE_RADIUS - 0.005, d
+    env.close()
+
+
+def test_put_a_block_let_go_past_the_drop_radius_ends_the_episode_as_a_drop():
+    env, ticks = _put_released_at(0.05)
+    obs, reward, term, trunc, info = ticks[-1]
+    assert term and not trunc and info["failed"] and not info["success"] and len(ticks) < 10
+    assert ned.put_dropped(obs) and reward < ned.FAIL_PENALTY
+    o = ned.split_observation(obs)
+    d = float(np.linalg.norm(o["block_pos"][:2] - o["place_pos"][:2]))
+    assert 2 * ned.PLACE_RADIUS + 0.005 < d < 0.06, d
+    env.close()

@@ -217,3 +217,35 @@ def test_a_refused_stop_after_a_limit_fault_is_recorded_and_the_setpoint_repeate
     assert f"halted from {speed:.3f} rad/s" in r.tick.faults[-1].detail
     np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
     assert np.all(r.tick.traj.qd == 0)
+
+
+def test_what_is_commanded_stays_in_the_workspace_box_on_every_side():
+    """The clamp bounds what the arm is sent, not only the logged target: pushed against each face
+    of the box (and into its corners) for many ticks, the TCP of the IK solution handed to Ruckig
+    stays in the box to the IK's tolerance, and so does the TCP of the commanded set-points, by
+    forward kinematics. The set-points themselves are not checked against the box (README): on the
+    joint-space path between two IK goals they can bow out of it, measured up to 0.23 mm against a
+    face and 5.6 mm into a corner, so inside a move they get 1 mm and 1 cm; at rest, 0.5 mm."""
+    cell = mock_cell()
+    lo, hi = cell.ctrl.ws_min, cell.ctrl.ws_max
+    fk = cell.kin.tcp_position
+
+    def outside(p):  # > 0: this far outside the box [m]
+        return max(float(np.max(lo - p)), float(np.max(p - hi)))
+
+    faces = [s * np.eye(3)[i] for i in range(3) for s in (1.0, -1.0)]
+    corners = [np.array([sx, sy, sz]) for sx in (1.0, -1.0) for sy in (1.0, -1.0) for sz in (1.0, -1.0)]
+    for push in faces + corners:
+        cell.reset("grab", np.random.default_rng(0))
+        on_path_tol = 1e-3 if np.count_nonzero(push) == 1 else 1e-2
+        for _ in range(80):
+            r = cell.step(np.r_[push, 0.0])
+            assert r.tick.faults == [] and r.tick.ik.success, push
+            assert outside(fk(r.tick.ik.q)) < 5e-4, (push, fk(r.tick.ik.q))  # the goal IK was given
+            assert outside(fk(r.tick.command.joint_pos)) < on_path_tol, (push, fk(r.tick.command.joint_pos))
+        p = fk(r.tick.command.joint_pos)
+        assert r.tick.workspace_clamped and r.tick.traj.duration == 0.0, push  # at rest, still pushing out
+        assert outside(p) < 5e-4, (push, p)
+        # not vacuous: the arm did get to every face it was pushed against
+        bound = np.where(push > 0, hi, lo)
+        np.testing.assert_allclose(p[push != 0], bound[push != 0], atol=1e-3, err_msg=str(push))

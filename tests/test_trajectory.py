@@ -95,3 +95,34 @@ def test_targets_within_the_joint_limits_never_carry_a_setpoint_past_them():
                 at_a_limit += bool(np.any(margin < 1e-6))
     # the limits were met, and approached at speed, not avoided (measured: 68 and 42 of 72,320 ticks)
     assert ticks > 50_000 and near_and_fast > 30 and at_a_limit > 20
+
+
+def test_setpoints_respect_the_jerk_limit_and_use_it():
+    """The finite-difference jerk of the set-points stays within j_max: both the change of the
+    commanded acceleration over a tick and the third difference of the positions (a weighted mean
+    of the jerk over three ticks, so bounded by it too), on the shipped profile's limits, with
+    targets changed while the arm is still moving. And the limit is what shapes the motion: the
+    jerk gets to it (else the check would pass on any acceleration-limited profile)."""
+    from vias.runtime.config import load_profile
+
+    lim = load_profile("ned_sim").limits
+    dt = 0.04
+    v = np.array([1.1, 1.1, 1.0, 1.0, 1.0, 1.0])
+    a, j = np.array(lim.joint_acc), np.array(lim.joint_jerk)
+    tg = JointTrajectoryGenerator(dt, v, a, j)
+    rng = np.random.default_rng(1)
+    tg.reset(np.zeros(6))
+    qs, qdds = [tg.q.copy()], [tg.qdd.copy()]
+    for hold in (30, 7, 4, 12, 60):  # later targets arrive mid-motion
+        target = rng.uniform(-1, 1, 6)
+        for _ in range(hold):
+            step = tg.step(target)
+            assert step.ok
+            qs.append(step.q.copy())
+            qdds.append(step.qdd.copy())
+    qs, qdds = np.array(qs), np.array(qdds)
+    jerk_acc = np.abs(np.diff(qdds, axis=0)) / dt  # mean jerk over each tick
+    jerk_pos = np.abs(np.diff(qs, n=3, axis=0)) / dt**3
+    assert np.all(jerk_acc <= j * (1 + 1e-6) + 1e-6), jerk_acc.max(axis=0) / j
+    assert np.all(jerk_pos <= j * (1 + 1e-6) + 1e-6), jerk_pos.max(axis=0) / j
+    assert np.all(jerk_acc.max(axis=0) >= 0.95 * j), jerk_acc.max(axis=0) / j  # every joint at the limit
