@@ -359,3 +359,42 @@ def test_critic_is_asked_exactly_where_its_answer_is_used(agent, exact_critic, m
         want = [(steps[s - 1][0], steps[s - 1][1]) for s in want_steps]
     assert [(it.observation, it.action) for it in asked] == want
     assert all(len(c) <= args.critic_batch * (2 if agent == "rshape" else 1) for c in calls)
+
+
+def test_adaptive_shaping_pulls_q_toward_the_critic_values(exact_critic, monkeypatch):
+    """AS's update is Q <- Q + alpha * [TD + beta * (f - Q)]: the critic term must move Q(o, a) toward
+    f. The same AS-only run (same seed, task, steps, critic) once with a constant beta = 1 and once with
+    beta = 0 (the loss is then the TD term alone, through the same train() loop); the mean |Q(o, a) - f|
+    over the critic-labelled replay items of both runs, scored by each run's final network, must be
+    much smaller with the AS term on. A flipped sign of the term in train() (Q pushed away from f) makes
+    it grow instead. (Checking as_loss alone, or only that the weights differ, misses that.)"""
+    bufs = []
+
+    class Buffer(T.ReplayBuffer):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            bufs.append(self)
+
+    monkeypatch.setattr(T, "ReplayBuffer", Buffer)
+    task = "turn_on_tv"
+    runs = {}
+    for beta in (1.0, 0.0):
+        args = _tiny(agent="vias_no_vi", task=task, seed=0, total_steps=200, eval_every=200, eval_episodes=1,
+                     final_eval_episodes=1, target_update=50, beta_schedule="const", beta0=beta)
+        critic = exact_critic(HouseholdDomain(task, gamma=args.gamma), T.critic_mode("vias_no_vi"))
+        res = train(args, critic=critic)
+        assert [r["beta"] for r in res["curve"]] == [beta, beta]
+        runs[beta] = (res["model"], bufs[-1])
+    # every (o, a, f) the critic labelled, in either run
+    labelled = [np.flatnonzero(~np.isnan(rb.f[:len(rb)])) for _, rb in runs.values()]
+    obs = torch.from_numpy(np.concatenate([rb.obs[i] for (_, rb), i in zip(runs.values(), labelled)]).astype(np.int64))
+    act = torch.from_numpy(np.concatenate([rb.action[i] for (_, rb), i in zip(runs.values(), labelled)]))
+    f = torch.from_numpy(np.concatenate([rb.f[i] for (_, rb), i in zip(runs.values(), labelled)]))
+    assert len(f) >= 150 and float(f.std()) > 0.0  # labels of both runs, not all one value
+
+    def gap(net):
+        with torch.no_grad():
+            return float((net(obs).gather(1, act[:, None])[:, 0] - f).abs().mean())
+
+    with_as, td_only = gap(runs[1.0][0]), gap(runs[0.0][0])
+    assert with_as < 0.5 * td_only, (with_as, td_only)
