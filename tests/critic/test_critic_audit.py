@@ -75,6 +75,17 @@ def test_spearman_handles_ties():
     assert spearman(np.array([1.0, 1.0, 2.0, 3.0]), np.array([5.0, 5.0, 6.0, 7.0])) == pytest.approx(1.0)
 
 
+def test_ranks_average_over_ties_by_hand():
+    from vias.training.critic.audit import _ranks
+
+    np.testing.assert_array_equal(_ranks(np.array([3.0, 1.0, 1.0, 2.0, 1.0, 7.0, 7.0])), [4, 1, 1, 3, 1, 5.5, 5.5])
+    np.testing.assert_array_equal(_ranks(np.array([0.5])), [0.0])
+    # Spearman's rho by its textbook formula on distinct values, 1 - 6 sum d^2 / (n (n^2 - 1))
+    x, y = np.array([0.1, 0.4, 0.3, 0.9, 0.7]), np.array([1.0, 3.0, 2.0, 4.0, 6.0])
+    d = np.array([0, 2, 1, 4, 3]) - np.array([0, 2, 1, 3, 4])
+    assert spearman(x, y) == pytest.approx(1 - 6 * (d**2).sum() / (5 * 24))
+
+
 def test_cost_and_cache_efficiency_per_backend(tmp_path):
     path = tmp_path / "critic_log.jsonl"
     with CriticLogWriter(path) as log:
@@ -100,6 +111,39 @@ def test_truncated_last_line_is_tolerated_but_corruption_is_not(tmp_path):
     path.write_text('{"step": 0, "f": 0.1}\nnot json\n{"step": 1, "f": 0.2}\n')
     with pytest.raises(ValueError, match=":2:"):
         read_critic_log(path)
+
+
+def test_appending_after_a_crash_keeps_the_log_readable(domain, tmp_path):
+    """A resumed run appends to the log of a killed one. Appended straight after the torn last line,
+    the next record was glued onto it and the whole log became unreadable (":2: not a critic log
+    record"). The torn part, never a whole record, is cut off; so is a torn prompt-sidecar line."""
+    from vias.training.critic import read_prompts
+
+    critic = make_critic("sim-noisy", domain, CriticMode.V, seed=0)
+    res = critic.evaluate(domain.items(CriticMode.V)[:3])
+    with CriticLogWriter(tmp_path / "run") as log:
+        log.write_result(0, res)
+    with log.path.open("a") as fh:
+        fh.write('{"step": 1, "f": 0.')  # killed mid-write
+    with log.prompts_path.open("a") as fh:
+        fh.write('{"prompt_sha256": "ab')
+    with CriticLogWriter(tmp_path / "run") as again:  # append=True: the resumed run
+        again.write_result(2, critic.evaluate(domain.items(CriticMode.V)[3:5]))
+    recs = read_critic_log(tmp_path / "run")
+    assert [r["step"] for r in recs] == [0, 0, 0, 2, 2]
+    prompts = read_prompts(tmp_path / "run")
+    assert all(r["prompt_sha256"] in prompts for r in recs)
+    assert log.path.read_text().endswith("\n") and log.prompts_path.read_text().endswith("\n")
+    # a file with no whole line at all is emptied, a whole one is left as it is
+    torn = tmp_path / "torn" / "critic_log.jsonl"
+    torn.parent.mkdir()
+    torn.write_text('{"step"')
+    CriticLogWriter(torn).close()
+    assert torn.read_text() == ""
+    whole = write_log(tmp_path / "whole.jsonl", [0.1, 0.2])
+    before = whole.read_bytes()
+    CriticLogWriter(whole).close()
+    assert whole.read_bytes() == before
 
 
 def test_audit_cli_prints_table_writes_png_and_json(tmp_path, capsys):

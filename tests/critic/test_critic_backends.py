@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from critic_fakes import MODELS, PROVIDERS, Reply, corridor_truth
 
-from vias.training.critic import BackendConfigError, CriticMode, make_critic
+from vias.training.critic import BackendConfigError, CriticCache, CriticMode, make_critic
 from vias.training.critic.prompts import join_prompt
 
 # A generous client timeout for tests that are not about timeouts: under CPU load an SDK's first
@@ -91,6 +91,37 @@ def test_an_anthropic_model_that_refuses_temperature_is_asked_again_without_it(s
     assert any("refuses a temperature" in r.getMessage() for r in caplog.records)
 
 
+def test_answers_without_temperature_zero_are_cached_apart_from_temperature_zero_ones(server, domain, tmp_path):
+    """Answers a model gave after it refused temperature 0 were stored under the same key as
+    temperature-0 answers, and later runs (whose backend does send temperature 0) reused them as such.
+    They are stored under the model's default-sampling key and read back only by a backend that has
+    itself stopped sending temperature 0."""
+    from vias.training.critic.critic import DEFAULT_SAMPLING_SUFFIX
+
+    refusal = json.dumps({"type": "error", "error": {"type": "invalid_request_error",
+                                                      "message": "temperature: not supported for this model"}})
+    path = tmp_path / "c.sqlite"
+    items = domain.items(CriticMode.V)
+    server.script = [Reply(status=400, raw_body=refusal.encode())]
+    first = make_critic("anthropic:claude-next", domain, CriticMode.V, base_url=server.base_url("anthropic"), cache_path=path, **FAST)
+    assert first.evaluate(items[:1]).provenance[0].parsed
+    first.close()
+    with CriticCache(path) as cache:
+        assert [r.model for r in cache.iter_rows()] == [f"claude-next{DEFAULT_SAMPLING_SUFFIX}"]
+    # a new run sends temperature 0 again: the default-sampling answer is no temperature-0 answer
+    second = make_critic("anthropic:claude-next", domain, CriticMode.V, base_url=server.base_url("anthropic"), cache_path=path, **FAST)
+    prov = second.evaluate(items[:1]).provenance[0]
+    assert not prov.cache_hit and server.hits == 3 and server.requests[-1].body.get("temperature") == 0
+    with CriticCache(path) as cache:
+        assert sorted(r.model for r in cache.iter_rows()) == ["claude-next", f"claude-next{DEFAULT_SAMPLING_SUFFIX}"]
+    # a backend that has stopped sending temperature 0 reads the default-sampling rows back
+    server.script = [Reply(status=400, raw_body=refusal.encode())]
+    third = make_critic("anthropic:claude-next", domain, CriticMode.V, base_url=server.base_url("anthropic"), cache_path=path, **FAST)
+    third.evaluate(items[1:2])  # refused, resent without temperature: the backend switches
+    hits_before = server.hits
+    assert third.evaluate(items[:1]).provenance[0].cache_hit and server.hits == hits_before
+
+
 @pytest.mark.parametrize("provider", PROVIDERS)
 def test_429_with_retry_after_is_retried_then_succeeds(provider, server, domain):
     server.script = [Reply(status=429, headers={"retry-after": "0.1"})] * 2
@@ -118,6 +149,20 @@ def test_500_retries_to_the_bound_then_falls_back(provider, server, domain, tmp_
     assert (s["retries"], s["failed_requests"], s["invalid"]) == (2, 1, 4)
     assert critic.cache.count() == 0  # a failure is not an answer: never cached
     assert any("request failed" in r.getMessage() for r in caplog.records)
+
+
+def test_a_repeat_of_an_item_whose_request_failed_is_not_a_cache_hit(server, domain):
+    """Within one call a repeated item is asked once; when that request fails, its repeats share the
+    failure. They were counted as cache hits (a 50 % hit rate during an outage, in stats and log)."""
+    server.default = Reply(status=500)
+    critic = critic_for("openai", server, domain, max_retries=0)
+    items = domain.items(CriticMode.V)[:2] * 2
+    res = critic.evaluate(items)
+    assert server.hits == 1 and not any(p.cache_hit for p in res.provenance)
+    assert all(p.raw_answer is None for p in res.provenance) and critic.stats()["cache_hits"] == 0
+    server.default = Reply()
+    again = critic.evaluate(items)  # answered now: the repeats are hits of this call's one answer
+    assert [p.cache_hit for p in again.provenance] == [False, False, True, True]
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)

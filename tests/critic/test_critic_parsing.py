@@ -58,11 +58,27 @@ def test_valid_values(text, value):
     # a remark holding a rival value is not set aside: a label or count before it is never read as the value
     ("Item 1 (0.42)", "ambiguous"), ("1 step away (0.9)", "ambiguous"), ("0 obstacles left (value 0.85)", "ambiguous"),
     ("(0.5) (0.6)", "ambiguous"), ("0.5 (or 1 if held)", "ambiguous"),
-    ("0.5 (1.0 steps)", "ambiguous"), ("0.5 (1 (or 0.9))", "ambiguous"), ("0.5 (0.3-0.4)", "not a plain number"),
+    ("0.5 (1.0 steps)", "ambiguous"), ("0.5 (1 (or 0.9))", "ambiguous"),
+    # a remark that gives the scale is no remark to set aside; per mille is no value either
+    ("1 (out of 10)", "ambiguous"), ("0.5 (%)", "percentage"), ("0.5 (percent)", "percentage"), ("0.8 (/10)", "ambiguous"),
+    ("0.5\u2030", "percentage"), ("0.5 per mille", "percentage"), ("0.5, i.e. 0.5%", "percentage"), ("0.5 (0.3-0.4)", "not a plain number"),
 ])
 def test_invalid_values(text, reason):
     p = parse_value(text)
     assert not p.ok and p.value is None and reason in p.reason
+
+
+def test_a_bare_item_label_is_no_value():
+    for text in ("Item 1", "**Item 1:**", "item #1"):
+        assert not parse_batch(text, 1)[0].ok, text
+    assert parse_batch("Item 1: 0.4", 1)[0].value == 0.4 and parse_batch("0 - far from the goal", 1)[0].value == 0.0
+
+
+def test_a_choice_that_names_a_range_or_alternatives_is_refused():
+    for text in ("2-3", "2 - 3", "2/3", "2 or 3", "2 and 3", "2,3", "2, 3", "2 to 3", "2\u20133", "2%"):
+        assert parse_choice(text, 4).index is None, text
+    for text, index in (("2", 1), ("2. grab plate", 1), ("2, because 3 is worse", 1), ("2 - grab the plate", 1)):
+        assert parse_choice(text, 4).index == index, text
 
 
 def test_parse_value_none():

@@ -34,15 +34,12 @@ def pearson(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
-    """Average ranks (ties share the mean rank), as Spearman's rho needs."""
-    order = np.argsort(x, kind="stable")
-    ranks = np.empty(len(x), dtype=float)
-    ranks[order] = np.arange(len(x), dtype=float)
-    for v in np.unique(x):
-        tie = x == v
-        if tie.sum() > 1:
-            ranks[tie] = ranks[tie].mean()
-    return ranks
+    """Average ranks from 0 (ties share the mean rank), as Spearman's rho needs; O(n log n): a
+    VIAS-PPO log holds ~450k continuous values, on which a loop over distinct values took minutes."""
+    x = np.asarray(x)
+    values, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    first = np.cumsum(counts) - counts  # the rank of each distinct value's first element
+    return (first + (counts - 1) / 2.0)[inverse.reshape(-1)].astype(float)
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:

@@ -52,6 +52,13 @@ class BatchAnswer:
     tokens_out: int = 0
     latency_s: float = 0.0
     failure: str = ""
+    default_sampling: bool = False  # answered without temperature 0: cached under its own model key
+
+
+# The cache's model column for answers a backend gave without temperature 0 (an Anthropic model that
+# refuses the parameter): they are kept apart from temperature-0 answers of the same model, and read
+# back only by a backend that itself no longer sends temperature 0.
+DEFAULT_SAMPLING_SUFFIX = " [default sampling]"
 
 
 class Answerer(Protocol):
@@ -99,6 +106,9 @@ class SimulatedAnswerer:
         base = float(self.domain.privileged_value(target, self.mode))
         return format_answer(self.noise, noisy_value(self.noise, base, d), d)
 
+    def row_model(self, ans: BatchAnswer) -> str:
+        return self.cache_model
+
     def answer(self, items, system, user, prompts) -> BatchAnswer:
         lines = [f"{i + 1}: {self.item_answer(item, p)}" for i, (item, p) in enumerate(zip(items, prompts))]
         if self.stats is not None:
@@ -126,11 +136,20 @@ class LLMAnswerer:
         # cache: a local model served under the name "gpt-4o" must not answer for the real one.
         endpoint = getattr(backend, "endpoint", None)
         self.cache_backend = backend.provider if not endpoint else f"{backend.provider}@{endpoint.rstrip('/')}"
-        self.cache_model = backend.model
         self.max_tokens_base, self.max_tokens_per_item = max_tokens_base, max_tokens_per_item
 
     def cache_key(self, item: CriticItem, prompt: str) -> str:
         return prompt
+
+    @property
+    def cache_model(self) -> str:
+        """The model column to look answers up under: that of temperature-0 answers, or, once the
+        backend has stopped sending temperature 0, that of its default-sampling answers."""
+        return self.backend.model + ("" if getattr(self.backend, "sends_temperature", True) else DEFAULT_SAMPLING_SUFFIX)
+
+    def row_model(self, ans: BatchAnswer) -> str:
+        """The model column an answer is stored under: how *it* was sampled."""
+        return self.backend.model + (DEFAULT_SAMPLING_SUFFIX if ans.default_sampling else "")
 
     def ask(self, system: str, user: str, *, max_tokens: int, jitter_key: str,
             salvage: Callable[[str], str | None] | None = None) -> BatchAnswer:
@@ -161,7 +180,7 @@ class LLMAnswerer:
                 with self._lock:
                     self._any_success = True
                 self.stats.add(tokens_in=exc.tokens_in, tokens_out=exc.tokens_out, latency_s=dt)
-                return BatchAnswer(whole, exc.tokens_in, exc.tokens_out, dt)
+                return BatchAnswer(whole, exc.tokens_in, exc.tokens_out, dt, default_sampling=getattr(exc, "default_sampling", False))
             self.stats.add(failed_requests=1, latency_s=dt, tokens_in=getattr(exc, "tokens_in", 0),
                            tokens_out=getattr(exc, "tokens_out", 0))
             with self._lock:
@@ -180,7 +199,7 @@ class LLMAnswerer:
         with self._lock:
             self._any_success = True
         self.stats.add(tokens_in=c.tokens_in, tokens_out=c.tokens_out, latency_s=dt)
-        return BatchAnswer(c.text, c.tokens_in, c.tokens_out, dt)
+        return BatchAnswer(c.text, c.tokens_in, c.tokens_out, dt, default_sampling=c.default_sampling)
 
     def answer(self, items, system, user, prompts) -> BatchAnswer:
         max_tokens = self.max_tokens_base + self.max_tokens_per_item * len(items)
@@ -263,7 +282,7 @@ class PromptCritic(_Accounted):
                                      tokens_out=to) for k, p, pv, ti, to in zip(keys, prompts, parsed, t_in, t_out)}
         wrong_count = n > 0 and all(not pv.ok and pv.reason.startswith("wrong item count") for pv in parsed)
         rows = [] if wrong_count else [
-            CacheRow.make(self.answerer.cache_backend, self.answerer.cache_model, TEMPLATE_VERSION, k, pv.raw,
+            CacheRow.make(self.answerer.cache_backend, self.answerer.row_model(ans), TEMPLATE_VERSION, k, pv.raw,
                           pv.value, pv.reason, ti, to)
             for k, pv, ti, to in zip(keys, parsed, t_in, t_out)
         ]
@@ -286,10 +305,11 @@ class PromptCritic(_Accounted):
         else:
             for b in batches:
                 self._collect(self._run_batch(b), fresh)
-        # Items answered without a new request (cache, or a duplicate within this call) are hits.
+        # Items answered without a new request (cache, or a duplicate within this call) are hits; a
+        # duplicate of an item whose request failed shares that failure, and no answer is no hit.
         provs, seen = [], set()
         for k in keys:
-            if k in fresh and k not in seen:
+            if k in fresh and (k not in seen or fresh[k].raw_answer is None):
                 provs.append(fresh[k])
             else:
                 src = fresh.get(k) or known[k]
@@ -330,7 +350,7 @@ class PromptCritic(_Accounted):
         if rows and (kept := self.cache.put_many(rows)):
             # another process sharing the cache file stored an answer to these prompts first (both
             # asked at once): use the stored answer, as every later run from this cache will
-            stored = self.cache.get_many(self.answerer.cache_backend, self.answerer.cache_model, TEMPLATE_VERSION, kept)
+            stored = self.cache.get_many(self.answerer.cache_backend, rows[0].model, TEMPLATE_VERSION, kept)
             for key, row in stored.items():  # this request was paid for: not a cache hit
                 provs[key] = dataclasses.replace(self._from_row(row, provs[key].prompt), cache_hit=False,
                                                  latency_s=provs[key].latency_s)
@@ -356,7 +376,14 @@ class _ChooserBase(_Accounted):
         self.prompts.system  # noqa: B018 - fail at start-up on a bad domain or template
         self.cache = cache
         self._stats = stats
-        self._cache_key = (cache_backend, cache_model, CHOICE_TEMPLATE_VERSION)
+        self._key_parts = (cache_backend, cache_model, CHOICE_TEMPLATE_VERSION)
+
+    def _cache_key(self) -> tuple[str, str, str]:
+        """(backend, model, template version) to look an answer up under."""
+        return self._key_parts
+
+    def _row_model(self, ans: BatchAnswer) -> str:
+        return self._key_parts[1]
 
     def _ask(self, observation: Any, candidates: Sequence[Any], prompt: str) -> BatchAnswer:
         raise NotImplementedError
@@ -370,7 +397,7 @@ class _ChooserBase(_Accounted):
             raise ValueError("choose() needs at least one candidate action")
         prompt = self.prompts.prompt(observation, candidates)
         key = self._key(observation, candidates, prompt)
-        backend, model, version = self._cache_key
+        backend, model, version = self._cache_key()
         row = self.cache.get_many(backend, model, version, [key]).get(key)
         if row is not None:
             index = int(row.value) if row.parsed and row.value is not None else FALLBACK_INDEX
@@ -383,6 +410,7 @@ class _ChooserBase(_Accounted):
             else:
                 pc = parse_choice(ans.text, len(candidates))
                 index, ok, reason = (pc.index, True, "") if pc.index is not None else (FALLBACK_INDEX, False, pc.reason)
+                model = self._row_model(ans)
                 if self.cache.put_many([CacheRow.make(backend, model, version, key, ans.text,
                                                       float(index) if ok else None, reason, ans.tokens_in, ans.tokens_out)]):
                     # stored first by another process asking at the same time: its answer is the one kept
@@ -399,6 +427,12 @@ class LLMActionChooser(_ChooserBase):
     def __init__(self, domain: CriticDomain, answerer: LLMAnswerer, **kw: Any):
         super().__init__(domain, cache_backend=answerer.cache_backend, cache_model=answerer.cache_model, **kw)
         self.answerer = answerer
+
+    def _cache_key(self) -> tuple[str, str, str]:
+        return self.answerer.cache_backend, self.answerer.cache_model, CHOICE_TEMPLATE_VERSION
+
+    def _row_model(self, ans: BatchAnswer) -> str:
+        return self.answerer.row_model(ans)
 
     def _ask(self, observation, candidates, prompt) -> BatchAnswer:
         return self.answerer.ask(self.prompts.system, self.prompts.user(observation, candidates),

@@ -67,6 +67,29 @@ def _num(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a file back to its last whole line. A run killed mid-write leaves a truncated last line;
+    appending after it would glue the next record onto it, and the reader (which forgives only a
+    torn *last* line) would then refuse the whole log. The torn part was never a whole record."""
+    if not path.is_file():
+        return
+    with path.open("rb+") as fh:
+        end = fh.seek(0, os.SEEK_END)
+        pos = end
+        while pos > 0:
+            step = min(65536, pos)
+            fh.seek(pos - step)
+            chunk = fh.read(step)
+            if pos == end and chunk.endswith(b"\n"):
+                return  # whole lines only
+            nl = chunk.rfind(b"\n")
+            if nl >= 0:
+                fh.truncate(pos - step + nl + 1)
+                return
+            pos -= step
+        fh.truncate(0)
+
+
 class CriticLogWriter:
     """Append critic records to ``<run_dir>/critic_log.jsonl`` (or to an explicit ``.jsonl`` path).
 
@@ -80,6 +103,9 @@ class CriticLogWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.prompts_path = prompts_path_for(path)
+        if append:
+            _drop_torn_tail(path)
+            _drop_torn_tail(self.prompts_path)
         self._fh = path.open("a" if append else "w", encoding="utf-8", buffering=1)
         self._seen: set[str] = set()  # hashes already in the sidecar
         self._pfh = None

@@ -27,7 +27,11 @@ _WORD = re.compile(rf"(?:[\w.]|[{_SIGNS}](?=[0-9.]))+")
 _PLAIN_NUMBER = re.compile(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?", re.ASCII)
 _ORDINAL = re.compile(r"[0-9]+(?:st|nd|rd|th)", re.ASCII | re.IGNORECASE)
 _DIGIT = re.compile(r"[0-9]")
-_PERCENT = ("%", "percent", "per cent", "per-cent", "pct")
+_PERCENT = ("%", "percent", "per cent", "per-cent", "pct", "\u2030", "per mille", "per-mille", "permille")
+# a remark that says what scale the number is on ("1 (out of 10)", "0.5 (%)") is never set aside
+_SCALE_NOTE = re.compile(r"out\s+of|%|\uff05|\u2030|percent|per[\s-]?cent|pct|per[\s-]?mille|/", re.IGNORECASE)
+# parse_choice: a leading number that starts a range or a list of alternatives ("2-3", "2 or 3")
+_ALTERNATIVES = re.compile(r"\s*(?:[-\u2013\u2014/,&+]|or\b|and\b|to\b)\s*[0-9]", re.IGNORECASE)
 # parse_choice's "leading number wins": an integer at the start, not the front of "2.5" or "2x"
 _LEADING_INT = re.compile(r"([0-9]+)(?!\w|\.[0-9])")
 
@@ -57,7 +61,7 @@ def _is_percent(after: str) -> bool:
     """Whether the text right after a number makes it a percentage: "%", a full-width "\uff05" or the
     word, after any whitespace (a no-break space too). NFKC folds those variants; it is applied to
     this tail only, never to the number itself (it would turn "0.5\u00b2" into "0.52")."""
-    tail = unicodedata.normalize("NFKC", after[:16]).lstrip().lower()
+    tail = unicodedata.normalize("NFKC", after[:16]).lstrip().lstrip("([").lstrip().lower()  # "0.5 (%)" too
     return tail.startswith(_PERCENT)
 
 
@@ -70,6 +74,9 @@ _INDEX_LINE = re.compile(
     rf"^\s*(?:[-*]\s*)?{_MARKS}(?:item\s*)?#?([0-9]{{1,6}}){_MARKS}\s*(?::|\)|=|\.(?=\s)|-(?=\s)){_MARKS}\s*(.*)$",
     re.ASCII | re.IGNORECASE,
 )
+
+
+_ITEM_LABEL = re.compile(r"\s*[*`]*item\s*#?[0-9]+[*`:.]*\s*", re.IGNORECASE)
 
 
 @dataclass(frozen=True)
@@ -100,7 +107,7 @@ _WHOLE = re.compile(r"[0-9]+", re.ASCII)
 def _rival_value(remark: str) -> bool:
     """Whether a remark holds something that could be the value instead (or an unreadable number)."""
     numbers, bad = _numbers(remark)
-    if bad is not None:
+    if bad is not None or _SCALE_NOTE.search(remark):
         return True
     for n in numbers:
         if not 0.0 <= _to_float(n.token) <= 1.0:
@@ -136,7 +143,7 @@ def _parse_plain(text: str) -> ParsedValue:
     percent = next((n.token for n in numbers if _is_percent(text[n.end:])), None)
     if percent is not None:
         # "70%" is out of range, and "0.5%" is not 0.5: a percentage is never read as a value.
-        return ParsedValue(None, f"out of range [0, 1]: a percentage ({percent}%), not a value", text)
+        return ParsedValue(None, f"out of range [0, 1]: a percentage ({percent}% or per mille), not a value", text)
     if not math.isfinite(value) or not 0.0 <= value <= 1.0:
         return ParsedValue(None, f"out of range [0, 1]: {tokens[0]}", text)
     return ParsedValue(float(value) + 0.0, "", text)  # + 0.0: "-0" reads as 0.0
@@ -160,6 +167,8 @@ def parse_batch(text: str | None, n_items: int) -> list[ParsedValue]:
         if m:
             indexed.setdefault(int(m.group(1)), []).append(m.group(2))
     if n_items == 1 and 1 not in indexed:
+        if _ITEM_LABEL.fullmatch(text):  # "Item 1": the label of the item, with no value after it
+            return [ParsedValue(None, "non-numeric answer: an item label with no value", text)]
         return [parse_value(text)]
     found = sorted(i for i, rest in indexed.items() for _ in rest)
     if found != list(range(1, n_items + 1)):
@@ -187,8 +196,14 @@ def parse_choice(text: str | None, n_candidates: int) -> ParsedChoice:
     """
     if text is None:
         return ParsedChoice(None, "no answer")
-    lead = _LEADING_INT.match(text.lstrip(" \t\r\n*#`(["))
+    start = text.lstrip(" \t\r\n*#`([")
+    lead = _LEADING_INT.match(start)
     if lead:  # the answer starts with the number: what follows is the model's comment on it
+        rest = start[lead.end():]
+        if _ALTERNATIVES.match(rest):  # "2-3", "2 or 3", "2, 3": not one action
+            return ParsedChoice(None, "ambiguous answer (a range or alternatives)")
+        if _is_percent(rest):
+            return ParsedChoice(None, f"not an action number: {lead.group(1)}%")
         return _choice(int(lead.group(1)), n_candidates)
     numbers, bad = _numbers(text)
     if bad is not None:

@@ -45,6 +45,7 @@ class Completion:
     tokens_in: int = 0
     tokens_out: int = 0
     extra_calls: int = 0  # HTTP requests beyond the one this attempt stands for (a resend), for the stats
+    default_sampling: bool = False  # sent without temperature 0 (a model that refuses it): cached apart
 
 
 def withheld(why: str, tokens_in: int = 0, tokens_out: int = 0) -> RequestFailed:

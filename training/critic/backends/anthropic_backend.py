@@ -63,6 +63,14 @@ class AnthropicBackend:
             return dataclasses.replace(c, extra_calls=1)
 
     def _complete(self, system: str, user: str, max_tokens: int, temperature_zero: bool) -> Completion:
+        try:
+            c = self._request(system, user, max_tokens, temperature_zero)
+        except RequestFailed as exc:  # a cut-off answer may still be salvaged: say how it was sampled
+            exc.default_sampling = not temperature_zero
+            raise
+        return dataclasses.replace(c, default_sampling=not temperature_zero)
+
+    def _request(self, system: str, user: str, max_tokens: int, temperature_zero: bool) -> Completion:
         anthropic = self._anthropic
         try:
             r = self._client.messages.create(
