@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -107,6 +108,10 @@ def test_code_version_names_the_commit_or_the_override(monkeypatch, tmp_path, tm
     monkeypatch.setattr(ppo_ned, "REPO_ROOT", tmp_path)
     head = git("rev-parse", "--short=12", "HEAD")
     (tmp_path / "models" / "policies" / "p.onnx").write_text("v2")  # a training just wrote its file
+    assert ppo_ned.code_version() == head
+    for results in ("training/results/new_fig", "training/household/results/runs"):  # an experiment's outputs there
+        (tmp_path / results).mkdir(parents=True)
+        (tmp_path / results / "train_curve.csv").write_text("timesteps\n")
     assert ppo_ned.code_version() == head
     (tmp_path / "training" / "new.py").write_text("b = 2\n")  # new code, not yet committed
     assert ppo_ned.code_version() == head + "+changes"
@@ -404,3 +409,31 @@ def test_the_exported_graph_clips_actions_outside_the_box(two_runs, tmp_path):
     np.testing.assert_allclose(got, np.clip(raw, -1.0, 1.0), atol=1e-5)
     np.testing.assert_allclose(got, torch_actions(model, vn, obs), atol=1e-5)
     assert got.max() == pytest.approx(1.0) and got.min() == pytest.approx(-1.0)
+
+
+def test_settings_that_cannot_train_are_one_line_errors_before_any_run_folder(tmp_path):
+    """--n-envs 0 was an IndexError traceback, a missing Grab file for --put-start after_policy_grab
+    a FileNotFoundError traceback (after the run folder was made), --max-ticks 0 silently became the
+    profile's 100 (recorded as 0) and -1 ended every episode after one tick."""
+    from vias.runtime.tasks.env import NedSkillEnv
+    from vias.training.ppo_ned import Args, ppo_args_problem
+
+    assert ppo_args_problem(Args()) is None
+    assert ppo_args_problem(Args(task="put", put_start="after_policy_grab")) is None  # the profile's Grab file
+    for kw, says in ((dict(n_envs=0), "--n-envs must be >= 1"), (dict(max_ticks=0), "--max-ticks must be >= 1"),
+                     (dict(max_ticks=-1), "--max-ticks must be >= 1"), (dict(batch_size=0), "--batch-size"),
+                     (dict(eval_every=5, eval_episodes=0), "--eval-episodes"), (dict(final_eval_episodes=0), "--final-eval-episodes"),
+                     (dict(grab_policy="g.onnx"), "--grab-policy is read only by"),
+                     (dict(task="put", put_start="after_policy_grab", grab_policy=str(tmp_path / "none.onnx")), "none.onnx is not one")):
+        assert says in (ppo_args_problem(Args(**kw)) or ""), kw
+    for module, prog in (("vias.training.ppo_ned", "vias-train-ppo"), ("vias.training.vias_ppo", "vias-train-vias-ppo")):
+        r = subprocess.run([sys.executable, "-m", module, "--n-envs", "0", "--run-dir", str(tmp_path / "run")],
+                           capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+        assert r.returncode == 1 and r.stderr.strip() == f"{prog}: --n-envs must be >= 1, got 0", r.stderr[-800:]
+        assert not (tmp_path / "run").exists()
+    for bad in (0, -1):
+        with pytest.raises(ValueError, match="max_ticks must be >= 1"):
+            NedSkillEnv("grab", max_ticks=bad)
+    env = NedSkillEnv("grab")
+    assert env.max_ticks == env.profile.task.max_ticks
+    env.close()

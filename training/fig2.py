@@ -489,7 +489,7 @@ def args_problem(a: Args) -> str | None:
     if "vias" in a.agents and (problem := vias_args_problem(a)):
         return problem
     for flag, value in (("--seeds", a.seeds), ("--smooth-points", a.smooth_points), ("--workers", a.workers),
-                        ("--total-timesteps", a.total_timesteps)):
+                        ("--total-timesteps", a.total_timesteps), ("--n-envs", a.n_envs)):
         if value < 1:
             return f"{flag} must be >= 1, got {value}"
     if a.curve == "eval" and a.eval_every <= 0:

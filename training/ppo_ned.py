@@ -216,9 +216,12 @@ def command_line() -> str:
     return " ".join([head, *(shlex.quote(a) for a in sys.argv[1:])])
 
 
-CODE_PATHS = ("runtime", "training", "hw_profiles", "models", ":(exclude)models/policies", "pyproject.toml", "setup.py")
+CODE_PATHS = ("runtime", "training", "hw_profiles", "models", ":(exclude)models/policies", ":(exclude)training/results",
+              ":(exclude)training/household/results", "pyproject.toml", "setup.py")
 """What a trained network depends on. Not models/policies/: the shipped files, which a training
-can be told to replace (and a Put trained from a Grab file records that file by hash)."""
+can be told to replace (and a Put trained from a Grab file records that file by hash). Not the
+results folders: a run written there (``--out training/results/<new>``) is an output, and marked
+every later run "+changes"."""
 
 
 def platform_text() -> str:
@@ -327,8 +330,35 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     return result
 
 
+def ppo_args_problem(a: Args) -> str | None:
+    """Why these settings cannot train, or None; checked before any run folder is made, so a bad
+    value is one line at the start, not a traceback from SB3 or the env (shared by
+    vias-train-ppo and vias-train-vias-ppo)."""
+    for flag, value in (("--total-timesteps", a.total_timesteps), ("--n-envs", a.n_envs), ("--n-steps", a.n_steps),
+                        ("--batch-size", a.batch_size), ("--n-epochs", a.n_epochs), ("--max-ticks", a.max_ticks)):
+        if value < 1:
+            return f"{flag} must be >= 1, got {value}"
+    if a.eval_every < 0:
+        return f"--eval-every must be >= 0 (0: no evaluation curve), got {a.eval_every}"
+    if a.eval_every > 0 and a.eval_episodes < 1:
+        return f"--eval-episodes must be >= 1 with --eval-every > 0, got {a.eval_episodes}"
+    if a.export and a.final_eval_episodes < 1:
+        return f"--final-eval-episodes must be >= 1 (the exported file's success rate), got {a.final_eval_episodes}"
+    uses_grab = a.task == "put" and a.put_start == "after_policy_grab"
+    if a.grab_policy and not uses_grab:
+        return "--grab-policy is read only by --task put --put-start after_policy_grab"
+    if uses_grab:
+        path = grab_policy_path(load_profile("ned_sim"), a.grab_policy or None)
+        if not Path(path).is_file():
+            return f"--put-start after_policy_grab needs the Grab policy file, and {path} is not one (--grab-policy FILE)"
+    return None
+
+
 def main() -> None:
-    train(tyro.cli(Args))
+    args = tyro.cli(Args)
+    if problem := ppo_args_problem(args):  # before any run folder is made
+        raise SystemExit(f"vias-train-ppo: {problem}")
+    train(args)
 
 
 if __name__ == "__main__":

@@ -78,7 +78,7 @@ from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_c
 from .ned_domain import GAMMA_C, NedDomain, gamma_c_problem
 from .ppo_ned import Args as PPOArgs
 from .files import write_json_atomic
-from .ppo_ned import train
+from .ppo_ned import ppo_args_problem, train
 
 
 @dataclass
@@ -418,7 +418,7 @@ def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = tyro.cli(Args)
     # before any run folder is made
-    if problem := vias_args_problem(args) or critic_problem(args.critic, args.critic_gamma):
+    if problem := ppo_args_problem(args) or vias_args_problem(args) or critic_problem(args.critic, args.critic_gamma):
         raise SystemExit(f"vias-train-vias-ppo: {problem}")
     train_vias(args)
 

@@ -55,7 +55,9 @@ class NedSkillEnv(gym.Env):
         self.profile = load_profile(profile) if isinstance(profile, str) else profile
         if self.profile.backend.type != "mujoco":
             raise ValueError("training environments run on the MuJoCo twin (backend.type = 'mujoco')")
-        self.max_ticks = max_ticks or self.profile.task.max_ticks
+        if max_ticks is not None and max_ticks < 1:  # 0 became the profile's length, -1 ended every episode at once
+            raise ValueError(f"max_ticks must be >= 1 (None: the profile's {self.profile.task.max_ticks}), got {max_ticks}")
+        self.max_ticks = self.profile.task.max_ticks if max_ticks is None else int(max_ticks)
         self.render_mode = render_mode
         self.cell = NedCell(self.profile)
         self.cell.open()
