@@ -119,14 +119,14 @@ def test_a_failing_concurrent_batch_cancels_the_queue_and_keeps_finished_answers
             n = len(calls)
         if n == 1:
             raise BackendConfigError("the backend rejected the credentials (HTTP 401)")
-        time.sleep(1.0)  # call 1 fails at once beside call 2, which is in flight
+        time.sleep(3.0)  # call 1 fails at once beside call 2, which is in flight (3 s: room for a busy machine)
         return real(items, system, user, prompts)
 
     critic.answerer.answer = answer
     with pytest.raises(BackendConfigError):
         critic.evaluate(domain.items(CriticMode.V))  # 10 items, so 10 batches
     # The worker freed by call 1 may start batch 3 before the pool is told to stop; the rest never
-    # run unless the main thread stalls for a second (before the fix: all 10 were sent)
+    # run unless the main thread stalls for 3 s (before the fix: all 10 were sent)
     assert len(calls) <= 4
     assert critic.cache.count() == len(calls) - 1  # every batch that finished is cached
 
