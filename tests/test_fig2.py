@@ -394,3 +394,9 @@ def test_a_critic_that_cannot_be_made_is_refused_before_any_run(tmp_path, monkey
                             "--out", str(tmp_path / "fig")], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, env=env)
         assert r.returncode == 1 and f"vias-fig2: --critic {spec}: " in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
         assert not any((tmp_path / "fig").glob("*_seed0"))  # no run was trained
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"garbage" * 1000)
+    r = subprocess.run([sys.executable, "-m", "vias.training.vias_ppo", "--cache", str(junk), "--run-dir", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, env=env)
+    assert r.returncode == 1 and f"vias-train-vias-ppo: --cache {junk}: " in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
+    assert not (tmp_path / "run").exists()

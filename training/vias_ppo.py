@@ -400,17 +400,22 @@ def vias_args_problem(a) -> str | None:
     return shaping_problem(a.f_map, a.reward, a.norm_reward)
 
 
-def critic_problem(spec: str, critic_gamma: float = GAMMA_C) -> str | None:
-    """Why the critic ``spec`` cannot be made (unknown spec, missing key or SDK), or None. The critic
-    is built once, with no cache file and no request sent, so a typo or a missing key is one line
-    before any run folder is made or any PPO run trains."""
-    from vias.training.critic import BackendConfigError
+def critic_problem(spec: str, critic_gamma: float = GAMMA_C, cache: str = "") -> str | None:
+    """Why the critic ``spec`` cannot be made (unknown spec, missing key or SDK), or its ``--cache``
+    file opened, or None. The critic is built once, with no cache file and no request sent, so a
+    typo or a missing key is one line before any run folder is made or any PPO run trains."""
+    from vias.training.critic import BackendConfigError, CacheError, CriticCache
 
     try:
         critic = make_critic(spec, NedDomain("grab", critic_gamma), CriticMode.V, cache_path=None)
     except (ValueError, TypeError, BackendConfigError) as e:
         return f"--critic {spec}: {e}"
     critic.close()
+    if cache:
+        try:
+            CriticCache(cache).close()
+        except CacheError as e:
+            return f"--cache {cache}: {e}"
     return None
 
 
@@ -418,7 +423,7 @@ def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = tyro.cli(Args)
     # before any run folder is made
-    if problem := ppo_args_problem(args) or vias_args_problem(args) or critic_problem(args.critic, args.critic_gamma):
+    if problem := ppo_args_problem(args) or vias_args_problem(args) or critic_problem(args.critic, args.critic_gamma, args.cache):
         raise SystemExit(f"vias-train-vias-ppo: {problem}")
     train_vias(args)
 

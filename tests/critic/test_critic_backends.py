@@ -108,18 +108,20 @@ def test_answers_without_temperature_zero_are_cached_apart_from_temperature_zero
     first.close()
     with CriticCache(path) as cache:
         assert [r.model for r in cache.iter_rows()] == [f"claude-next{DEFAULT_SAMPLING_SUFFIX}"]
-    # a new run sends temperature 0 again: the default-sampling answer is no temperature-0 answer
-    second = make_critic("anthropic:claude-next", domain, CriticMode.V, base_url=server.base_url("anthropic"), cache_path=path, **FAST)
-    prov = second.evaluate(items[:1]).provenance[0]
-    assert not prov.cache_hit and server.hits == 3 and server.requests[-1].body.get("temperature") == 0
-    with CriticCache(path) as cache:
-        assert sorted(r.model for r in cache.iter_rows()) == ["claude-next", f"claude-next{DEFAULT_SAMPLING_SUFFIX}"]
-    # a backend that has stopped sending temperature 0 reads the default-sampling rows back
-    server.script = [Reply(status=400, raw_body=refusal.encode())]
-    third = make_critic("anthropic:claude-next", domain, CriticMode.V, base_url=server.base_url("anthropic"), cache_path=path, **FAST)
-    third.evaluate(items[1:2])  # refused, resent without temperature: the backend switches
-    hits_before = server.hits
-    assert third.evaluate(items[:1]).provenance[0].cache_hit and server.hits == hits_before
+    # a warm rerun: the cache says the model refuses temperature 0, so the backend sends none from the
+    # start and reads the default-sampling answers back, paying for nothing (a review found that the
+    # first version of this fix looked them up under the temperature-0 key and paid for the call again)
+    warm = make_critic("anthropic:claude-next", domain, CriticMode.V, base_url=server.base_url("anthropic"), cache_path=path, **FAST)
+    assert warm.evaluate(items[:1]).provenance[0].cache_hit and server.hits == 2
+    assert warm.answerer.backend.sends_temperature is False
+    warm.close()
+    # the same model through a cache without such rows sends temperature 0 and stores its answer apart
+    other = tmp_path / "other.sqlite"
+    fresh = make_critic("anthropic:claude-next", domain, CriticMode.V, base_url=server.base_url("anthropic"), cache_path=other, **FAST)
+    assert not fresh.evaluate(items[:1]).provenance[0].cache_hit and server.requests[-1].body.get("temperature") == 0
+    fresh.close()
+    with CriticCache(other) as cache:
+        assert [r.model for r in cache.iter_rows()] == ["claude-next"]
 
 
 @pytest.mark.parametrize("provider", PROVIDERS)
@@ -564,3 +566,14 @@ def test_a_response_without_the_models_answer_is_a_failed_request_not_feedback(p
         assert not feedback_mask(res, mode).any()
     again = critic.evaluate([item]).provenance[0]  # the default reply: a whole answer, asked for anew
     assert again.parsed and not again.cache_hit and server.hits == 2
+
+
+@pytest.mark.parametrize("finish", ["OTHER", "MODEL_ARMOR", "MALFORMED_RESPONSE"])
+def test_a_gemini_answer_that_ended_without_text_for_another_reason_is_a_failed_request(finish, server, domain, tmp_path):
+    body = {"candidates": [{"content": {"role": "model", "parts": []}, "finishReason": finish}],
+            "usageMetadata": {"promptTokenCount": 100, "totalTokenCount": 100}}
+    server.script = [Reply(raw_body=json.dumps(body).encode())]
+    critic = critic_for("gemini", server, domain, max_retries=0, cache_path=tmp_path / "c.sqlite")
+    prov = critic.evaluate(domain.items(CriticMode.V)[:1]).provenance[0]
+    assert not prov.parsed and prov.raw_answer is None and finish in prov.reason
+    assert critic.cache.count() == 0 and critic.stats()["failed_requests"] == 1

@@ -499,6 +499,21 @@ def test_a_full_disk_is_reported_as_such_and_leaves_the_cache_intact(tmp_path):
         assert again.verify() == 3
 
 
+def test_an_import_onto_a_full_disk_is_one_cache_error(tmp_path):
+    """import_jsonl wrote outside the error translation: a full disk was a raw sqlite3 traceback."""
+    dump = tmp_path / "dump.jsonl"
+    with CriticCache(tmp_path / "a.sqlite") as src:
+        src.put_many([CacheRow.make("openai", "gpt-4o", "v1", f"long prompt {i} " + "x" * 4000, "0.5", 0.5) for i in range(50)])
+        src.export_jsonl(dump)
+    cache = CriticCache(tmp_path / "b.sqlite")
+    cache.put_many(rows(1))
+    cache._conn.execute(f"PRAGMA max_page_count={cache._conn.execute('PRAGMA page_count').fetchone()[0]}")
+    with pytest.raises(CacheError, match="disk is full"):
+        cache.import_jsonl(dump)
+    assert cache.count() == 1
+    cache.close()
+
+
 def test_a_closed_cache_or_a_folder_is_not_called_corrupt(tmp_path):
     cache = CriticCache(tmp_path / "c.sqlite")
     cache.close()

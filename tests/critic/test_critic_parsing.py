@@ -29,6 +29,8 @@ SETTINGS = settings(max_examples=200, deadline=None, derandomize=True)
     # examples' "(1 steps from the goal)" and the corridor's "(4 step(s) from the door)" were refused)
     ("0.90  (1 steps from the goal)", 0.9), ("0.66  (4 step(s) from the door)", 0.66), ("0.5 (about 1 step)", 0.5),
     ("0.81  (the block is held 2 cm up: one more short lift)", 0.81), ("0.9 (leaves 1 steps to the goal)", 0.9),
+    # a slash or "out of" that names no scale is no scale note
+    ("0.66 (4 steps from the goal/door)", 0.66), ("0.1 (12 cm out of reach)", 0.1),
     ("(0.5)", 0.5),  # a remark with nothing before it is the answer itself, read whole as before
     ("0.5" + " (x)" * 1000, 0.5),  # many remarks: linear, no recursion (it raised RecursionError)
 ])
@@ -61,6 +63,7 @@ def test_valid_values(text, value):
     ("0.5 (1.0 steps)", "ambiguous"), ("0.5 (1 (or 0.9))", "ambiguous"),
     # a remark that gives the scale is no remark to set aside; per mille is no value either
     ("1 (out of 10)", "ambiguous"), ("0.5 (%)", "percentage"), ("0.5 (percent)", "percentage"), ("0.8 (/10)", "ambiguous"),
+    ("0.8 (8/10)", "ambiguous"),
     ("0.5\u2030", "percentage"), ("0.5 per mille", "percentage"), ("0.5, i.e. 0.5%", "percentage"), ("0.5 (0.3-0.4)", "not a plain number"),
 ])
 def test_invalid_values(text, reason):
@@ -69,14 +72,18 @@ def test_invalid_values(text, reason):
 
 
 def test_a_bare_item_label_is_no_value():
-    for text in ("Item 1", "**Item 1:**", "item #1"):
+    for text in ("Item 1", "**Item 1:**", "item #1", "Item 1 (unclear)", "Item 1?", "Item 1 \u2014 no idea", "Item 1 ...",
+                 "Item 1\nI cannot tell.", "**Item 1**\nunclear", "For item 1, I cannot say.", "Item 1 (4 steps from the goal)"):
         assert not parse_batch(text, 1)[0].ok, text
+    assert parse_batch("Item 1\n0.4", 1)[0].value == 0.4 and parse_batch("**Item 1** 0.3", 1)[0].value == 0.3
     assert parse_batch("Item 1: 0.4", 1)[0].value == 0.4 and parse_batch("0 - far from the goal", 1)[0].value == 0.0
 
 
 def test_a_choice_that_names_a_range_or_alternatives_is_refused():
-    for text in ("2-3", "2 - 3", "2/3", "2 or 3", "2 and 3", "2,3", "2, 3", "2 to 3", "2\u20133", "2%"):
+    for text in ("2-3", "2 - 3", "2/3", "2 or 3", "2 and 3", "2,3", "2, 3", "2 to 3", "2\u20133", "2%",
+                 "2, or 3", "2 or maybe 3", "2\n3", "2 or three", "2; 3"):
         assert parse_choice(text, 4).index is None, text
+    assert parse_choice("2" * 5000, 4).index is None  # no ValueError from int() on a huge number
     for text, index in (("2", 1), ("2. grab plate", 1), ("2, because 3 is worse", 1), ("2 - grab the plate", 1)):
         assert parse_choice(text, 4).index == index, text
 
@@ -99,6 +106,9 @@ def test_batch_examples():
     # markdown marks around the index are allowed; inside the value they are not dropped (they were:
     # "1: 0.5*1" read 0.51 and "1: 0.`7`5" read 0.75, numbers never written)
     assert [p.value for p in parse_batch("**1**: 0.4\n`2`: **0.5**\n* 3: 0.6", 3)] == [0.4, 0.5, 0.6]
+    for text in ("**1.** 0.5\n**2.** 0.7", "*1.* 0.5\n*2.* 0.7", "`1.` 0.5\n`2.` 0.7", "**Item 1.** 0.5\n**Item 2.** 0.7",
+                 "Item **1**: 0.5\nItem **2**: 0.7", "**1 -** 0.5\n**2 -** 0.7", "1 **-** 0.5\n2 **-** 0.7"):
+        assert [p.value for p in parse_batch(text, 2)] == [0.5, 0.7], text
     for text in ("1: 0.5*1", "1: 0*0.5", "1: 0.`7`5"):
         assert not parse_batch(text, 1)[0].ok, text
     one_bad = parse_batch("1: 0.2\n2: lots", 2)

@@ -368,6 +368,15 @@ class CriticCache:
                 raise self._corrupt(exc) from exc
         return kept
 
+    def has_model(self, backend: str, model: str) -> bool:
+        """Whether any row is stored under this backend and model (any template version)."""
+        with self._lock:
+            try:
+                return self._conn.execute("SELECT 1 FROM answers WHERE backend=? AND model=? LIMIT 1",
+                                          (backend, model)).fetchone() is not None
+            except sqlite3.DatabaseError as exc:
+                raise self._corrupt(exc) from exc
+
     def count(self) -> int:
         with self._lock:
             try:
@@ -441,9 +450,15 @@ class CriticCache:
                     raise CacheError(f"{in_path}:{lineno}: prompt_sha256 does not match the prompt")
                 rows.append(row)
         before = self.count()
-        with self._lock, self._writing():
-            for row in rows:
-                self._insert("INSERT OR IGNORE", row)
+        with self._lock:
+            try:
+                with self._writing():
+                    for row in rows:
+                        self._insert("INSERT OR IGNORE", row)
+            except sqlite3.DatabaseError as exc:  # a full disk, a lock, a read-only file: one line, not a traceback
+                if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
+                    raise CacheError(f"critic cache {self.where} stayed locked by another process: {exc}") from exc
+                raise self._corrupt(exc) from exc
         added = self.count() - before
         return added, len(rows) - added
 

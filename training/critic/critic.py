@@ -70,6 +70,10 @@ class Answerer(Protocol):
         """The text the cache and the in-call de-duplication are keyed by (hashed in the cache)."""
         ...
 
+    def row_model(self, ans: BatchAnswer) -> str:
+        """The cache's model column for this answer (``cache_model``, or how the answer was sampled)."""
+        ...
+
     def answer(self, items: Sequence[CriticItem], system: str, user: str, prompts: Sequence[str]) -> BatchAnswer: ...
 
 
@@ -150,6 +154,17 @@ class LLMAnswerer:
     def row_model(self, ans: BatchAnswer) -> str:
         """The model column an answer is stored under: how *it* was sampled."""
         return self.backend.model + (DEFAULT_SAMPLING_SUFFIX if ans.default_sampling else "")
+
+    def adopt_cached_sampling(self, cache) -> None:
+        """A cache that already holds this model's default-sampling answers says the model refuses
+        temperature 0: stop sending it from the start, so a warm rerun reads those answers back
+        instead of paying for its first call again (each lookup would miss the temperature-0 key)."""
+        if getattr(self.backend, "sends_temperature", False) and cache.has_model(
+                self.cache_backend, self.backend.model + DEFAULT_SAMPLING_SUFFIX):
+            self.backend.sends_temperature = False
+            log.warning("critic %s:%s: the cache holds answers this model gave without temperature 0 (it refused "
+                        "the parameter before); sending no sampling parameter from the start",
+                        self.backend.provider, self.backend.model)
 
     def ask(self, system: str, user: str, *, max_tokens: int, jitter_key: str,
             salvage: Callable[[str], str | None] | None = None) -> BatchAnswer:
@@ -248,6 +263,8 @@ class PromptCritic(_Accounted):
         self.prompts.system  # noqa: B018 - render once now: a bad domain or template fails at start-up
         self.answerer = answerer
         self.cache = cache
+        if hasattr(answerer, "adopt_cached_sampling"):
+            answerer.adopt_cached_sampling(cache)
         self._stats = stats
         self.batch_size = int(batch_size)
         self.max_concurrency = int(max_concurrency)
@@ -427,6 +444,7 @@ class LLMActionChooser(_ChooserBase):
     def __init__(self, domain: CriticDomain, answerer: LLMAnswerer, **kw: Any):
         super().__init__(domain, cache_backend=answerer.cache_backend, cache_model=answerer.cache_model, **kw)
         self.answerer = answerer
+        answerer.adopt_cached_sampling(self.cache)
 
     def _cache_key(self) -> tuple[str, str, str]:
         return self.answerer.cache_backend, self.answerer.cache_model, CHOICE_TEMPLATE_VERSION

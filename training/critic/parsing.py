@@ -29,9 +29,13 @@ _ORDINAL = re.compile(r"[0-9]+(?:st|nd|rd|th)", re.ASCII | re.IGNORECASE)
 _DIGIT = re.compile(r"[0-9]")
 _PERCENT = ("%", "percent", "per cent", "per-cent", "pct", "\u2030", "per mille", "per-mille", "permille")
 # a remark that says what scale the number is on ("1 (out of 10)", "0.5 (%)") is never set aside
-_SCALE_NOTE = re.compile(r"out\s+of|%|\uff05|\u2030|percent|per[\s-]?cent|pct|per[\s-]?mille|/", re.IGNORECASE)
+_SCALE_NOTE = re.compile(r"out\s+of\s+[0-9]|%|\uff05|\u2030|percent|per[\s-]?cent|pct|per[\s-]?mille|/\s*[0-9]", re.IGNORECASE)
 # parse_choice: a leading number that starts a range or a list of alternatives ("2-3", "2 or 3")
-_ALTERNATIVES = re.compile(r"\s*(?:[-\u2013\u2014/,&+]|or\b|and\b|to\b)\s*[0-9]", re.IGNORECASE)
+_NUMBER_WORDS = r"(?:[0-9]|(?:one|two|three|four|five|six|seven|eight|nine|ten)\b)"
+_ALTERNATIVES = re.compile(
+    rf"\s*(?:(?:[-\u2013\u2014/,;&+]\s*)?(?:or|and|to)\b\s*(?:maybe|perhaps|possibly)?\s*{_NUMBER_WORDS}"
+    rf"|[-\u2013\u2014/,;&+]\s*{_NUMBER_WORDS}|\s*\n\s*[0-9])",
+    re.IGNORECASE)
 # parse_choice's "leading number wins": an integer at the start, not the front of "2.5" or "2x"
 _LEADING_INT = re.compile(r"([0-9]+)(?!\w|\.[0-9])")
 
@@ -71,12 +75,14 @@ def _is_percent(after: str) -> bool:
 # written, so "1: 0.5*1" is two numbers, never 0.51.
 _MARKS = r"[*`]*"
 _INDEX_LINE = re.compile(
-    rf"^\s*(?:[-*]\s*)?{_MARKS}(?:item\s*)?#?([0-9]{{1,6}}){_MARKS}\s*(?::|\)|=|\.(?=\s)|-(?=\s)){_MARKS}\s*(.*)$",
+    rf"^\s*(?:[-*]\s*)?{_MARKS}(?:item\s*{_MARKS})?#?([0-9]{{1,6}}){_MARKS}\s*{_MARKS}"
+    rf"(?::|\)|=|\.(?={_MARKS}\s)|-(?={_MARKS}\s)){_MARKS}\s*(.*)$",
     re.ASCII | re.IGNORECASE,
 )
 
 
-_ITEM_LABEL = re.compile(r"\s*[*`]*item\s*#?[0-9]+[*`:.]*\s*", re.IGNORECASE)
+# a single item's own label ("Item 1"): never its value; set aside before a bare answer is read
+_ITEM_LABEL = re.compile(r"\bitem\s*[*`]*\s*#?\s*1(?![0-9])", re.IGNORECASE)
 
 
 @dataclass(frozen=True)
@@ -167,9 +173,9 @@ def parse_batch(text: str | None, n_items: int) -> list[ParsedValue]:
         if m:
             indexed.setdefault(int(m.group(1)), []).append(m.group(2))
     if n_items == 1 and 1 not in indexed:
-        if _ITEM_LABEL.fullmatch(text):  # "Item 1": the label of the item, with no value after it
-            return [ParsedValue(None, "non-numeric answer: an item label with no value", text)]
-        return [parse_value(text)]
+        # "Item 1 (unclear)", "For item 1, I cannot say": the label is no value (it read 1.0)
+        parsed = parse_value(_ITEM_LABEL.sub(" ", text))
+        return [ParsedValue(parsed.value, parsed.reason, text)]
     found = sorted(i for i, rest in indexed.items() for _ in rest)
     if found != list(range(1, n_items + 1)):
         reason = f"wrong item count: expected answers for items 1..{n_items}, got {found[:20]}"
@@ -199,6 +205,8 @@ def parse_choice(text: str | None, n_candidates: int) -> ParsedChoice:
     start = text.lstrip(" \t\r\n*#`([")
     lead = _LEADING_INT.match(start)
     if lead:  # the answer starts with the number: what follows is the model's comment on it
+        if len(lead.group(1)) > 9:  # no action list is that long (and int() refuses > 4,300 digits)
+            return ParsedChoice(None, f"action number {lead.group(1)[:12]}... outside 1..{n_candidates}")
         rest = start[lead.end():]
         if _ALTERNATIVES.match(rest):  # "2-3", "2 or 3", "2, 3": not one action
             return ParsedChoice(None, "ambiguous answer (a range or alternatives)")

@@ -76,7 +76,8 @@ class GeminiBackend:
             raise withheld(f"the prompt was blocked (blockReason {blocked})", tokens_in, tokens_out)
         if not getattr(r, "candidates", None):
             raise withheld("the response has no candidates", tokens_in, tokens_out)
-        if finish in WITHHELD_FINISH_REASONS:
+        if finish in WITHHELD_FINISH_REASONS or (not text.strip() and finish not in ("STOP", "", "FINISH_REASON_UNSPECIFIED")):
+            # a filter stopped it, or it ended for another reason (OTHER, MODEL_ARMOR, ...) with no text
             raise withheld(f"the answer was withheld (finishReason {finish})", tokens_in, tokens_out)
         return Completion(text, tokens_in, tokens_out)
 
