@@ -400,3 +400,23 @@ def test_a_critic_that_cannot_be_made_is_refused_before_any_run(tmp_path, monkey
                        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, env=env)
     assert r.returncode == 1 and f"vias-train-vias-ppo: --cache {junk}: " in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
     assert not (tmp_path / "run").exists()
+
+
+def test_ctrl_c_is_one_line_and_keeps_the_runs_for_a_resume(tmp_path):
+    """Ctrl-C printed three chained tracebacks (21 frames) from the process pool."""
+    import os
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "vias.training.fig2", "--tasks", "grab", "--agents", "ppo", "--seeds", "2",
+                          "--total-timesteps", "200000", "--n-envs", "2", "--workers", "2", "--out", str(tmp_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, cwd=REPO_ROOT)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob("grab_ppo_seed*")) and time.monotonic() < deadline:  # the runs have started
+        time.sleep(0.5)
+    time.sleep(3)
+    os.killpg(p.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 1 and "Traceback" not in err, err[-3000:]
+    assert err.strip().splitlines()[-1] == ("vias-fig2: interrupted; every finished run is kept, and the same command resumes "
+                                           "with the rest")

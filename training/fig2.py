@@ -519,9 +519,27 @@ def main() -> None:
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
     jobs = [(t, ag, s) for s in seed_range(a) for t in a.tasks for ag in a.agents]
     t0 = time.perf_counter()
+    failed = []
+    try:
+        _run_jobs(a, jobs, failed)
+    except KeyboardInterrupt:  # one line, not the pool's chained tracebacks; the finished runs are on disk
+        raise SystemExit("vias-fig2: interrupted; every finished run is kept, and the same command resumes "
+                         "with the rest") from None
+    md = None
+    try:
+        md = aggregate(a)
+    except NothingToAggregate as e:  # every run failed: the failures below say why
+        print(f"vias-fig2: {e}")
+    except CurveMismatch as e:
+        raise SystemExit(f"vias-fig2: {e}") from None
+    if md is not None:
+        print(md)
+    _finish(a, jobs, failed, md, t0)
+
+
+def _run_jobs(a: Args, jobs: list, failed: list) -> None:
     from tqdm import tqdm
 
-    failed = []
     # one fresh process per run: no module or RNG state carries over between runs
     with ProcessPoolExecutor(max_workers=a.workers, max_tasks_per_child=1) as ex:
         futs = {ex.submit(run_one, t, ag, s, a): (t, ag, s) for t, ag, s in jobs}
@@ -538,15 +556,9 @@ def main() -> None:
                 status = "skipped (done)" if res.get("skipped") else f"{res.get('wall_seconds', 0.0):.0f} s"
                 bar.write(f"{t}/{ag}/seed{s}: {status}")
                 bar.update()
-    try:
-        md = aggregate(a)
-    except NothingToAggregate as e:  # every run failed: the failures below say why
-        md = None
-        print(f"vias-fig2: {e}")
-    except CurveMismatch as e:
-        raise SystemExit(f"vias-fig2: {e}") from None
-    if md is not None:
-        print(md)
+
+
+def _finish(a: Args, jobs: list, failed: list, md: str | None, t0: float) -> None:
     for t, ag, s, e in failed:
         print(f"run {t}/{ag}/seed{s} failed: {e}")
     wall = time.perf_counter() - t0
