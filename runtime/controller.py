@@ -139,10 +139,14 @@ class ArmController:
         ax = int(np.argmax(np.abs(v)))
         approach = np.zeros(3)
         approach[ax] = np.sign(v[ax])
-        # heading: the remaining TCP axis most aligned with world +x at the neutral pose
+        # heading: the remaining TCP axis most aligned with world +x at the neutral pose. On the Ned
+        # model the approach axis is world +x there, so both other axes are orthogonal to it: a tie,
+        # which round-off used to settle (4.2e-15 against -1.4e-15; re-written quaternions with the
+        # same pose flipped it, turning home's joint_6 by pi/2). Rounded, a tie goes to the first
+        # of the two, tool y: the finger-travel axis (models/ned/README.md), as before.
         others = [i for i in range(3) if i != ax]
-        dots = [oMtcp.rotation[0, i] for i in others]
-        hx = others[int(np.argmax(np.abs(dots)))]
+        dots = np.round([abs(oMtcp.rotation[0, i]) for i in others], 9)
+        hx = others[int(np.argmax(dots))]  # argmax: the first on a tie
         heading = np.zeros(3)
         heading[hx] = 1.0
         return approach, heading

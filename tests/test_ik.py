@@ -51,6 +51,19 @@ def test_home_pose_is_gripper_down():
     assert cell.ctrl.gravity_angle_of(R) < 1e-3
 
 
+def test_the_heading_is_the_finger_travel_axis_pointing_radially():
+    """The controller reads the approach and heading axes off the model. The heading was a tie at the
+    neutral pose settled by round-off (a review flipped it with re-written quaternions of the same
+    pose, turning home's joint_6 by pi/2 and the fingers by 90 degrees). Pinned: approach tool +x,
+    heading tool y (the finger-travel axis), radial at home, joint_6 near +pi/2."""
+    cell = NedCell(load_profile("ned_sim"))
+    np.testing.assert_array_equal(cell.ctrl.approach_axis, [1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(cell.ctrl.heading_axis, [0.0, 1.0, 0.0])
+    _, R = cell.kin.tcp_pose(cell.q_home)
+    np.testing.assert_allclose(R[:, 1], [1.0, 0.0, 0.0], atol=1e-3)  # fingers travel along world x at y = 0: radial
+    assert abs(cell.q_home[5] - np.pi / 2) < 0.01
+
+
 def test_fast_tcp_rotation_equals_the_reference_construction():
     from vias.runtime.kinematics import tcp_down_rotation
 
