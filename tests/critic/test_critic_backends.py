@@ -422,7 +422,7 @@ def test_llm_items_with_the_same_prompt_are_one_question(server, domain):
 @pytest.mark.parametrize("provider", PROVIDERS)
 @pytest.mark.parametrize("max_concurrency", [1, 3])
 def test_concurrency_is_bounded_by_config(provider, max_concurrency, server, domain):
-    server.default = Reply(sleep_s=0.15)  # long enough for requests to overlap if they are allowed to
+    server.default = Reply(sleep_s=0.5)  # long enough for requests to overlap if they are allowed to, on a busy machine too
     critic = critic_for(provider, server, domain, CriticMode.Q, batch_size=2, max_concurrency=max_concurrency,
                         timeout_s=5.0)
     items = domain.items(CriticMode.Q)[:12]
