@@ -36,7 +36,7 @@ class Args:
     """run a simulated backend as fast as it goes (overrides backend.realtime = true)"""
     rrd: str | None = None
     """where to write the Rerun recording (default: the profile's logging.rrd_path); a recording
-    already there is kept, renamed with its time"""
+    already there is kept, renamed with its time; missing folders on the path are made"""
     spawn_viewer: bool = False
     """also stream live to a spawned Rerun viewer (overrides logging.spawn_viewer = false)"""
     no_spawn_viewer: bool = False
@@ -83,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
             rrd = args.rrd or str(REPO_ROOT / profile.logging.rrd_path.format(profile=profile.name, seed=seed))
             if Path(rrd).is_dir():
                 raise ProfileError(f"--rrd {rrd}: is a folder; give the recording's file name, e.g. {Path(rrd) / 'run.rrd'}")
+            if blocker := next((p for p in Path(rrd).parents if p.exists() and not p.is_dir()), None):
+                raise ProfileError(f"--rrd {rrd}: {blocker} is a file, so the recording's folder cannot be made")
         if args.no_log:
             import dataclasses
 

@@ -82,9 +82,15 @@ class RunSummary:
         for task, line in self.policies.items():
             lines.append(f"  policy {task:<8} {line}")
         lines.append(f"  episodes        {self.episodes}")
-        for task in dict.fromkeys(o.task for o in self.outcomes):
+        episodes_run = len({o.episode for o in self.outcomes})
+        for task in dict.fromkeys([*self.policies, *(o.task for o in self.outcomes)]):
             s, n = self.success_rate(task)
-            lines.append(f"  success {task:<7} {s}/{n}")
+            if n < episodes_run:  # a skill starts from the one before it: after a failure it is not run
+                stopped = episodes_run - n
+                lines.append(f"  success {task:<7} {s}/{n}" + (" " if n else "  ")
+                             + f"(not run in {stopped} episode(s): the skill before it failed)")
+            elif n:
+                lines.append(f"  success {task:<7} {s}/{n}")
         lines.append(f"  ticks           {self.ticks}  ({self.sim_time:.2f} s of loop time)")
         lines.append(f"  real-time factor {self.real_time_factor:.1f}x  ({self.wall_time:.2f} s wall)")
         faults = ", ".join(f"{k}={v}" for k, v in sorted(self.faults.items())) or "none"

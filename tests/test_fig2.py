@@ -420,3 +420,13 @@ def test_ctrl_c_is_one_line_and_keeps_the_runs_for_a_resume(tmp_path):
     assert p.returncode == 1 and "Traceback" not in err, err[-3000:]
     assert err.strip().splitlines()[-1] == ("vias-fig2: interrupted; every finished run is kept, and the same command resumes "
                                            "with the rest")
+
+
+def test_unknown_tasks_or_agents_are_refused_before_any_run_and_make_no_folder(tmp_path):
+    """--tasks grap started the pool, failed every run one by one and left their folders behind."""
+    for flags, says in ((["--tasks", "grap"], "--tasks: unknown 'grap' (known: grab, put)"),
+                        (["--agents", "foo"], "--agents: unknown 'foo' (known: ppo, vias)")):
+        r = subprocess.run([sys.executable, "-m", "vias.training.fig2", *flags, "--seeds", "1", "--out", str(tmp_path / "out")],
+                           capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+        assert r.returncode == 1 and r.stderr.strip() == f"vias-fig2: {says}", r.stderr[-800:]
+        assert not (tmp_path / "out").exists()

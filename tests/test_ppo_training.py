@@ -424,6 +424,8 @@ def test_settings_that_cannot_train_are_one_line_errors_before_any_run_folder(tm
                      (dict(max_ticks=-1), "--max-ticks must be >= 1"), (dict(batch_size=0), "--batch-size"),
                      (dict(eval_every=5, eval_episodes=0), "--eval-episodes"), (dict(final_eval_episodes=0), "--final-eval-episodes"),
                      (dict(grab_policy="g.onnx"), "--grab-policy is read only by"),
+                     (dict(seed=-1), "--seed must be in 0 .. 2**32 - 1"), (dict(out=str(tmp_path)), "is a folder"),
+                     (dict(out=str(Path(__file__) / "x.onnx")), "is a file"),
                      (dict(task="put", put_start="after_policy_grab", grab_policy=str(tmp_path / "none.onnx")), "none.onnx is not one")):
         assert says in (ppo_args_problem(Args(**kw)) or ""), kw
     for module, prog in (("vias.training.ppo_ned", "vias-train-ppo"), ("vias.training.vias_ppo", "vias-train-vias-ppo")):

@@ -285,6 +285,22 @@ def test_mirror_mock_profile_runs_the_whole_pipeline(tiny_profile, tmp_path):
     np.testing.assert_array_equal(q, cmd)  # the mock mirrors commands to states
 
 
+def test_the_summary_says_when_a_skill_was_not_run_after_the_one_before_failed():
+    """ned_mock grasps nothing, so Put never runs; the summary showed only "success grab 0/2" and no
+    Put line at all, which read as a broken run."""
+    from vias.runtime.loop import RunSummary, TaskOutcome
+
+    s = RunSummary(profile="p", backend="b", seed=0, episodes=3)
+    s.policies = {"grab": "g.onnx", "put": "p.onnx"}
+    s.outcomes = [TaskOutcome(0, "grab", True, 10), TaskOutcome(0, "put", True, 9), TaskOutcome(1, "grab", False, 100),
+                  TaskOutcome(2, "grab", False, 100)]
+    text = s.format()
+    assert "  success grab    1/3\n" in text
+    assert "  success put     1/1 (not run in 2 episode(s): the skill before it failed)" in text
+    s.outcomes = [TaskOutcome(0, "grab", True, 10), TaskOutcome(0, "put", False, 9)]
+    assert "  success put     0/1\n" in s.format() and "not run" not in s.format()
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [
@@ -411,6 +427,8 @@ def test_a_rerun_keeps_the_previous_recording_and_warns_on_a_folder(tiny_profile
     assert f"earlier log     kept as {kept[0]}" in second.stdout  # in the summary too, which --quiet keeps
     r = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(tmp_path), "--quiet")
     assert r.returncode == 2 and "is a folder; give the recording's file name" in r.stderr
+    r = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(tiny_profile / "x.rrd"), "--quiet")
+    assert r.returncode == 2 and "is a file, so the recording's folder cannot be made" in r.stderr and "Traceback" not in r.stderr
     # a run refused at start (here: a policy file that is not there) leaves the recording where it was
     bad = tmp_path / "bad.toml"
     bad.write_text(tiny_profile.read_text().replace(str(tiny_profile.parent / "grab.onnx"), str(tmp_path / "nowhere.onnx")))

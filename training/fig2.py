@@ -486,6 +486,13 @@ def args_problem(a: Args) -> str | None:
     or after all the training."""
     if problem := gamma_c_problem(a.critic_gamma, "--critic-gamma"):
         return problem
+    from vias.runtime.tasks import ned  # noqa: PLC0415
+
+    for flag, given, known in (("--tasks", a.tasks, ned.TASKS), ("--agents", a.agents, ("ppo", "vias"))):
+        if unknown := [x for x in given if x not in known]:
+            return f"{flag}: unknown {', '.join(map(repr, unknown))} (known: {', '.join(known)})"
+        if not given:
+            return f"{flag} needs at least one of: {', '.join(known)}"
     if "vias" in a.agents and (problem := vias_args_problem(a)):
         return problem
     for flag, value in (("--seeds", a.seeds), ("--smooth-points", a.smooth_points), ("--workers", a.workers),
@@ -510,12 +517,12 @@ def main() -> None:
     a = tyro.cli(Args)
     if problem := args_problem(a):
         raise SystemExit(f"vias-fig2: {problem}")
-    Path(a.out).mkdir(parents=True, exist_ok=True)
-    if a.aggregate_only:
+    if a.aggregate_only:  # nothing is made in --out unless there is something to aggregate
         print(_aggregate_or_exit(a))
         return
     if "vias" in a.agents and (problem := critic_problem(a.critic, a.critic_gamma)):  # not needed to aggregate
         raise SystemExit(f"vias-fig2: {problem}")
+    Path(a.out).mkdir(parents=True, exist_ok=True)
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
     jobs = [(t, ag, s) for s in seed_range(a) for t in a.tasks for ag in a.agents]
     t0 = time.perf_counter()
@@ -565,7 +572,8 @@ def _finish(a: Args, jobs: list, failed: list, md: str | None, t0: float) -> Non
     if md is not None:
         write_text_atomic(Path(a.out) / "fig2.md", md + f"Wall time of this invocation: {wall:.0f} s = {wall / 60:.1f} min with "
                           f"{a.workers} worker(s) (runs already complete were not rerun).\n")
-    print(f"fig2 wall time {wall:.0f} s; outputs in {a.out}/fig2.{{csv,png,md}}")
+    print(f"fig2 wall time {wall:.0f} s; " + (f"outputs in {a.out}/fig2.{{csv,png,md}}" if md is not None
+                                                else "no summary written (nothing to aggregate)"))
     if failed:
         # a figure with runs missing is not a finished job: say so in the exit status, so a script
         # or CI step running this does not take the partial figure for the whole

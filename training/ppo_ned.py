@@ -338,6 +338,12 @@ def ppo_args_problem(a: Args) -> str | None:
                         ("--batch-size", a.batch_size), ("--n-epochs", a.n_epochs), ("--max-ticks", a.max_ticks)):
         if value < 1:
             return f"{flag} must be >= 1, got {value}"
+    if not 0 <= a.seed < 2**32:
+        return f"--seed must be in 0 .. 2**32 - 1 (numpy's seed range), got {a.seed}"
+    if a.out and Path(a.out).is_dir():  # found now, not after hours of training when the file is written
+        return f"--out {a.out} is a folder; name the ONNX file to write, e.g. {Path(a.out) / (a.task + '_ppo.onnx')}"
+    if a.out and any(p.exists() and not p.is_dir() for p in Path(a.out).parents):
+        return f"--out {a.out}: a part of its folder path is a file"
     if a.eval_every < 0:
         return f"--eval-every must be >= 0 (0: no evaluation curve), got {a.eval_every}"
     if a.eval_every > 0 and a.eval_episodes < 1:

@@ -129,6 +129,23 @@ def test_cli_train_with_a_critic_that_cannot_be_made_keeps_the_finished_run(caps
         assert sorted(p.name for p in run.iterdir()) == ["result.json"]
 
 
+def test_export_of_a_folder_that_is_no_finished_run_is_a_one_line_error(capsys, tmp_path):
+    _one_line_error(capsys, ["export", "--run", str(tmp_path / "missing")], "no result.json there")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "model.pt").write_bytes(b"")
+    (run / "result.json").write_text("{not json")
+    _one_line_error(capsys, ["export", "--run", str(run)], "result.json is not a training result")
+
+
+def test_llm_policy_without_vias_runs_says_so(capsys, tmp_path):
+    """The VIAS rows were dropped silently when --out held no Fig 3 runs."""
+    main(["llm-policy", "--out", str(tmp_path), "--tasks", "setup_table", "--episodes", "1"])
+    assert "no finished Fig 3 VIAS run" in capsys.readouterr().err
+    md = (tmp_path / "llm_policy" / "llm_policy.md").read_text()
+    assert "No finished VIAS run was found for setup_table" in md and "VIAS-trained TDQN" not in md.split("|---")[-1]
+
+
 def test_unknown_task_is_a_one_line_error(capsys, tmp_path):
     with pytest.raises(ValueError, match="setup-table"):
         Grid(tasks=("setup-table",))

@@ -144,6 +144,9 @@ def _dispatch(cmd, argv) -> None:
     name = _subcommand(argv)
     if isinstance(cmd, Args):
         # train() checks the settings before anything else (ArgsError, caught in main)
+        if not cmd.out:
+            print("vias-household train: no --out given, so the model and result.json are not saved "
+                  "(only printed below)", file=sys.stderr)
         res = train(cmd, progress=lambda s, n: print(f"step {s}/{n}", flush=True))
         res.pop("model")
         print(json.dumps({k: v for k, v in res.items() if k not in ("curve", "args")}, indent=1))

@@ -17,6 +17,7 @@ import csv
 import io
 import json
 import os
+import sys
 import time
 import types
 import typing
@@ -612,6 +613,10 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
                 raise SystemExit(f"{done} {why}; pass the settings it was trained with (--steps-scale, --set), "
                                  "retrain it, or use another --out")
             policies[task].append((Path(args.out) / "model.pt", res["args"]["hidden"]))
+    missing = [task for task, found in policies.items() if not found]
+    if missing:  # the comparison is the point: say so, in the output and in the table's header
+        print(f"llm-policy: no finished Fig 3 VIAS run in {grid.out} for {', '.join(missing)}: those tasks get the "
+              "LLM-as-policy rows only (run `vias-household fig3` with this --out first)", file=sys.stderr)
     seed_everything(0)
     rows = []
     for task in grid.tasks:
@@ -670,7 +675,8 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
     notes = " ".join(critic_note(spec).replace("Critic:", "Chooser:") for spec in specs)
     lines = [notes + " A simulated chooser takes the argmax of the simulated critic's (noisy) Q values over the "
              "valid actions; it has no memory of earlier steps. The VIAS-trained policies are the Fig 3 VIAS runs "
-             f"(critic `{grid.critic}`), run greedily.", "",
+             f"(critic `{grid.critic}`), run greedily."
+             + (f" **No finished VIAS run was found for {', '.join(missing)}: no VIAS row there.**" if missing else ""), "",
              f"{episodes} episodes per task (same episodes for both policies); steps are averaged over all "
              "episodes, failures count the step limit.", "",
              "An answer that does not parse is the fallback, index 0: the first valid action (counted in the last "

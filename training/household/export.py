@@ -37,8 +37,17 @@ class MaskedPolicy(nn.Module):
 
 
 def load_policy(run: str | Path):
+    from vias.training.household.train import ArgsError  # noqa: PLC0415
+
     run = Path(run)
-    res = json.loads((run / "result.json").read_text())
+    for name in ("result.json", "model.pt"):
+        if not (run / name).is_file():
+            raise ArgsError(f"--run {run}: no {name} there (a finished training run folder holds model.pt and result.json)")
+    try:
+        res = json.loads((run / "result.json").read_text())
+        res["args"]["task"], res["args"]["hidden"]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
+        raise ArgsError(f"--run {run}: result.json is not a training result ({type(e).__name__}: {e})") from None
     args = res["args"]
     env = HouseholdEnv(args["task"])
     q = make_tdqn(env.world, env.tokenizer, args["hidden"])
