@@ -80,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ProfileError(f"--rrd {args.rrd} asks for a recording, but logging is off ({why})")
         rrd = None
         if logging_on:
-            rrd = args.rrd or str(REPO_ROOT / profile.logging.rrd_path.format(profile=profile.name, seed=seed))
+            # absolute either way (a symlink kept as one), so the summary says where the log went
+            rrd = str(Path(args.rrd).absolute()) if args.rrd else str(REPO_ROOT / profile.logging.rrd_path.format(profile=profile.name, seed=seed))
             if Path(rrd).is_dir():
                 raise ProfileError(f"--rrd {rrd}: is a folder; give the recording's file name, e.g. {Path(rrd) / 'run.rrd'}")
             if blocker := next((p for p in Path(rrd).parents if p.exists() and not p.is_dir()), None):

@@ -427,6 +427,9 @@ def test_a_rerun_keeps_the_previous_recording_and_warns_on_a_folder(tiny_profile
     assert f"earlier log     kept as {kept[0]}" in second.stdout  # in the summary too, which --quiet keeps
     r = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(tmp_path), "--quiet")
     assert r.returncode == 2 and "is a folder; give the recording's file name" in r.stderr
+    rel = subprocess.run([sys.executable, "-m", "vias.runtime.cli", "--profile", str(tiny_profile), "--episodes", "1",
+                          "--rrd", "rel.rrd", "--quiet"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert rel.returncode == 0 and f"rerun log       {tmp_path / 'rel.rrd'}" in rel.stdout, rel.stdout  # absolute
     r = cli("--profile", str(tiny_profile), "--episodes", "1", "--rrd", str(tiny_profile / "x.rrd"), "--quiet")
     assert r.returncode == 2 and "is a file, so the recording's folder cannot be made" in r.stderr and "Traceback" not in r.stderr
     # a run refused at start (here: a policy file that is not there) leaves the recording where it was

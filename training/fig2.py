@@ -47,33 +47,46 @@ from .vias_ppo import critic_problem, f_map_text, vias_args_problem
 @dataclass
 class Args:
     tasks: tuple[str, ...] = ("grab", "put")
+    """skills to learn: grab, put"""
     agents: tuple[str, ...] = ("ppo", "vias")
+    """ppo (plain PPO) and/or vias (VIAS-PPO: Adaptive Shaping of V by the critic)"""
     seeds: int = 5
+    """seeds per (task, agent)"""
     seed_start: int = 0
     """first seed: runs use seeds seed_start .. seed_start + seeds - 1"""
     total_timesteps: int = 150_000
+    """environment steps per run"""
     curve: Literal["train", "eval"] = "train"
     """"train": mean reward of the training episodes finished in each rollout (every n_steps*n_envs
     steps, 1,024 by default; free); "eval": deterministic evaluation every --eval-every steps"""
     eval_every: int = 0
     """deterministic evaluation grid [steps] (0: none; needed for --curve eval)"""
     eval_episodes: int = 5
+    """episodes per point of --curve eval"""
     smooth_points: int = 10
     """curve points in the trailing moving average behind 'final return' and 'steps to reach'"""
     critic: str = "sim-noisy"
+    """VIAS's critic: sim-clean | sim-noisy | sim-poor (SIMULATED from privileged state) or openai:<model>, ..."""
     critic_gamma: float = VArgs.critic_gamma
     """per-tick discount of the simulated critic's value (VIAS only)"""
     workers: int = 2
+    """runs trained in parallel, one process each"""
     out: str = "results/fig2"
+    """folder of the run folders and fig2.{csv,png,md}; rerunning the command there resumes"""
     aggregate_only: bool = False
     """only rebuild fig2.{csv,png,md} from the completed runs under --out"""
     n_envs: int = 4
+    """parallel environments per run"""
     gae_lambda: float = 0.95
     """GAE lambda, the same for both agents"""
     every_m: int = VArgs.every_m
+    """VIAS: query the critic every M steps of each env"""
     beta0: float = VArgs.beta0
+    """VIAS: initial shaping weight"""
     beta_decay_fraction: float = VArgs.beta_decay_fraction
+    """VIAS: beta falls linearly to 0 over this fraction of training"""
     shape_gae: bool = VArgs.shape_gae
+    """VIAS: shape V inside GAE instead of its regression target (see vias-train-vias-ppo --help)"""
     f_map: Literal["affine", "calibrated", "fixed"] = VArgs.f_map
     """affine | calibrated | fixed: how VIAS maps f onto the return scale"""
     f_scale: float = VArgs.f_scale
