@@ -154,7 +154,7 @@ def test_a_bad_critic_gamma_is_refused_before_any_run(tmp_path):
     for module in ("vias.training.fig2", "vias.training.vias_ppo"):
         r = subprocess.run([sys.executable, "-m", module, "--critic-gamma", "1.5", "--run-dir" if module.endswith("ppo") else "--out",
                             str(tmp_path / module)], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
-        assert r.returncode == 1 and "--critic-gamma must be in (0, 1], got 1.5" in r.stderr, (module, r.stderr[-500:])
+        assert r.returncode == 2 and "--critic-gamma must be in (0, 1], got 1.5" in r.stderr, (module, r.stderr[-500:])
         assert not (tmp_path / module).exists() or not any((tmp_path / module).iterdir())  # nothing trained
 
 
@@ -180,7 +180,7 @@ def test_settings_that_cannot_make_a_figure_are_refused_before_any_run(tmp_path)
     for module, flag in (("vias.training.fig2", "--out"), ("vias.training.vias_ppo", "--run-dir")):
         r = subprocess.run([sys.executable, "-m", module, "--reward", "sparse", "--f-map", "fixed", flag, str(tmp_path / module)],
                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
-        assert r.returncode == 1 and "needs --no-norm-reward" in r.stderr, (module, r.stderr[-500:])
+        assert r.returncode == 2 and "needs --no-norm-reward" in r.stderr, (module, r.stderr[-500:])
         assert not (tmp_path / module).exists() or not any((tmp_path / module).iterdir())
 
 
@@ -192,7 +192,7 @@ def test_vias_training_refuses_bad_shaping_settings_before_making_a_run_folder(t
     assert "--vi-samples" in vias_args_problem(Args(vi_samples=-1))
     r = subprocess.run([sys.executable, "-m", "vias.training.vias_ppo", "--every-m", "0", "--run-dir", str(tmp_path / "run")],
                        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
-    assert r.returncode == 1 and "--every-m must be >= 1" in r.stderr, r.stderr[-500:]
+    assert r.returncode == 2 and "--every-m must be >= 1" in r.stderr, r.stderr[-500:]
     assert not (tmp_path / "run").exists()
 
 
@@ -388,17 +388,17 @@ def test_a_critic_that_cannot_be_made_is_refused_before_any_run(tmp_path, monkey
     for spec, says in (("sim-nosy", "unknown critic spec 'sim-nosy'"), ("openai:gpt-4o", "needs an API key")):
         r = subprocess.run([sys.executable, "-m", "vias.training.vias_ppo", "--critic", spec, "--run-dir", str(tmp_path / "run")],
                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, env=env)
-        assert r.returncode == 1 and r.stderr.startswith(f"vias-train-vias-ppo: --critic {spec}: ") and says in r.stderr, r.stderr[-800:]
+        assert r.returncode == 2 and r.stderr.startswith(f"vias-train-vias-ppo: error: --critic {spec}: ") and says in r.stderr, r.stderr[-800:]
         assert "Traceback" not in r.stderr and not (tmp_path / "run").exists()
         r = subprocess.run([sys.executable, "-m", "vias.training.fig2", "--critic", spec, "--seeds", "1", "--total-timesteps", "256",
                             "--out", str(tmp_path / "fig")], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, env=env)
-        assert r.returncode == 1 and f"vias-fig2: --critic {spec}: " in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
+        assert r.returncode == 2 and f"vias-fig2: error: --critic {spec}: " in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
         assert not any((tmp_path / "fig").glob("*_seed0"))  # no run was trained
     junk = tmp_path / "junk.sqlite"
     junk.write_bytes(b"garbage" * 1000)
     r = subprocess.run([sys.executable, "-m", "vias.training.vias_ppo", "--cache", str(junk), "--run-dir", str(tmp_path / "run")],
                        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, env=env)
-    assert r.returncode == 1 and f"vias-train-vias-ppo: --cache {junk}: " in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
+    assert r.returncode == 2 and f"vias-train-vias-ppo: error: --cache {junk}: " in r.stderr and "Traceback" not in r.stderr, r.stderr[-800:]
     assert not (tmp_path / "run").exists()
 
 
@@ -428,5 +428,5 @@ def test_unknown_tasks_or_agents_are_refused_before_any_run_and_make_no_folder(t
                         (["--agents", "foo"], "--agents: unknown 'foo' (known: ppo, vias)")):
         r = subprocess.run([sys.executable, "-m", "vias.training.fig2", *flags, "--seeds", "1", "--out", str(tmp_path / "out")],
                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
-        assert r.returncode == 1 and r.stderr.strip() == f"vias-fig2: {says}", r.stderr[-800:]
+        assert r.returncode == 2 and r.stderr.strip() == f"vias-fig2: error: {says}", r.stderr[-800:]
         assert not (tmp_path / "out").exists()

@@ -431,7 +431,7 @@ def test_settings_that_cannot_train_are_one_line_errors_before_any_run_folder(tm
     for module, prog in (("vias.training.ppo_ned", "vias-train-ppo"), ("vias.training.vias_ppo", "vias-train-vias-ppo")):
         r = subprocess.run([sys.executable, "-m", module, "--n-envs", "0", "--run-dir", str(tmp_path / "run")],
                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
-        assert r.returncode == 1 and r.stderr.strip() == f"{prog}: --n-envs must be >= 1, got 0", r.stderr[-800:]
+        assert r.returncode == 2 and r.stderr.strip() == f"{prog}: error: --n-envs must be >= 1, got 0", r.stderr[-800:]
         assert not (tmp_path / "run").exists()
     for bad in (0, -1):
         with pytest.raises(ValueError, match="max_ticks must be >= 1"):

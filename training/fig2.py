@@ -39,7 +39,7 @@ import numpy as np
 import tyro
 
 from .ned_domain import gamma_c_problem
-from .files import replacing, write_json_atomic, write_text_atomic
+from .files import replacing, usage_error, write_json_atomic, write_text_atomic
 from .vias_ppo import Args as VArgs
 from .vias_ppo import critic_problem, f_map_text, vias_args_problem
 
@@ -529,12 +529,12 @@ def _aggregate_or_exit(a: Args) -> str:
 def main() -> None:
     a = tyro.cli(Args)
     if problem := args_problem(a):
-        raise SystemExit(f"vias-fig2: {problem}")
+        usage_error("vias-fig2", problem)
     if a.aggregate_only:  # nothing is made in --out unless there is something to aggregate
         print(_aggregate_or_exit(a))
         return
     if "vias" in a.agents and (problem := critic_problem(a.critic, a.critic_gamma)):  # not needed to aggregate
-        raise SystemExit(f"vias-fig2: {problem}")
+        usage_error("vias-fig2", problem)
     Path(a.out).mkdir(parents=True, exist_ok=True)
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
     jobs = [(t, ag, s) for s in seed_range(a) for t in a.tasks for ag in a.agents]

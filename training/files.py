@@ -37,3 +37,12 @@ def write_json_atomic(path: Path, obj, indent: int = 2) -> None:
     a truncated file. A run's result.json is written this way, last, so that its presence marks the
     run complete."""
     write_text_atomic(path, json.dumps(obj, indent=indent, default=float))
+
+
+def usage_error(prog: str, problem: str) -> None:
+    """A setting no run can use: one line, exit status 2, as argparse (and vias-runtime,
+    vias-household, vias-critic) report a usage error."""
+    import sys  # noqa: PLC0415
+
+    print(f"{prog}: error: {problem}", file=sys.stderr)
+    raise SystemExit(2)

@@ -35,7 +35,7 @@ from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
 from vias.runtime.tasks.env import NedSkillEnv, grab_policy_path
 
 from .export import export_ppo
-from .files import replacing, write_json_atomic, write_text_atomic
+from .files import replacing, usage_error, write_json_atomic, write_text_atomic
 
 
 @dataclass
@@ -363,7 +363,7 @@ def ppo_args_problem(a: Args) -> str | None:
 def main() -> None:
     args = tyro.cli(Args)
     if problem := ppo_args_problem(args):  # before any run folder is made
-        raise SystemExit(f"vias-train-ppo: {problem}")
+        usage_error("vias-train-ppo", problem)
     train(args)
 
 

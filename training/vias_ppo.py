@@ -77,7 +77,7 @@ from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_c
 
 from .ned_domain import GAMMA_C, NedDomain, gamma_c_problem
 from .ppo_ned import Args as PPOArgs
-from .files import write_json_atomic
+from .files import usage_error, write_json_atomic
 from .ppo_ned import ppo_args_problem, train
 
 
@@ -424,7 +424,7 @@ def main() -> None:
     args = tyro.cli(Args)
     # before any run folder is made
     if problem := ppo_args_problem(args) or vias_args_problem(args) or critic_problem(args.critic, args.critic_gamma, args.cache):
-        raise SystemExit(f"vias-train-vias-ppo: {problem}")
+        usage_error("vias-train-vias-ppo", problem)
     train_vias(args)
 
 
