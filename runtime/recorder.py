@@ -65,6 +65,18 @@ _OFF = {name: (sl.start if sl.stop - sl.start == 1 else sl) for name, sl in _COL
 TICK_WIDTH = sum(w for _, w in TICK_STREAMS)
 
 
+def _obs_slice(name: str) -> slice:
+    start = 0
+    for field_name, width in OBS_LAYOUT:
+        if field_name == name:
+            return slice(start, start + width)
+        start += width
+    raise KeyError(name)
+
+
+_OBS_TCP = _obs_slice("tcp_pos")  # the TCP after the tick, from the observation built from the state after it
+
+
 class RunRecorder:
     def __init__(self, path: str | Path | None, *, recording_id: str, flush_ticks: int = 250, spawn: bool = False,
                  diagnostics=None) -> None:
@@ -130,7 +142,9 @@ class RunRecorder:
         row[o["joints/command"]] = res.applied.joint_pos  # as applied: after the backend's clip and rounding
         row[o["gripper/opening"]] = res.state.gripper
         row[o["gripper/command"]] = res.applied.gripper
-        row[o["tcp/position"]] = out.tcp_now
+        # after the tick, as the joints beside it (the controller's tcp_now is the TCP it planned from,
+        # before the tick: logged so until 18 Dec, 4 mm behind its own row)
+        row[o["tcp/position"]] = res.obs[_OBS_TCP]
         row[o["tcp/target"]] = out.tcp_target
         row[o["policy/observation"]] = obs
         a = np.asarray(action, np.float64)
@@ -179,7 +193,7 @@ class RunRecorder:
     def log_scene(self, tick: int, t: float, res: StepResult, tcp_path: np.ndarray | None) -> None:
         self._at(tick, t)
         out = res.tick
-        self.rec.log("world/tcp", rr.Points3D([out.tcp_now], radii=0.006, colors=[(255, 160, 0)]))
+        self.rec.log("world/tcp", rr.Points3D([res.obs[_OBS_TCP]], radii=0.006, colors=[(255, 160, 0)]))  # after the tick, as the block
         self.rec.log("world/tcp_target", rr.Points3D([out.tcp_target], radii=0.004, colors=[(0, 160, 255)]))
         self.rec.log("world/block", rr.Boxes3D(centers=[res.state.objects["block"]], half_sizes=[(0.0125,) * 3], colors=[(220, 30, 30)]))
         self.rec.log("world/place_point", rr.Points3D([res.state.objects["place_point"]], radii=0.02, colors=[(30, 220, 60)]))

@@ -40,6 +40,21 @@ def tiny_profile(tmp_path_factory):
     return p
 
 
+def test_a_rows_tcp_is_the_forward_kinematics_of_its_joints(tiny_profile, tmp_path):
+    """Row k holds the state after tick k; tcp/position was the controller's TCP before the tick, 4 mm
+    behind the joints beside it (a review: FK(joints[k]) equalled tcp/position[k + 1])."""
+    from vias.runtime.kinematics import ArmKinematics
+
+    prof = load_profile(str(tiny_profile))
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "a.rrd"))
+    _, q = read_scalars(tmp_path / "a.rrd", "joints/position")
+    _, tcp = read_scalars(tmp_path / "a.rrd", "tcp/position")
+    assert len(q) == len(tcp) == s.ticks > 10
+    kin = ArmKinematics(prof.resolve(prof.robot.kinematics), prof.robot.tcp_frame)
+    fk = np.array([kin.tcp_position(qk) for qk in q])
+    np.testing.assert_allclose(tcp, fk, atol=1e-9)
+
+
 def test_two_runs_same_seed_give_bit_identical_logged_trajectories(tiny_profile, tmp_path):
     prof = load_profile(str(tiny_profile))
     a = run(prof, seed=0, episodes=2, rrd_path=str(tmp_path / "a.rrd"))
@@ -250,6 +265,20 @@ def test_rrd_digest_tool_finds_identical_and_different_runs(tiny_profile, tmp_pa
     assert one.returncode == 0 and re.search(r"(?m)^joints/position\s+\d+ rows\s+[0-9a-f]{16}$", one.stdout)
     some = subprocess.run([*tool, tmp_path / "a.rrd", "--ignore", "joints/"], capture_output=True, text=True, timeout=120)
     assert some.returncode == 0 and "joints/" not in some.stdout and "tcp/position" in some.stdout
+    # comparing nothing said "0 of 0 scalar streams bit-identical" and exit 0
+    empty = subprocess.run([*tool, tmp_path / "a.rrd", tmp_path / "c.rrd", "--ignore", "/"], capture_output=True, text=True, timeout=120)
+    assert empty.returncode == 2 and "--ignore needs an entity prefix" in empty.stderr
+    import rerun as rr
+
+    for name in ("x", "y"):  # two recordings with no tick-timeline scalars (a training critic.rrd's shape)
+        rec = rr.RecordingStream("t", recording_id=name)
+        rec.set_sinks(rr.FileSink(str(tmp_path / f"{name}.rrd")))
+        rec.set_time("timesteps", sequence=1)
+        rec.log("critic/beta", rr.Scalars(1.0 if name == "x" else 2.0))
+        rec.flush()
+        rec.disconnect()
+    none = subprocess.run([*tool, tmp_path / "x.rrd", tmp_path / "y.rrd"], capture_output=True, text=True, timeout=120)
+    assert none.returncode == 1 and "nothing compared" in none.stdout, none.stdout + none.stderr
 
 
 def test_interrupted_run_leaves_a_readable_log(tiny_profile, tmp_path):

@@ -60,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if len(args.rrd) > 2:
         ap.error("give one .rrd to digest or two to compare")
+    if any(not p.strip("/") for p in args.ignore):
+        ap.error("--ignore needs an entity prefix such as backend/ (an empty one would leave out every stream)")
     if len(args.rrd) == 1:
         for name, (t, v) in streams(args.rrd[0]).items():
             if name.startswith(tuple(args.ignore)):
@@ -100,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
         gap = ", ".join(parts) or "sign-of-zero or NaN-payload differences only"
         print(f"{name:<34} {len(rows)} of {len(ta)} rows differ; first at tick {ta[i]}, {gap}")
     n = len(set(a) | set(b))
+    if n == 0:  # nothing compared is no evidence that two runs agree
+        print("no scalar stream on a 'tick' timeline in either file (a vias-runtime recording has 17): nothing compared")
+        return 1
     print(f"{n - differ} of {n} scalar streams bit-identical" + ("" if differ == 0 else f"; {differ} differ"))
     return 1 if differ else 0
 
