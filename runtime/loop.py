@@ -281,18 +281,20 @@ def run(
                     action = policies[task](obs)
                     sw.lap("policy")
                     res = cell.step(action)
+                    row = tick
                     if recorder:
-                        recorder.log_tick(tick, cell.t, obs, action, res, ti)
+                        recorder.log_tick(row, cell.t, obs, action, res, ti)
+                    tick += 1  # counted once its row is logged: a Ctrl-C in the camera render below keeps the count right
+                    if recorder:
                         recorder.log_faults(res.tick.faults, cell.t)
-                        if cam_every and tick % cam_every == 0:
+                        if cam_every and row % cam_every == 0:
                             path = _tcp_path(cell) if res.tick.traj is not None else None
-                            recorder.log_scene(tick, cell.t, res, path)
+                            recorder.log_scene(row, cell.t, res, path)
                             if can_render:
-                                recorder.log_image(tick, cell.t, cell.backend.render("workspace_cam", lg.camera_width, lg.camera_height))
+                                recorder.log_image(row, cell.t, cell.backend.render("workspace_cam", lg.camera_width, lg.camera_height))
                     sw.lap("logging")
                     n_faults_logged += len(res.tick.faults)
                     obs = res.obs
-                    tick += 1
                     if pacer:
                         pacer.wait()
                     if res.success:

@@ -304,6 +304,29 @@ def test_interrupted_run_leaves_a_readable_log(tiny_profile, tmp_path):
     assert s.sim_time == pytest.approx(17 * prof.rates.ctrl_dt)
 
 
+def test_a_ctrl_c_in_the_camera_render_keeps_the_tick_count_equal_to_the_rows(tiny_profile, tmp_path, monkeypatch):
+    """The row of a camera tick was logged before the render, the tick counted after it: a Ctrl-C
+    in the render (about 3/4 of a camera tick's time) left the summary one tick short of the log."""
+    from vias.runtime.backends.mujoco_twin import MujocoTwin
+
+    prof = load_profile(str(tiny_profile))
+    prof = dataclasses.replace(prof, logging=dataclasses.replace(prof.logging, flush_ticks=1000))
+    renders = {"n": 0}
+    real_render = MujocoTwin.render
+
+    def render(self, *a, **k):
+        renders["n"] += 1
+        if renders["n"] == 2:  # the second camera tick
+            raise KeyboardInterrupt
+        return real_render(self, *a, **k)
+
+    monkeypatch.setattr(MujocoTwin, "render", render)
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "c.rrd"))
+    assert s.interrupted == "Ctrl-C" and renders["n"] == 2
+    ticks, _ = read_scalars(tmp_path / "c.rrd", "joints/position")
+    assert s.ticks == len(ticks) > 1
+
+
 def test_mirror_mock_profile_runs_the_whole_pipeline(tiny_profile, tmp_path):
     prof = load_profile(str(tiny_profile))
     prof = dataclasses.replace(prof, backend=dataclasses.replace(prof.backend, type="mirror_mock"))
