@@ -101,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
                 progress=progress,
                 keep_previous_rrd=True,
             )
+    except KeyboardInterrupt as e:  # before the loop took over (loading policies, opening the cell): nothing was sent
+        return _stopped_while_starting(e)
     except (ProfileError, PolicyError, BackendError, FileNotFoundError) as e:
         _partial_summary(e)
         print(f"vias-runtime: error: {e}", file=sys.stderr)
@@ -110,6 +112,15 @@ def main(argv: list[str] | None = None) -> int:
         raise
     print(summary.format())
     return {None: 0, "Ctrl-C": 130, "SIGTERM": 143}[summary.interrupted]
+
+
+def _stopped_while_starting(e: BaseException) -> int:
+    from .loop import Terminated
+
+    sig = "SIGTERM" if isinstance(e, Terminated) else "Ctrl-C"
+    print(f"vias-runtime: stopped by {sig} while starting, before the run began (nothing was sent to the robot)",
+          file=sys.stderr)
+    return 143 if sig == "SIGTERM" else 130
 
 
 def _partial_summary(e: BaseException) -> None:

@@ -818,3 +818,20 @@ def test_rrd_digest_names_a_nan_against_a_number(tmp_path):
     assert "max |diff| 0" not in r.stdout
     r = subprocess.run([*tool, tmp_path / "c.rrd", tmp_path / "b.rrd"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "first at tick 1, 1 infinity against another value" in r.stdout, r.stdout
+
+
+def test_a_signal_while_starting_is_one_line_and_the_signal_exit_code(tiny_profile, monkeypatch, capsys):
+    """SIGTERM (or Ctrl-C) while the policies load or the cell is built, before the loop's own handler
+    takes over, was a traceback with exit 1; nothing has been sent to a robot at that point."""
+    from vias.runtime import cli as runtime_cli
+    from vias.runtime import loop
+    from vias.runtime.loop import Terminated
+
+    for exc, code, name in ((Terminated(), 143, "SIGTERM"), (KeyboardInterrupt(), 130, "Ctrl-C")):
+        def boom(profile, exc=exc):
+            raise exc
+
+        monkeypatch.setattr(loop, "load_policies", boom)
+        assert runtime_cli.main(["--profile", str(tiny_profile), "--episodes", "1", "--no-log"]) == code
+        err = capsys.readouterr().err
+        assert err.strip() == f"vias-runtime: stopped by {name} while starting, before the run began (nothing was sent to the robot)"
