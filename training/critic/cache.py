@@ -149,6 +149,10 @@ def _is_lock_error(exc: sqlite3.OperationalError) -> bool:
     return "locked" in str(exc) or "busy" in str(exc)
 
 
+# SQLite errors that say the file could not be reached, not that it is damaged
+_ACCESS_ERRORS = ("SQLITE_READONLY", "SQLITE_IOERR", "SQLITE_CANTOPEN", "SQLITE_PERM")
+
+
 class CriticCache:
     """One SQLite file (or ``None``: an in-memory cache for this process only)."""
 
@@ -178,7 +182,7 @@ class CriticCache:
                 raise
             if isinstance(exc, sqlite3.OperationalError) and _is_lock_error(exc):
                 raise CacheError(f"critic cache {where} stayed locked by another process for {LOCK_TIMEOUT_S:.0f} s ({exc})") from exc
-            if (getattr(exc, "sqlite_errorname", "") or "").startswith(("SQLITE_CANTOPEN", "SQLITE_READONLY", "SQLITE_IOERR", "SQLITE_PERM", "SQLITE_FULL")):
+            if (getattr(exc, "sqlite_errorname", "") or "").startswith((*_ACCESS_ERRORS, "SQLITE_FULL")):
                 raise CacheError(f"critic cache {where} could not be opened ({exc.sqlite_errorname}: {exc}); "
                                  "check the path, its permissions and the disk") from exc
             raise CacheError(
@@ -247,7 +251,13 @@ class CriticCache:
         if self._conn.in_transaction:
             self._conn.execute("ROLLBACK")
 
-    def _corrupt(self, exc: Exception | str) -> CacheError:
+    def _write_error(self, exc: sqlite3.DatabaseError) -> CacheError:
+        """The error to raise when a write transaction fails: another writer's lock, or as :meth:`_db_error`."""
+        if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
+            return CacheError(f"critic cache {self.where} stayed locked by another process: {exc}")
+        return self._db_error(exc)
+
+    def _db_error(self, exc: Exception | str) -> CacheError:
         """The error to raise for a database error: only a damaged file gets the advice to delete it."""
         name = getattr(exc, "sqlite_errorname", "") or ""
         if isinstance(exc, sqlite3.ProgrammingError) and "closed" in str(exc).lower():
@@ -255,7 +265,7 @@ class CriticCache:
         if name.startswith("SQLITE_FULL") or "disk is full" in str(exc):
             return CacheError(f"critic cache {self.where}: the disk is full ({exc}); nothing of this write was "
                               "stored, the cache itself is intact: free some space and run again")
-        if name.startswith(("SQLITE_READONLY", "SQLITE_IOERR", "SQLITE_CANTOPEN", "SQLITE_PERM")):
+        if name.startswith(_ACCESS_ERRORS):
             return CacheError(f"critic cache {self.where} could not be read or written ({name}: {exc}); "
                               "check the file's permissions and the disk")
         return CacheError(
@@ -269,9 +279,9 @@ class CriticCache:
             try:
                 got = self._conn.execute("SELECT system FROM prompt_systems WHERE system_sha256=?", (sha,)).fetchone()
             except sqlite3.DatabaseError as exc:
-                raise self._corrupt(exc) from exc
+                raise self._db_error(exc) from exc
             if got is None:
-                raise self._corrupt(f"a row refers to the missing prompt system part {sha}")
+                raise self._db_error(f"a row refers to the missing prompt system part {sha}")
             text = self._systems[sha] = got[0]
         return text
 
@@ -315,7 +325,7 @@ class CriticCache:
                         (backend, model, template_version, *chunk),
                     ).fetchall()
                 except sqlite3.DatabaseError as exc:
-                    raise self._corrupt(exc) from exc
+                    raise self._db_error(exc) from exc
                 for r in rows:
                     row = self._read(r)
                     # The hash is the key; the stored prompt guards against a (theoretical) collision.
@@ -363,9 +373,7 @@ class CriticCache:
                         if not self._insert("INSERT OR IGNORE", row):
                             kept.append(row.prompt)
             except sqlite3.DatabaseError as exc:
-                if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
-                    raise CacheError(f"critic cache {self.where} stayed locked by another process: {exc}") from exc
-                raise self._corrupt(exc) from exc
+                raise self._write_error(exc) from exc
         return kept
 
     def has_model(self, backend: str, model: str) -> bool:
@@ -375,14 +383,14 @@ class CriticCache:
                 return self._conn.execute("SELECT 1 FROM answers WHERE backend=? AND model=? LIMIT 1",
                                           (backend, model)).fetchone() is not None
             except sqlite3.DatabaseError as exc:
-                raise self._corrupt(exc) from exc
+                raise self._db_error(exc) from exc
 
     def count(self) -> int:
         with self._lock:
             try:
                 return int(self._conn.execute("SELECT COUNT(*) FROM answers").fetchone()[0])
             except sqlite3.DatabaseError as exc:
-                raise self._corrupt(exc) from exc
+                raise self._db_error(exc) from exc
 
     def iter_rows(self) -> Iterator[CacheRow]:
         """Every row, each verified against its checksum."""
@@ -390,7 +398,7 @@ class CriticCache:
             try:
                 rows = self._conn.execute(f"{_SELECT} ORDER BY backend, model, template_version, prompt_sha256").fetchall()
             except sqlite3.DatabaseError as exc:
-                raise self._corrupt(exc) from exc
+                raise self._db_error(exc) from exc
         for r in rows:
             with self._lock:
                 row = self._read(r)
@@ -402,17 +410,17 @@ class CriticCache:
             try:
                 problems = [r[0] for r in self._conn.execute("PRAGMA integrity_check").fetchall()]
             except sqlite3.DatabaseError as exc:
-                raise self._corrupt(exc) from exc
+                raise self._db_error(exc) from exc
         if problems != ["ok"]:
-            raise self._corrupt(f"PRAGMA integrity_check: {'; '.join(problems[:5])}")
+            raise self._db_error(f"PRAGMA integrity_check: {'; '.join(problems[:5])}")
         with self._lock:
             try:
                 systems = self._conn.execute("SELECT system_sha256, system FROM prompt_systems").fetchall()
             except sqlite3.DatabaseError as exc:
-                raise self._corrupt(exc) from exc
+                raise self._db_error(exc) from exc
         for sha, text in systems:  # an unused damaged part would fail no row: check each against its key
             if prompt_sha256(text) != sha:
-                raise self._corrupt(f"the prompt system part stored as {sha} fails its checksum")
+                raise self._db_error(f"the prompt system part stored as {sha} fails its checksum")
         n = 0
         for row in self.iter_rows():
             check_row(row, f"critic cache {self.where}")
@@ -456,9 +464,7 @@ class CriticCache:
                     for row in rows:
                         self._insert("INSERT OR IGNORE", row)
             except sqlite3.DatabaseError as exc:  # a full disk, a lock, a read-only file: one line, not a traceback
-                if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
-                    raise CacheError(f"critic cache {self.where} stayed locked by another process: {exc}") from exc
-                raise self._corrupt(exc) from exc
+                raise self._write_error(exc) from exc
         added = self.count() - before
         return added, len(rows) - added
 

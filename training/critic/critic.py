@@ -74,6 +74,10 @@ class Answerer(Protocol):
         """The cache's model column for this answer (``cache_model``, or how the answer was sampled)."""
         ...
 
+    def adopt_cached_sampling(self, cache: CriticCache) -> None:
+        """Adjust to what ``cache`` says about the backend (before any lookup); a no-op if nothing to learn."""
+        ...
+
     def answer(self, items: Sequence[CriticItem], system: str, user: str, prompts: Sequence[str]) -> BatchAnswer: ...
 
 
@@ -112,6 +116,9 @@ class SimulatedAnswerer:
 
     def row_model(self, ans: BatchAnswer) -> str:
         return self.cache_model
+
+    def adopt_cached_sampling(self, cache: CriticCache) -> None:
+        pass  # a simulated answer has no sampling to adjust
 
     def answer(self, items, system, user, prompts) -> BatchAnswer:
         lines = [f"{i + 1}: {self.item_answer(item, p)}" for i, (item, p) in enumerate(zip(items, prompts))]
@@ -263,8 +270,7 @@ class PromptCritic(_Accounted):
         self.prompts.system  # noqa: B018 - render once now: a bad domain or template fails at start-up
         self.answerer = answerer
         self.cache = cache
-        if hasattr(answerer, "adopt_cached_sampling"):
-            answerer.adopt_cached_sampling(cache)
+        answerer.adopt_cached_sampling(cache)
         self._stats = stats
         self.batch_size = int(batch_size)
         self.max_concurrency = int(max_concurrency)
@@ -384,8 +390,8 @@ def _as_hit(p: Provenance) -> Provenance:
 
 
 class _ChooserBase(_Accounted):
-    def __init__(self, domain: CriticDomain, *, backend_name: str, model: str, cache: CriticCache,
-                 stats: CriticStats, cache_backend: str, cache_model: str):
+    def __init__(self, domain: CriticDomain, keys: Answerer, *, backend_name: str, model: str, cache: CriticCache,
+                 stats: CriticStats):
         self.domain = domain
         self.backend_name = backend_name
         self.model = model
@@ -393,14 +399,12 @@ class _ChooserBase(_Accounted):
         self.prompts.system  # noqa: B018 - fail at start-up on a bad domain or template
         self.cache = cache
         self._stats = stats
-        self._key_parts = (cache_backend, cache_model, CHOICE_TEMPLATE_VERSION)
+        self._keys = keys  # the answerer whose cache key columns (backend, model) the choices are stored under
+        keys.adopt_cached_sampling(cache)
 
     def _cache_key(self) -> tuple[str, str, str]:
         """(backend, model, template version) to look an answer up under."""
-        return self._key_parts
-
-    def _row_model(self, ans: BatchAnswer) -> str:
-        return self._key_parts[1]
+        return self._keys.cache_backend, self._keys.cache_model, CHOICE_TEMPLATE_VERSION
 
     def _ask(self, observation: Any, candidates: Sequence[Any], prompt: str) -> BatchAnswer:
         raise NotImplementedError
@@ -427,7 +431,7 @@ class _ChooserBase(_Accounted):
             else:
                 pc = parse_choice(ans.text, len(candidates))
                 index, ok, reason = (pc.index, True, "") if pc.index is not None else (FALLBACK_INDEX, False, pc.reason)
-                model = self._row_model(ans)
+                model = self._keys.row_model(ans)
                 if self.cache.put_many([CacheRow.make(backend, model, version, key, ans.text,
                                                       float(index) if ok else None, reason, ans.tokens_in, ans.tokens_out)]):
                     # stored first by another process asking at the same time: its answer is the one kept
@@ -442,15 +446,8 @@ class _ChooserBase(_Accounted):
 
 class LLMActionChooser(_ChooserBase):
     def __init__(self, domain: CriticDomain, answerer: LLMAnswerer, **kw: Any):
-        super().__init__(domain, cache_backend=answerer.cache_backend, cache_model=answerer.cache_model, **kw)
+        super().__init__(domain, answerer, **kw)
         self.answerer = answerer
-        answerer.adopt_cached_sampling(self.cache)
-
-    def _cache_key(self) -> tuple[str, str, str]:
-        return self.answerer.cache_backend, self.answerer.cache_model, CHOICE_TEMPLATE_VERSION
-
-    def _row_model(self, ans: BatchAnswer) -> str:
-        return self.answerer.row_model(ans)
 
     def _ask(self, observation, candidates, prompt) -> BatchAnswer:
         return self.answerer.ask(self.prompts.system, self.prompts.user(observation, candidates),
@@ -462,7 +459,7 @@ class SimulatedActionChooser(_ChooserBase):
 
     def __init__(self, domain: CriticDomain, noise: NoiseModel, seed: int, label: str, **kw: Any):
         self.q_answerer = SimulatedAnswerer(domain, CriticMode.Q, noise, seed, label)
-        super().__init__(domain, cache_backend="simulated", cache_model=self.q_answerer.cache_model, **kw)
+        super().__init__(domain, self.q_answerer, **kw)
         self.q_prompts = PromptBuilder(domain, CriticMode.Q)
         self.noise, self.seed, self.label = noise, int(seed), label
 
