@@ -186,16 +186,16 @@ def test_shape_gae_recomputes_advantages_from_the_shaped_value(tmp_path):
     np.testing.assert_allclose(seen["ret"], adv + v, rtol=1e-5, atol=1e-5)
 
 
-def _first_rollout_targets(tmp_path, **overrides):
-    """One short VIAS training; the first rollout's value targets just before and just after
-    AdaptiveShaping's rollout end, the (buffer pos, critic result) pairs it shaped with, and the
-    progress value it read beta from."""
+def _probed_training(tmp_path, settings: dict):
+    """A short VIAS training with ``settings``; for each rollout end, the value targets just before
+    and just after AdaptiveShaping, the (buffer pos, critic result) pairs it shaped with, the
+    progress value it read beta from, and the return range and calibration it left behind."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     from vias.training import vias_ppo
     from vias.training.ppo_ned import train as ppo_train
 
-    seen = {}
+    rolls = []
 
     class Probe(BaseCallback):
         def __init__(self, key):
@@ -206,18 +206,28 @@ def _first_rollout_targets(tmp_path, **overrides):
             return True
 
         def _on_rollout_end(self):
-            if self.key not in seen:
-                seen[self.key] = self.model.rollout_buffer.returns.copy()
-                if self.key == "after":
-                    seen["pending"] = [(pos, res) for pos, res, _, _ in cb.pending]
-                    seen["progress"] = self.model._current_progress_remaining
+            if self.key == "before":
+                rolls.append({"before": self.model.rollout_buffer.returns.copy()})
+                return
+            rolls[-1].update(after=self.model.rollout_buffer.returns.copy(), pending=[(pos, res) for pos, res, _, _ in cb.pending],
+                             progress=self.model._current_progress_remaining, lo=cb.lo, hi=cb.hi,
+                             means=None if cb.calibration is None else cb.calibration.means.copy())
 
-    args = Args(**(dict(task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
-                        progress=False, export=False, run_dir=str(tmp_path / "t"), rerun=False) | overrides))
+    args = Args(**settings)
     critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
     cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
     ppo_train(args, algo_name="vias_ppo", callbacks=[Probe("before"), cb, Probe("after")])
-    return args, cb, seen
+    assert rolls and all("after" in r for r in rolls)
+    return args, cb, rolls
+
+
+def _first_rollout_targets(tmp_path, **overrides):
+    """One short VIAS training of one rollout: its value targets before and after shaping, the
+    (buffer pos, critic result) pairs it shaped with, and the progress value it read beta from."""
+    args, cb, rolls = _probed_training(tmp_path, dict(
+        task="grab", total_timesteps=256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
+        progress=False, export=False, run_dir=str(tmp_path / "t"), rerun=False) | overrides)
+    return args, cb, rolls[0]
 
 
 def test_shaping_sets_the_value_targets_of_the_queried_steps_and_no_others(tmp_path):
@@ -468,39 +478,12 @@ def test_the_feedback_shaping_a_buffer_row_is_about_the_state_stored_in_that_row
 
 
 def _every_rollout(tmp_path, **overrides):
-    """A short VIAS training of several rollouts; for each rollout end, the value targets just before
-    and just after AdaptiveShaping, the (buffer pos, critic result) pairs it shaped with, the
-    progress value it read beta from, and the return range and calibration it left behind."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    from vias.training import vias_ppo
-    from vias.training.ppo_ned import train as ppo_train
-
-    rolls = []
-
-    class Probe(BaseCallback):
-        def __init__(self, key):
-            super().__init__()
-            self.key = key
-
-        def _on_step(self):
-            return True
-
-        def _on_rollout_end(self):
-            if self.key == "before":
-                rolls.append({"before": self.model.rollout_buffer.returns.copy()})
-                return
-            rolls[-1].update(after=self.model.rollout_buffer.returns.copy(), pending=[(pos, res) for pos, res, _, _ in cb.pending],
-                             progress=self.model._current_progress_remaining, lo=cb.lo, hi=cb.hi,
-                             means=None if cb.calibration is None else cb.calibration.means.copy())
-
-    args = Args(**(dict(task="grab", total_timesteps=3 * 128, n_envs=2, n_steps=64, batch_size=64, n_epochs=1, max_ticks=20, eval_every=0,
-                        progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-noisy", every_m=2, beta0=2.0,
-                        beta_decay_fraction=1.0, rerun=False) | overrides))
-    critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
-    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
-    ppo_train(args, algo_name="vias_ppo", callbacks=[Probe("before"), cb, Probe("after")])
-    assert len(rolls) == 3 and all("after" in r for r in rolls)
+    """A short VIAS training of three rollouts, with what :func:`_probed_training` records of each."""
+    args, cb, rolls = _probed_training(tmp_path, dict(
+        task="grab", total_timesteps=3 * 128, n_envs=2, n_steps=64, batch_size=64, n_epochs=1, max_ticks=20, eval_every=0,
+        progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-noisy", every_m=2, beta0=2.0,
+        beta_decay_fraction=1.0, rerun=False) | overrides)
+    assert len(rolls) == 3
     return args, cb, rolls
 
 
