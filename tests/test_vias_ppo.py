@@ -575,7 +575,7 @@ def test_critic_history_is_written_after_every_rollout_so_an_interrupted_run_kee
                 progress=False, export=False, run_dir=str(tmp_path / "t"), critic="sim-noisy", rerun=False)
     critic = make_critic(args.critic, NedDomain("grab"), CriticMode.V, seed=0, cache_path=tmp_path / "c.sqlite")
     history = tmp_path / "critic_history.json"
-    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path, history_path=history)
+    cb = vias_ppo.AdaptiveShaping(args, critic, tmp_path)
     with pytest.raises(KeyboardInterrupt):
         ppo_train(args, algo_name="vias_ppo", callbacks=[cb, StopInThirdRollout()])
     rows = json.loads(history.read_text())

@@ -7,6 +7,7 @@ import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NoReturn
 
 
 @contextmanager
@@ -39,7 +40,7 @@ def write_json_atomic(path: Path, obj, indent: int = 2) -> None:
     write_text_atomic(path, json.dumps(obj, indent=indent, default=float))
 
 
-def usage_error(prog: str, problem: str) -> None:
+def usage_error(prog: str, problem: str) -> NoReturn:
     """A setting no run can use: one line, exit status 2, as argparse (and vias-runtime,
     vias-household, vias-critic) report a usage error."""
     import sys  # noqa: PLC0415

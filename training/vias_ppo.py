@@ -176,10 +176,10 @@ def shaped_target(x: np.ndarray, f_hat: np.ndarray, beta: float) -> np.ndarray:
 class AdaptiveShaping(BaseCallback):
     """AS on V: query f every M steps, shape the value targets at rollout end."""
 
-    def __init__(self, args: Args, critic, run_dir: Path, history_path: Path | None = None) -> None:
+    def __init__(self, args: Args, critic, run_dir: Path) -> None:
         super().__init__()
         self.args, self.critic = args, critic
-        self.history_path = history_path  # critic_history.json, rewritten (atomically) after every rollout
+        self.history_path = run_dir / "critic_history.json"  # rewritten (atomically) after every rollout
         self.beta = linear_beta(args)
         self.lo = self.hi = None
         self.calibration = FCalibration() if args.f_map == "calibrated" else None
@@ -266,8 +266,7 @@ class AdaptiveShaping(BaseCallback):
                     self.rr.log(f"critic/{k}", rr.Scalars(float(val)))
 
     def write_history(self) -> None:
-        if self.history_path is not None:
-            write_json_atomic(self.history_path, self.history, indent=1)
+        write_json_atomic(self.history_path, self.history, indent=1)
 
     def _f_hat(self, f: np.ndarray) -> np.ndarray:
         if self.calibration is not None:
@@ -346,7 +345,7 @@ def train_vias(args: Args) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     args.run_dir = str(run_dir)
     critic = make_critic(args.critic, NedDomain(args.task, args.critic_gamma), CriticMode.V, seed=args.critic_seed, cache_path=args.cache or run_dir / "critic.sqlite")
-    shaping = AdaptiveShaping(args, critic, run_dir, history_path=run_dir / "critic_history.json")
+    shaping = AdaptiveShaping(args, critic, run_dir)
     callbacks = [shaping]
     vi = None
     if args.vi_samples > 0:
