@@ -627,22 +627,15 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
             chooser = make_action_chooser(spec, domain, seed=0,
                                           cache_path=str(Path(grid.out) / "critic_cache.sqlite"))
             stats = {"success": [], "steps": [], "oscillation": 0, "unparsed": 0, "decisions": 0}
-            for i in range(episodes):
-                obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
-                history = []
-                for t in range(1, env.world.step_limit + 1):
-                    cands = [int(a) for a in np.flatnonzero(obs["action_mask"])]
-                    k, prov = chooser.choose(env.last_snapshot, cands)
-                    a = cands[k] if 0 <= k < len(cands) else cands[0]
-                    stats["decisions"] += 1
-                    stats["unparsed"] += not prov.parsed  # the answer fell back to index 0, the first valid action
-                    history.append(a)
-                    obs, _, term, trunc, _ = env.step(a)
-                    if term or trunc:
-                        break
-                stats["success"].append(bool(term))
-                stats["steps"].append(t)
-                stats["oscillation"] += (not term) and _loops(history)
+
+            def choose(obs, chooser=chooser, stats=stats) -> int:
+                cands = [int(a) for a in np.flatnonzero(obs["action_mask"])]
+                k, prov = chooser.choose(env.last_snapshot, cands)
+                stats["decisions"] += 1
+                stats["unparsed"] += not prov.parsed  # the answer fell back to index 0, the first valid action
+                return cands[k] if 0 <= k < len(cands) else cands[0]
+
+            _run_episodes(env, episodes, choose, stats)
             rows.append(_policy_row(task, f"LLM-as-policy ({spec})", stats))
         # VIAS-trained policies, one per available seed
         vstats = {"success": [], "steps": [], "oscillation": 0}
@@ -652,17 +645,7 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
             q = make_tdqn(env.world, env.tokenizer, hidden)
             q.load_state_dict(torch.load(path, weights_only=True))
             q.eval()
-            for i in range(episodes):
-                obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
-                history = []
-                for t in range(1, env.world.step_limit + 1):
-                    history.append(greedy_action(q, obs["tokens"], obs["action_mask"]))
-                    obs, _, term, trunc, _ = env.step(history[-1])
-                    if term or trunc:
-                        break
-                vstats["success"].append(bool(term))
-                vstats["steps"].append(t)
-                vstats["oscillation"] += (not term) and _loops(history)
+            _run_episodes(env, episodes, lambda obs, q=q: greedy_action(q, obs["tokens"], obs["action_mask"]), vstats)
         if n_models:
             rows.append(_policy_row(task, f"VIAS-trained TDQN ({n_models} seeds)", vstats))
     out = grid.folder("llm_policy")
@@ -698,6 +681,22 @@ def _loops(history: list[int]) -> bool:
     """The episode ended in behavioural oscillation: its last 6 actions alternate A-B-A-B-A-B."""
     h = history[-6:]
     return len(h) == 6 and len(set(h[0::2])) == 1 and len(set(h[1::2])) == 1 and h[0] != h[1]
+
+
+def _run_episodes(env, episodes: int, act: Callable[[dict], int], stats: dict) -> None:
+    """``episodes`` seeded episodes (the same ones for every policy) of ``act(obs) -> action``, added
+    to ``stats``: success, steps (the step limit for a failure) and failures ending in a loop."""
+    for i in range(episodes):
+        obs, _ = env.reset(options={"episode_seed": POLICY_SEED_BASE + i})
+        history = []
+        for t in range(1, env.world.step_limit + 1):
+            history.append(act(obs))
+            obs, _, term, trunc, _ = env.step(history[-1])
+            if term or trunc:
+                break
+        stats["success"].append(bool(term))
+        stats["steps"].append(t)
+        stats["oscillation"] += (not term) and _loops(history)
 
 
 def _policy_row(task: str, policy: str, st: dict) -> dict:
