@@ -87,8 +87,7 @@ class RunSummary:
             s, n = self.success_rate(task)
             if n < episodes_run:  # a skill starts from the one before it: after a failure it is not run
                 stopped = episodes_run - n
-                lines.append(f"  success {task:<7} {s}/{n}" + (" " if n else "  ")
-                             + f"(not run in {stopped} episode(s): the skill before it failed)")
+                lines.append(f"  success {task:<7} {s}/{n} (not run in {stopped} episode(s): the skill before it failed)")
             elif n:
                 lines.append(f"  success {task:<7} {s}/{n}")
         lines.append(f"  ticks           {self.ticks}  ({self.sim_time:.2f} s of loop time)")
