@@ -272,7 +272,11 @@ OBS_NAMES = [f"{name}[{i}]" for name, n in OBS_LAYOUT for i in range(n)]
 
 
 def read_scalars(path: str | Path, entity: str, timeline: str = "tick") -> tuple[np.ndarray, np.ndarray]:
-    """(times, values[n, k]) of a scalar entity read back from an ``.rrd`` on a sequence timeline (tests, tools)."""
+    """(times, values[n, k]) of a scalar entity read back from an ``.rrd`` (tests, tools). On the
+    ``tick`` sequence timeline the times are the tick numbers; on ``sim_time`` (a duration timeline)
+    they are seconds. Their nanoseconds are read as integers: pyarrow's ``to_pylist`` refuses to
+    turn a nanosecond duration into a ``timedelta`` (microseconds) without pandas."""
+    import pyarrow as pa
     from rerun.chunk import RrdReader
 
     ticks, vals = [], []
@@ -285,7 +289,12 @@ def read_scalars(path: str | Path, entity: str, timeline: str = "tick") -> tuple
         if timeline not in names:
             continue
         key = next(k for k in names if k.startswith("Scalars"))
-        ticks += rb.column(timeline).to_pylist()
+        col = rb.column(timeline)
+        if pa.types.is_duration(col.type) or pa.types.is_timestamp(col.type):
+            unit = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}[col.type.unit]
+            ticks += [None if v is None else v * unit for v in col.cast(pa.int64()).to_pylist()]
+        else:
+            ticks += col.to_pylist()
         vals += rb.column(key).to_pylist()
     order = np.argsort(ticks, kind="stable")
     return np.asarray(ticks)[order], np.asarray(vals, dtype=np.float64)[order]

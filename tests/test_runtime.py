@@ -88,6 +88,12 @@ def test_log_contains_everything(tiny_profile, tmp_path):
         assert e in entities, e
     _, obs = read_scalars(tmp_path / "r.rrd", "policy/observation")
     assert obs.shape == (s.ticks, 23)
+    # the same rows on the sim_time timeline, in seconds: row k holds the state after tick k
+    ticks, q = read_scalars(tmp_path / "r.rrd", "joints/position")
+    t, q_sim = read_scalars(tmp_path / "r.rrd", "joints/position", timeline="sim_time")
+    np.testing.assert_array_equal(q_sim, q)
+    np.testing.assert_allclose(t, (ticks + 1) * prof.rates.ctrl_dt, rtol=0, atol=1e-9)
+    assert t[-1] == pytest.approx(s.sim_time, abs=1e-9)
 
 
 class EveryKth:
