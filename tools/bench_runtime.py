@@ -53,16 +53,20 @@ def bench_loop(profile, episodes: int, seed: int) -> dict:
         _, it = read_scalars(Path(tmp) / "bench.rrd", "ik/iterations")
         ik_iters = it[it > 0].ravel()
     stages = {}
+    # the laps are those of policy ticks only (hand-over holds and homing are not timed), so the
+    # means divide by the policy ticks; s.ticks counts the untimed ticks too (about 7 % more on
+    # ned_sim), which made every mean that much low
+    policy_ticks = len(sw.tick_starts)
     for name in ("physics", "ik", "ruckig", "policy", "safety", "task", "logging"):
         xs = np.asarray(sw.samples.get(name, []))
         # several laps of one name may fall in one tick (safety); sum per tick
-        per_tick = xs.sum() / max(1, s.ticks)
+        per_tick = xs.sum() / max(1, policy_ticks)
         stages[name] = (median_us(xs), per_tick * 1e6, len(xs))
     # whole policy ticks, start to start (the few gaps that span an episode reset or a hand-over hold
     # are outliers the median ignores)
     tick_med = median_us(np.diff(sw.tick_starts))
     return {"summary": s, "stages": stages, "tick_us": s.wall_time / max(1, s.ticks) * 1e6, "tick_median_us": tick_med,
-            "ik_iters": ik_iters}
+            "ik_iters": ik_iters, "policy_ticks": policy_ticks}
 
 
 def bench_bare_physics(profile, ticks: int = 2000) -> float:
@@ -344,13 +348,13 @@ def main() -> None:
     print(f"# bench_runtime: profile {profile.name}, {1 / ctrl_dt:.0f} Hz control over {1 / profile.rates.sim_dt:.0f} Hz physics")
     res = bench_loop(profile, args.episodes, args.seed)
     s = res["summary"]
-    print(f"\n## control loop ({s.ticks} ticks, Rerun logging on, camera off)")
-    print(f"{'stage':<10} {'median/call [us]':>17} {'mean/tick [us]':>15}")
+    print(f"\n## control loop ({s.ticks} ticks, {res['policy_ticks']} of them policy ticks; Rerun logging on, camera off)")
+    print(f"{'stage':<10} {'median/call [us]':>17} {'mean/policy tick [us]':>22}")
     total = 0.0
     for name, (med, per_tick, calls) in res["stages"].items():
         total += per_tick
-        print(f"{name:<10} {med:>17.1f} {per_tick:>15.1f}")
-    print(f"{'sum':<10} {'':>17} {total:>15.1f}")
+        print(f"{name:<10} {med:>17.1f} {per_tick:>22.1f}")
+    print(f"{'sum':<10} {'':>17} {total:>22.1f}")
     it = res["ik_iters"]
     print(f"IK in the loop: median {np.median(it):.0f} iterations, 95th percentile {np.percentile(it, 95):.0f}, {len(it)} solves")
     tick_us = res["tick_us"]
