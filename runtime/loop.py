@@ -241,6 +241,15 @@ def run(
                      f"{' paced to real time' if pace else ''}; Ctrl-C stops and keeps the log")
         pacer = Pacer(profile.rates.ctrl_dt) if pace else None
 
+        def log_camera(row: int, res) -> None:
+            """The scene and the camera image, at the camera rate, on every kind of tick: a hand-over
+            hold or homing is part of the run too (skipped until 18 Dec, which left gaps of up to 2 s)."""
+            if cam_every and row % cam_every == 0:
+                path = _tcp_path(cell) if res.tick.traj is not None else None
+                recorder.log_scene(row, cell.t, res, path)
+                if can_render:
+                    recorder.log_image(row, cell.t, cell.backend.render("workspace_cam", lg.camera_width, lg.camera_height))
+
         def policy_free_ticks(results, action: np.ndarray) -> None:
             """Ticks the policy does not drive (hand-over holds, homing): logged with ``action``, paced.
             Their observation column is the one after the tick (no policy acted on one before it),
@@ -248,10 +257,13 @@ def run(
             nonlocal tick
             with sw.paused():  # the benchmark's stage figures are those of policy ticks
                 for res in results:
+                    row = tick
                     if recorder:
-                        recorder.log_tick(tick, cell.t, res.obs, action, res, -1)
-                        recorder.log_faults(res.tick.faults, cell.t)
+                        recorder.log_tick(row, cell.t, res.obs, action, res, -1)
                     tick += 1
+                    if recorder:
+                        recorder.log_faults(res.tick.faults, cell.t)
+                        log_camera(row, res)
                     if pacer:
                         pacer.wait()
 
@@ -286,11 +298,7 @@ def run(
                     tick += 1  # counted once its row is logged: a Ctrl-C in the camera render below keeps the count right
                     if recorder:
                         recorder.log_faults(res.tick.faults, cell.t)
-                        if cam_every and row % cam_every == 0:
-                            path = _tcp_path(cell) if res.tick.traj is not None else None
-                            recorder.log_scene(row, cell.t, res, path)
-                            if can_render:
-                                recorder.log_image(row, cell.t, cell.backend.render("workspace_cam", lg.camera_width, lg.camera_height))
+                        log_camera(row, res)
                     sw.lap("logging")
                     n_faults_logged += len(res.tick.faults)
                     obs = res.obs

@@ -96,6 +96,30 @@ def test_log_contains_everything(tiny_profile, tmp_path):
     assert t[-1] == pytest.approx(s.sim_time, abs=1e-9)
 
 
+def _image_ticks(path) -> list[int]:
+    from rerun.chunk import RrdReader
+
+    ticks = []
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.entity_path == "/camera/workspace_cam":
+            ticks += chunk.to_record_batch().column("tick").to_pylist()
+    return sorted(ticks)
+
+
+def test_camera_images_keep_their_rate_through_the_hand_over_hold(tmp_path):
+    """Images went out on policy ticks only: a hand-over hold or homing left a gap in the camera
+    stream. The shipped pair, so that Grab succeeds and the hold before Put happens."""
+    prof = load_profile("ned_sim")
+    prof = dataclasses.replace(prof, logging=dataclasses.replace(prof.logging, camera_hz=12.5))  # every 2nd tick
+    s = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "cam.rrd"))
+    assert [o.task for o in s.outcomes] == ["grab", "put"] and s.outcomes[0].success
+    rows, task = read_scalars(tmp_path / "cam.rrd", "task/index")
+    held = rows[task[:, 0] == -1]
+    assert len(held) == prof.task.settle_ticks
+    assert _image_ticks(tmp_path / "cam.rrd") == [int(r) for r in rows if r % 2 == 0]
+    assert any(r % 2 == 0 for r in held)
+
+
 class EveryKth:
     """A Grab policy whose every k-th answer is replaced by ``bad(answer)``; counts its calls."""
 
