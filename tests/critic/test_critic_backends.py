@@ -577,3 +577,37 @@ def test_a_gemini_answer_that_ended_without_text_for_another_reason_is_a_failed_
     prov = critic.evaluate(domain.items(CriticMode.V)[:1]).provenance[0]
     assert not prov.parsed and prov.raw_answer is None and finish in prov.reason
     assert critic.cache.count() == 0 and critic.stats()["failed_requests"] == 1
+
+
+@pytest.mark.parametrize("provider", PROVIDERS)
+def test_ctrl_c_sends_no_retry_and_ends_a_backoff_wait(provider, server, domain, monkeypatch):
+    """The interpreter joins the critic's pool threads at exit. A Ctrl-C used to end ``evaluate`` at
+    once, but a batch that had met a 503 kept its 30 s backoff and sent its retry, and only then
+    could the process exit. Now the interrupt reaches the threads too: no retry is sent, and the
+    thread waiting out its backoff ends."""
+    import threading
+
+    server.script = [Reply(), Reply(status=503)]  # two batches at once: one answered, one busy
+    critic = critic_for(provider, server, domain, batch_size=1, max_concurrency=2, max_retries=4,
+                        backoff_base_s=30.0, backoff_max_s=30.0)
+    before = set(threading.enumerate())
+    real_collect, calls = critic._collect, []
+
+    def collect_then_ctrl_c(result, fresh):
+        calls.append(1)
+        real_collect(result, fresh)
+        if len(calls) == 1:
+            while server.hits < 2:  # the other batch has been sent: it is in flight or backing off
+                time.sleep(0.01)
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(critic, "_collect", collect_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        critic.evaluate(domain.items(CriticMode.V)[:2])
+    workers = [t for t in set(threading.enumerate()) - before if t.name.startswith("ThreadPoolExecutor")]
+    assert workers, "the batches ran on the pool"
+    for t in workers:
+        t.join(timeout=10.0)  # a 503 answers at once; the backoff before the retry is 15-30 s
+    assert not any(t.is_alive() for t in workers)
+    assert server.hits == 2  # the 503 was not retried
+    assert critic.cache.count() == 1  # the answered batch is kept

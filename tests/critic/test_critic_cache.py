@@ -87,7 +87,7 @@ def test_interrupted_evaluate_keeps_only_complete_batches(domain, tmp_path):
     real = critic.answerer.answer
     calls = []
 
-    def flaky(items, system, user, prompts) -> BatchAnswer:
+    def flaky(items, system, user, prompts, stop=None) -> BatchAnswer:
         calls.append(len(items))
         if len(calls) == 2:
             raise KeyboardInterrupt
@@ -113,7 +113,7 @@ def test_a_failing_concurrent_batch_cancels_the_queue_and_keeps_finished_answers
     critic.answerer.concurrent = True  # as an LLM answerer is: batches run on the thread pool
     lock, calls = threading.Lock(), []
 
-    def answer(items, system, user, prompts) -> BatchAnswer:
+    def answer(items, system, user, prompts, stop=None) -> BatchAnswer:
         with lock:
             calls.append(len(items))
             n = len(calls)

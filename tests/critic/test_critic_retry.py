@@ -13,7 +13,7 @@ from vias.training.critic.backends import (
     classify_status,
     parse_retry_after,
 )
-from vias.training.critic.retry import RetriesExhausted, RetryPolicy, call_with_retries
+from vias.training.critic.retry import RetriesExhausted, RetriesStopped, RetryPolicy, call_with_retries
 
 
 def test_delays_grow_exponentially_with_jitter_and_a_cap():
@@ -77,3 +77,28 @@ def test_retry_after_header_forms():
     assert parse_retry_after({"retry-after": "Wed, 21 Oct 2015 07:28:00 GMT"}) == 0.0  # in the past
     assert parse_retry_after({"retry-after": "soon"}) is None
     assert parse_retry_after({}) is None and parse_retry_after(None) is None
+
+
+def test_a_stop_sends_nothing_more_and_ends_the_backoff_wait():
+    import threading
+    import time
+
+    stop, calls = threading.Event(), []
+    stop.set()
+    with pytest.raises(RetriesStopped) as err:
+        call_with_retries(lambda: calls.append(1), RetryPolicy(), random.Random(0), stop=stop)
+    assert calls == [] and err.value.attempts == 0  # set before the first attempt: nothing is sent
+
+    stop = threading.Event()
+
+    def busy():
+        calls.append(1)
+        threading.Timer(0.2, stop.set).start()  # the interrupt comes during the backoff
+        raise TransientError("busy")
+
+    t0 = time.monotonic()
+    with pytest.raises(RetriesStopped) as err:
+        call_with_retries(busy, RetryPolicy(max_retries=3, backoff_base_s=60.0, backoff_max_s=60.0), random.Random(0), stop=stop)
+    assert calls == [1] and err.value.attempts == 1
+    assert time.monotonic() - t0 < 20.0  # the 30-60 s backoff was cut short, and no retry was sent
+    assert isinstance(err.value, RetriesExhausted)  # callers that handle a spent request handle this too

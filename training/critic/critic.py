@@ -36,7 +36,7 @@ from vias.training.critic.cache import CHOICE_SUFFIX, CacheRow, CriticCache
 from vias.training.critic.noise import NoiseModel, draw, format_answer, item_rng, noisy_value
 from vias.training.critic.parsing import ParsedValue, complete_batch, complete_choice, parse_batch, parse_choice
 from vias.training.critic.prompts import ChoicePromptBuilder, PromptBuilder
-from vias.training.critic.retry import RetriesExhausted, RetryPolicy, call_with_retries
+from vias.training.critic.retry import RetriesExhausted, RetriesStopped, RetryPolicy, call_with_retries
 from vias.training.critic.templates import TEMPLATE_VERSION
 
 log = logging.getLogger(__name__)
@@ -78,7 +78,10 @@ class Answerer(Protocol):
         """Adjust to what ``cache`` says about the backend (before any lookup); a no-op if nothing to learn."""
         ...
 
-    def answer(self, items: Sequence[CriticItem], system: str, user: str, prompts: Sequence[str]) -> BatchAnswer: ...
+    def answer(self, items: Sequence[CriticItem], system: str, user: str, prompts: Sequence[str],
+               stop: threading.Event | None = None) -> BatchAnswer:
+        """One batch's answer. ``stop``: once set (the caller was interrupted), send nothing more."""
+        ...
 
 
 class SimulatedAnswerer:
@@ -120,7 +123,7 @@ class SimulatedAnswerer:
     def adopt_cached_sampling(self, cache: CriticCache) -> None:
         pass  # a simulated answer has no sampling to adjust
 
-    def answer(self, items, system, user, prompts) -> BatchAnswer:
+    def answer(self, items, system, user, prompts, stop=None) -> BatchAnswer:
         lines = [f"{i + 1}: {self.item_answer(item, p)}" for i, (item, p) in enumerate(zip(items, prompts))]
         if self.stats is not None:
             self.stats.add(backend_calls=1)  # one simulated "request" per batch, as a real backend would see
@@ -174,9 +177,10 @@ class LLMAnswerer:
                         self.backend.provider, self.backend.model)
 
     def ask(self, system: str, user: str, *, max_tokens: int, jitter_key: str,
-            salvage: Callable[[str], str | None] | None = None) -> BatchAnswer:
+            salvage: Callable[[str], str | None] | None = None, stop: threading.Event | None = None) -> BatchAnswer:
         """One request. ``salvage``: given the text of an answer cut off at the token limit, the part
-        of it that is whole (used as the answer), or None (the request failed)."""
+        of it that is whole (used as the answer), or None (the request failed). ``stop``: once set,
+        no attempt or retry is sent (the request fails, quietly: the caller is stopping)."""
         # Jitter is seeded per request so that test timings and retry counts are reproducible.
         rng = random.Random(hashlib.sha256(f"{self.seed}:{jitter_key}".encode()).digest())
 
@@ -194,7 +198,9 @@ class LLMAnswerer:
 
         t0 = time.perf_counter()
         try:
-            c = call_with_retries(attempt, self.policy, rng, on_attempt=on_attempt)
+            c = call_with_retries(attempt, self.policy, rng, on_attempt=on_attempt, stop=stop)
+        except RetriesStopped as exc:  # Ctrl-C: nobody waits for this answer any more
+            return BatchAnswer(None, latency_s=time.perf_counter() - t0, failure=f"request not sent: {exc}")
         except (RetriesExhausted, RequestFailed) as exc:
             dt = time.perf_counter() - t0
             partial = getattr(exc, "partial_text", None)
@@ -223,10 +229,10 @@ class LLMAnswerer:
         self.stats.add(tokens_in=c.tokens_in, tokens_out=c.tokens_out, latency_s=dt)
         return BatchAnswer(c.text, c.tokens_in, c.tokens_out, dt, default_sampling=c.default_sampling)
 
-    def answer(self, items, system, user, prompts) -> BatchAnswer:
+    def answer(self, items, system, user, prompts, stop=None) -> BatchAnswer:
         max_tokens = self.max_tokens_base + self.max_tokens_per_item * len(items)
         return self.ask(system, user, max_tokens=max_tokens, jitter_key=prompts[0],
-                        salvage=lambda text: complete_batch(text, len(items)))
+                        salvage=lambda text: complete_batch(text, len(items)), stop=stop)
 
 
 def _split(total: int, n: int) -> list[int]:
@@ -290,11 +296,12 @@ class PromptCritic(_Accounted):
         return self._provenance(prompt, row.raw_answer, parsed, cache_hit=True, tokens_in=row.tokens_in,
                                 tokens_out=row.tokens_out, reason=row.reason)
 
-    def _run_batch(self, batch: list[tuple[str, str, CriticItem]]) -> tuple[dict[str, Provenance], list[CacheRow]]:
+    def _run_batch(self, batch: list[tuple[str, str, CriticItem]],
+                   stop: threading.Event | None = None) -> tuple[dict[str, Provenance], list[CacheRow]]:
         keys = [k for k, _, _ in batch]
         prompts = [p for _, p, _ in batch]
         items = [it for _, _, it in batch]
-        ans = self.answerer.answer(items, self.prompts.system, self.prompts.user(items), prompts)
+        ans = self.answerer.answer(items, self.prompts.system, self.prompts.user(items), prompts, stop=stop)
         n = len(batch)
         if ans.text is None:  # transport failure: every item falls back, nothing is cached
             return {k: self._provenance(p, None, None, cache_hit=False, latency_s=ans.latency_s / n,
@@ -346,15 +353,20 @@ class PromptCritic(_Accounted):
         """Run the batches on a thread pool. If one of them raises (a rejected key, a cache error) or
         the caller is interrupted, the batches not yet started are cancelled, never sent, and the
         answers of those already finished are still cached before the error goes on: nothing that
-        was paid for is thrown away."""
+        was paid for is thrown away. On an interrupt the batches in flight also send no retry, and
+        one waiting out a retry's backoff stops waiting: the interpreter joins the pool's threads at
+        exit, so without that a Ctrl-C kept the process alive through every retry and backoff."""
         pool = ThreadPoolExecutor(max_workers=min(self.max_concurrency, len(batches)))
-        futures = [pool.submit(self._run_batch, b) for b in batches]
+        stop = threading.Event()
+        futures = [pool.submit(self._run_batch, b, stop) for b in batches]
         collected: set[int] = set()
         try:
             for fut in as_completed(futures):
                 collected.add(id(fut))
                 self._collect(fut.result(), fresh)
         except BaseException as exc:
+            if isinstance(exc, KeyboardInterrupt):
+                stop.set()
             # The batches not started are cancelled. On an error the ones in flight are waited for and
             # cached; on Ctrl-C they are not waited for (a request can take its timeout and retries,
             # minutes), so only those already finished are cached.

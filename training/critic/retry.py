@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,8 +33,17 @@ class RetryPolicy:
 
 
 class RetriesExhausted(Exception):
-    def __init__(self, attempts: int, last: TransientError):
+    def __init__(self, attempts: int, last: TransientError | None):
         super().__init__(f"gave up after {attempts} attempts: {last}")
+        self.attempts = attempts
+        self.last = last
+
+
+class RetriesStopped(RetriesExhausted):
+    """The caller stopped (Ctrl-C) while this request waited to be sent or re-sent: it is not sent."""
+
+    def __init__(self, attempts: int, last: TransientError | None):
+        Exception.__init__(self, f"stopped after {attempts} attempt(s): the caller was interrupted")
         self.attempts = attempts
         self.last = last
 
@@ -45,19 +55,30 @@ def call_with_retries(
     *,
     on_attempt: Callable[[int], None] = lambda attempt: None,
     sleep: Callable[[float], None] = time.sleep,
+    stop: threading.Event | None = None,
 ) -> T:
     """Call ``fn`` until it succeeds, retrying :class:`TransientError` up to ``policy.max_retries`` times.
 
     ``on_attempt(k)`` is called before attempt k (0 = the first try), so callers can count
-    requests and retries. Other exceptions propagate at once.
+    requests and retries. Other exceptions propagate at once. Once ``stop`` is set (the caller
+    was interrupted), no attempt is started and a backoff wait ends at once: :class:`RetriesStopped`.
+    A request already sent is not cut off; it ends with its own timeout.
     """
     attempt = 0
+    last: TransientError | None = None
     while True:
+        if stop is not None and stop.is_set():
+            raise RetriesStopped(attempt, last)
         on_attempt(attempt)
         try:
             return fn()
         except TransientError as exc:
+            last = exc
             if attempt >= policy.max_retries:
                 raise RetriesExhausted(attempt + 1, exc) from exc
-            sleep(policy.delay_s(attempt, exc.retry_after_s, rng))
+            delay = policy.delay_s(attempt, exc.retry_after_s, rng)
+            if stop is None:
+                sleep(delay)
+            elif stop.wait(delay):
+                raise RetriesStopped(attempt + 1, exc) from exc
             attempt += 1
