@@ -337,7 +337,19 @@ def run(
                 summary.jitter_ms_p99 = float(np.percentile(pacer.lateness, 99) * 1e3) if pacer.lateness else 0.0
         finally:
             try:
-                cell.close()  # the drives first: back to a safe state before the log's flush takes its time
+                try:
+                    cell.close()  # the drives first: back to a safe state before the log's flush takes its time
+                except BackendError as e:
+                    # the drives could not all be taken down (a node that did not confirm
+                    # pre-operational): logged, and the run's error unless one is already on its way
+                    if recorder:
+                        recorder.log_event(tick, cell.t, "error", f"taking the drives down: {e}", level="ERROR")
+                    if summary.error is not None:
+                        summary.warnings.append(f"taking the drives down also failed: {e}")
+                    else:
+                        summary.error = f"taking the drives down failed: {e}"
+                        e.run_summary = summary
+                        raise
             finally:
                 if recorder:
                     recorder.close()  # and the log closed even if taking the drives down failed

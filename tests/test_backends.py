@@ -131,3 +131,26 @@ def test_twin_options_are_checked():
         _twin(read_delay_ticks=-1)
     with pytest.raises(ProfileError, match=r"unknown field 'backend.options.delay'"):
         _twin(delay=1)
+
+
+@pytest.mark.parametrize("kind, name, renamed", [("site", "place_point", 'name="place_point"'),
+                                                 ("body", "block", 'name="block"'),
+                                                 ("actuator", "act_joint_3", 'name="act_joint_3"')])
+def test_a_scene_without_an_element_the_twin_needs_is_one_error_naming_it(tmp_path, kind, name, renamed):
+    """mj_name2id's -1 for a missing name indexed the last element: a scene whose place_point site
+    was renamed made set_scene move the TCP site, with no error."""
+    import dataclasses
+    import shutil
+
+    prof = load_profile("ned_sim")
+    src = prof.resolve(prof.robot.scene)
+    shutil.copytree(src.parent, tmp_path / "ned")
+    scene = tmp_path / "ned" / src.name
+    files = [p for p in (tmp_path / "ned").glob("*.xml") if renamed in p.read_text()]
+    assert files, f"no file of the scene names {renamed}"
+    for p in files:
+        p.write_text(p.read_text().replace(renamed, renamed[:-1] + '_x"'))
+    prof = dataclasses.replace(prof, robot=dataclasses.replace(prof.robot, scene=str(scene)))
+    b = make_backend(prof)
+    with pytest.raises(BackendError, match=rf"robot.scene .*: no {kind} named '{name}', which the twin needs"):
+        b.connect()

@@ -6,6 +6,7 @@ import itertools
 import re
 import subprocess
 import sys
+import time
 
 import can
 import numpy as np
@@ -310,6 +311,10 @@ def test_the_can_backend_needs_a_whole_millisecond_period():
         ({"place_point": [0.2, 0.1]}, "'backend.options.place_point' must list 3 finite numbers"),
         ({"place_point": [0.2, 0.1, float("nan")]}, "'backend.options.place_point[2]' must be a finite number, got nan"),
         ({"bitrate": -5}, "'backend.options.bitrate' must be positive, got -5"),
+        ({"sync_timeout_ms": 1e13}, "'backend.options.sync_timeout_ms' must be in (0, 60000] ms, got 10000000000000.0"),  # was an OverflowError
+        ({"boot_timeout_ms": 0}, "'backend.options.boot_timeout_ms' must be in (0, 60000] ms, got 0"),
+        # ned_can_sim starts with a scene reset: the block moves, a static block would not
+        ({"perception": "static"}, "'backend.options.perception' = 'static' cannot follow a scene reset"),
     ],
 )
 def test_bad_options_fail_before_any_bus_is_opened(options, needle):
@@ -570,3 +575,120 @@ def test_wire_byte_layout_is_the_documented_little_endian_one():
     assert w.decode_tpdo1(bytes([0x60, 0x79, 0xFE, 0xFF, 0xA0, 0x86, 0x01, 0x00])) == (-0.1, 0.1)  # -/+100,000
     assert w.decode_time(bytes([0x28, 0x00, 0x00, 0x00, 0x00, 0x00])) == 0.04  # 40 ms, day 0
     assert w.decode_time(bytes([0x18, 0x58, 0x26, 0x05, 0x02, 0x00])) == 2 * 86_400.0 + 86_399.0  # 86,399,000 = 0x05265818 ms, day 2
+
+
+# -- from a review of the hardware side (18 Dec) -------------------------------------------------
+def _ignoring_pre_operational(monkeypatch, node, times):
+    """Make ``node`` of the simulated chain ignore the first ``times`` NMT pre-operational commands."""
+    from vias.runtime.backends.can_sim_drives import SimulatedDriveChain
+
+    real, ignored = SimulatedDriveChain._nmt, []
+
+    def nmt(self, n, command):
+        if n == node and command == w.NMT_PRE_OPERATIONAL and len(ignored) < times:
+            ignored.append(command)
+            return
+        real(self, n, command)
+
+    monkeypatch.setattr(SimulatedDriveChain, "_nmt", nmt)
+    return ignored
+
+
+def test_a_drive_that_stays_operational_at_shutdown_is_named_and_the_bus_still_closes(monkeypatch):
+    """A node that never confirmed pre-operational was passed over in silence: the run ended as if
+    every drive had stopped exchanging PDOs."""
+    _ignoring_pre_operational(monkeypatch, 3, times=99)
+    b = make_backend(can_profile(boot_timeout_ms=200.0))
+    b.connect()
+    b.activate(0)
+    peer = b.peer
+    with pytest.raises(BackendError, match=r"node\(s\) 3 \(joint_3\) did not confirm PRE-OPERATIONAL within 200 ms, "
+                                          r"sent to all and then to each"):
+        b.disconnect()
+    assert not b.is_connected and b.bus is None and not peer._thread.is_alive()  # closed all the same
+    assert peer.state[3] == w.STATE_OPERATIONAL and peer.state[4] == w.STATE_PRE_OPERATIONAL
+
+
+def test_a_drive_that_missed_the_broadcast_is_sent_pre_operational_again_addressed_to_it(monkeypatch):
+    ignored = _ignoring_pre_operational(monkeypatch, 5, times=1)
+    b = make_backend(can_profile(boot_timeout_ms=200.0))
+    b.connect()
+    b.activate(0)
+    peer = b.peer
+    bus = sniffer(b)
+    try:
+        b.disconnect()  # no error: the second, addressed command was obeyed
+        frames = [(m.arbitration_id, bytes(m.data)) for m in drain(bus)]
+    finally:
+        bus.shutdown()
+    assert ignored == [w.NMT_PRE_OPERATIONAL] and set(peer.state.values()) == {w.STATE_PRE_OPERATIONAL}
+    nmts = [d for i, d in frames if i == w.NMT_ID]
+    assert nmts == [bytes([w.NMT_PRE_OPERATIONAL, 0]), bytes([w.NMT_PRE_OPERATIONAL, 5])]
+
+
+def test_a_drive_left_operational_at_the_end_of_a_run_is_the_runs_error_with_its_summary(tmp_path, monkeypatch):
+    from rerun.chunk import RrdReader
+
+    _ignoring_pre_operational(monkeypatch, 2, times=99)
+    with pytest.raises(BackendError, match=r"node\(s\) 2 \(joint_2\) did not confirm PRE-OPERATIONAL") as e:
+        _episode(tmp_path, "stuck", can_profile(boot_timeout_ms=200.0))
+    s = e.value.run_summary  # the CLI prints it before the error line
+    assert s.ticks > 0 and s.outcomes and s.error.startswith("taking the drives down failed: ")
+    assert "stopped by      taking the drives down failed" in s.format()
+    assert "/events/error" in {c.entity_path for c in RrdReader(str(tmp_path / "stuck.rrd")).stream()}
+
+
+def test_an_error_frame_does_not_end_the_clearing_of_the_receive_queue(drives):
+    """The clearing before SYNC stopped at the first frame that was not drive traffic, so an older
+    TPDO1 queued behind a CAN error frame was taken for this period's reading."""
+    fresh = drives.read(0.0, 0.04).gripper
+    bus = sniffer(drives)
+    try:
+        bus.send(can.Message(arbitration_id=0x001, is_error_frame=True, data=b"\x00" * 8, is_extended_id=False))
+        stale_id, stale = w.tpdo1(7, 0.0123, 0.0)
+        bus.send(can.Message(arbitration_id=stale_id, data=stale, is_extended_id=False))
+        got = drives.read(0.0, 0.04).gripper  # the same loop time: the plant did not move
+    finally:
+        bus.shutdown()
+    assert got == fresh != 0.0123
+
+
+def test_a_drive_that_reboots_mid_run_is_named():
+    b = make_backend(can_profile())
+    b.connect()
+    b.activate(0)
+    bus = sniffer(b)
+    try:
+        b.read(0.0, 0.04)
+        bus.send(can.Message(arbitration_id=w.NMT_ID, data=w.nmt(w.NMT_RESET_NODE, 3)[1], is_extended_id=False))
+        time.sleep(0.2)  # the boot-up heartbeat is on its way
+        with pytest.raises(BackendError, match=r"node 3 \(joint_3\) booted up again \(it rebooted\): it left OPERATIONAL"):
+            b.read(0.04, 0.04)
+        with pytest.raises(BackendError, match="it left OPERATIONAL"):  # remembered until the next activate
+            b.write(0.04, 0.04, JointCommand(np.zeros(6), 0.0))
+        b.activate(0)  # NMT start brings it back
+        assert b.read(0.08, 0.04).joint_pos.shape == (6,)
+    finally:
+        bus.shutdown()
+        b.disconnect()
+
+
+def test_one_drive_out_of_operational_leaves_the_others_answering_sync(drives):
+    """The simulated chain answered SYNC only when all seven nodes were OPERATIONAL, so one node
+    out of it made the master name every node."""
+    peer = drives.peer
+    with peer._lock:
+        peer.state[6] = w.STATE_PRE_OPERATIONAL  # as after a reset, without its heartbeat
+    with pytest.raises(BackendError, match=r"no TPDO1 after SYNC \d+ from node\(s\) 6 \(joint_6\) within"):
+        drives.read(0.0, 0.04)
+
+
+def test_a_reading_the_wire_cannot_carry_is_an_emcy_from_that_drive(drives):
+    peer = drives.peer
+    drives.read(0.0, 0.04)
+    with peer._lock:
+        peer.plant.data.qvel[peer.plant.arm_vadr[2]] = 5000.0  # joint_3: past the int32 micro-rad/s field
+        peer.plant.write = lambda t, dt, cmd: None  # keep it there through the step
+    with pytest.raises(BackendError, match=r"node 3 \(joint_3\) sent EMCY 0x1000"):
+        drives.read(0.04, 0.04)
+    assert peer.errors and peer.errors[0].startswith("node 3: TPDO1 not encodable")

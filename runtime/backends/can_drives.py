@@ -4,16 +4,20 @@ Speaks the frames of :mod:`.can_wire` (a CANopen-framed subset: NMT, SYNC, RPDO1
 heartbeat) as the bus master. The lifecycle maps onto the drives' NMT states::
 
     connect     open the bus; NMT reset-communication; wait for every node's boot-up
-    activate    NMT start; wait for every node's OPERATIONAL heartbeat; read the state
+    activate    NMT start; wait for every node's OPERATIONAL heartbeat (the state is read by the
+                first read)
     read        TIME (the loop time) and SYNC, then one TPDO1 (position, velocity) from every node
                 within sync_timeout_ms
     write       clip to the model's joint limits; one RPDO1 (target) per node; returns what was sent
-    deactivate  NMT pre-operational, confirmed by every node's heartbeat (best effort): the drives
-                stop exchanging PDOs and keep their last target; their power stage is not
-                switched off (the CiA 402 state machine is not implemented, see can_wire)
+    deactivate  NMT pre-operational, confirmed by every node's heartbeat; a node that does not
+                confirm is sent it again, addressed to it, and one that still does not is a
+                BackendError naming it (raised after the attempt; disconnect still closes the bus).
+                The drives stop exchanging PDOs and keep their last target; their power stage is
+                not switched off (the CiA 402 state machine is not implemented, see can_wire)
     disconnect  shut the bus down
 
-A node that does not answer in time, an EMCY from any drive (other than 0x0000, "no error"), or a
+A node that does not answer in time, an EMCY from any drive (other than 0x0000, "no error"), a
+heartbeat from an active node that is not OPERATIONAL (a drive that rebooted or was stopped), or a
 frame that does not decode raises :class:`BackendError` with the node and the reason: the loop then
 records the error, flushes and closes the Rerun log and stops (a drive off the bus is not something
 to keep commanding through). An EMCY is remembered: read and write keep raising it until the next
@@ -48,6 +52,7 @@ from .base import Backend, BackendError, JointCommand, RobotState, check_points
 DRIVES = ("hardware", "simulated")
 PERCEPTION = ("static", "simulated")
 SIM_SCENE_METHODS = ("set_scene", "settle", "set_place_point")
+MAX_TIMEOUT_MS = 60_000.0  # a minute: longer is a typo (and past what the monotonic clock arithmetic is given)
 
 
 @dataclass(frozen=True)
@@ -84,8 +89,14 @@ def parse_options(profile) -> CanOptions:
     check_points(o, ("block", "place_point"), src)
     if o.bitrate <= 0:
         raise ProfileError(f"{src}: field 'backend.options.bitrate' must be positive, got {o.bitrate}")
-    if o.sync_timeout_ms <= 0 or o.boot_timeout_ms <= 0:
-        raise ProfileError(f"{src}: field 'backend.options.sync_timeout_ms'/'boot_timeout_ms' must be positive")
+    for name in ("sync_timeout_ms", "boot_timeout_ms"):
+        v = getattr(o, name)
+        if not 0 < v <= MAX_TIMEOUT_MS:
+            raise ProfileError(f"{src}: field 'backend.options.{name}' must be in (0, {MAX_TIMEOUT_MS:.0f}] ms, got {v}")
+    if o.perception == "static" and profile.task.start == "reset":
+        raise ProfileError(f"{src}: field 'backend.options.perception' = 'static' cannot follow a scene reset "
+                           f"(task.start = 'reset' moves the block; static perception would report the fixed "
+                           f"backend.options.block): use perception = 'simulated' or task.start = 'home'")
     ms = profile.rates.ctrl_dt * 1000.0
     if abs(ms - round(ms)) > 1e-9 or round(ms) < 1:
         raise ProfileError(f"{src}: field 'rates.ctrl_dt' must be a whole number of milliseconds for the CAN backend (TIME frames carry ms)")
@@ -105,6 +116,7 @@ class CanDrives(Backend):
         self._sync_counter = 0
         self._fault: str | None = None  # the last EMCY, raised again by read/write until the next activate
         self._rtts: list[float] = []  # [s] SYNC sent -> the last node's TPDO1 received, one per read
+        self._operational = False  # between a confirmed activate and deactivate: every heartbeat must say OPERATIONAL
         self.frames_out = self.frames_in = 0
 
     # -- naming ---------------------------------------------------------------------------------
@@ -148,22 +160,43 @@ class CanDrives(Backend):
                 if time.monotonic() >= deadline:
                     return None
                 continue
-            self._raise_on_emcy(msg)
+            self._check_frame(msg)
             return msg
 
     def _drain(self) -> None:
-        """Discard what arrived since the last exchange, except that an EMCY still stops the run. A
-        queue that does not run dry within ``sync_timeout_ms`` is a bus too busy to tell this
-        period's answers from older ones: an error, not an endless loop."""
+        """Discard what arrived since the last exchange, except that an EMCY, or a heartbeat saying
+        a drive left OPERATIONAL, still stops the run. Every queued frame is read, error frames
+        included (until 18 Dec the first one ended the clearing, and an older TPDO1 behind it was
+        taken for this period's). A queue that does not run dry within ``sync_timeout_ms`` is a bus
+        too busy to tell this period's answers from older ones: an error, not an endless loop."""
         limit = self.opts.sync_timeout_ms / 1e3
         deadline = time.monotonic() + limit
-        while self._recv(0.0) is not None:
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError as e:
+                raise BackendError(f"CAN receive on {self.where} failed: {e}") from None
+            if msg is None:
+                return
+            self.frames_in += 1
+            if w.is_drive_frame(msg):
+                self._check_frame(msg)
             if time.monotonic() >= deadline:
                 raise BackendError(f"CAN {self.where}: frames kept arriving for {limit * 1e3:.0f} ms while clearing the "
                                    f"receive queue before an exchange; the bus is too busy for this period")
 
-    def _raise_on_emcy(self, msg: can.Message) -> None:
+    def _check_frame(self, msg: can.Message) -> None:
+        """An EMCY (other than "no error") from a drive, or, while the drives are active, a heartbeat
+        from one that is not OPERATIONAL (a boot-up after a reboot, a stop): a BackendError naming it."""
         k, node = w.kind_of(msg.arbitration_id)
+        if k == "heartbeat" and self._operational and node in self._all_nodes:
+            state = msg.data[0] if len(msg.data) == 1 else None
+            if state != w.STATE_OPERATIONAL:
+                what = {w.STATE_BOOTUP: "booted up again (it rebooted)", w.STATE_STOPPED: "is STOPPED",
+                        w.STATE_PRE_OPERATIONAL: "is PRE-OPERATIONAL"}.get(state, f"sent heartbeat {bytes(msg.data).hex()}")
+                self._fault = f"CAN {self.where}: node {node} ({self._node_name(node)}) {what}: it left OPERATIONAL mid-run"
+                raise BackendError(self._fault)
+            return
         if k == "emcy" and node in self._all_nodes:
             code, _ = self._decode(w.decode_emcy, msg, node)
             if code == w.EMCY_NO_ERROR:
@@ -179,9 +212,13 @@ class CanDrives(Backend):
             raise BackendError(f"CAN {self.where}: bad frame 0x{msg.arbitration_id:03X} from node {node} "
                                f"({self._node_name(node)}): {e}") from None
 
-    def _collect(self, want: frozenset[int], kind: str, timeout_s: float, what: str, accept=lambda data: True) -> dict[int, can.Message]:
-        """Frames of ``kind`` from the nodes in ``want``, until all arrived or the timeout."""
-        got: dict[int, can.Message] = {}
+    def _names(self, nodes) -> str:
+        return ", ".join(f"{n} ({self._node_name(n)})" for n in sorted(nodes))
+
+    def _gather(self, want: frozenset[int], kind: str, timeout_s: float, got: dict[int, can.Message],
+                accept=lambda data: True) -> None:
+        """Frames of ``kind`` from the nodes in ``want`` into ``got``, until all arrived or the
+        timeout (``got`` keeps what came if a frame on the way raises)."""
         deadline = time.monotonic() + timeout_s
         while len(got) < len(want):
             msg = self._recv(deadline - time.monotonic())
@@ -191,9 +228,14 @@ class CanDrives(Backend):
                     got[node] = msg
                     continue
             if msg is None or time.monotonic() >= deadline:  # the deadline holds while other traffic keeps coming
-                missing = sorted(want - set(got))
-                names = ", ".join(f"{n} ({self._node_name(n)})" for n in missing)
-                raise BackendError(f"CAN {self.where}: no {what} from node(s) {names} within {timeout_s * 1e3:.0f} ms")
+                return
+
+    def _collect(self, want: frozenset[int], kind: str, timeout_s: float, what: str, accept=lambda data: True) -> dict[int, can.Message]:
+        """Frames of ``kind`` from every node in ``want``, or a BackendError naming those that did not answer."""
+        got: dict[int, can.Message] = {}
+        self._gather(want, kind, timeout_s, got, accept)
+        if len(got) < len(want):
+            raise BackendError(f"CAN {self.where}: no {what} from node(s) {self._names(want - set(got))} within {timeout_s * 1e3:.0f} ms")
         return got
 
     def _nmt_and_wait(self, command: int, state: int, what: str) -> None:
@@ -235,14 +277,39 @@ class CanDrives(Backend):
 
     def _activate(self, seed: int | None) -> None:
         self._fault = None
+        self._operational = False
         self._drain()
         self._nmt_and_wait(w.NMT_START, w.STATE_OPERATIONAL, "OPERATIONAL heartbeat")
+        self._operational = True
 
     def _deactivate(self) -> None:
-        try:  # best effort, also after a fault: the drives must leave OPERATIONAL whatever happened before
-            self._nmt_and_wait(w.NMT_PRE_OPERATIONAL, w.STATE_PRE_OPERATIONAL, "PRE-OPERATIONAL heartbeat")
-        except BackendError:
-            pass  # the bus is already the problem; disconnect still closes it
+        """Also after a fault: the drives must leave OPERATIONAL whatever happened before. NMT
+        pre-operational to all; the nodes that do not confirm it get it again, addressed to each.
+        An EMCY or a refused send on the way does not stop the attempt. A node that never confirms
+        is a BackendError naming it: until 18 Dec that was passed over in silence, and the run ended
+        as if every drive had stopped, with one perhaps still OPERATIONAL."""
+        self._operational = False
+        timeout = self.opts.boot_timeout_ms / 1e3
+        pending, problems = set(self._all_nodes), []
+        for addressed in (False, True):
+            got: dict[int, can.Message] = {}
+            try:
+                if addressed:
+                    for n in sorted(pending):
+                        self._send(*w.nmt(w.NMT_PRE_OPERATIONAL, n))
+                else:
+                    self._send(*w.nmt(w.NMT_PRE_OPERATIONAL))
+                self._gather(frozenset(pending), "heartbeat", timeout, got,
+                             accept=lambda d: len(d) == 1 and d[0] == w.STATE_PRE_OPERATIONAL)
+            except BackendError as e:
+                problems.append(str(e))
+            pending -= set(got)
+            if not pending:
+                return
+        why = f" (on the way: {problems[-1]})" if problems else ""
+        raise BackendError(f"CAN {self.where}: node(s) {self._names(pending)} did not confirm PRE-OPERATIONAL within "
+                           f"{timeout * 1e3:.0f} ms, sent to all and then to each: they may still be OPERATIONAL and "
+                           f"acting on SYNC{why}")
 
     def _disconnect(self) -> None:
         self._shutdown()

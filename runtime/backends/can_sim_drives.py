@@ -5,7 +5,8 @@ on a python-can bus, speaking the frames of :mod:`.can_wire` (NMT, SYNC, RPDO1/T
 heartbeat), with the MuJoCo twin as the plant behind them. It runs in lockstep with the master's
 loop time: on each SYNC the plant advances, in whole SYNC periods toward the latched targets, to
 the time of the master's last TIME frame (so a SYNC that only samples moves nothing), then every
-drive answers with its TPDO1.
+OPERATIONAL drive answers with its TPDO1 (one out of OPERATIONAL, e.g. reset, stays silent and
+holds its latched target; the plant moves while any drive is OPERATIONAL).
 So a run through the bus is as deterministic as a run on the twin, while every set-point and every
 measurement crosses a real python-can bus as a frame (with the wire's micro-unit rounding).
 
@@ -13,8 +14,9 @@ The sim-only scene methods (``set_scene``, ``settle``, ``set_place_point``, ``ob
 the plant directly, as an operator resetting a real cell would; drives on hardware have none.
 
 A frame a drive cannot decode is answered with EMCY 0x8210 (PDO length error) and the drive serves
-on; any other exception in the serving thread is kept in ``errors`` and answered with EMCY 0x1000
-from every node. The plant's time follows the master's TIME back when it goes back (a chain that outlives one run
+on. A reading the wire cannot carry (a velocity past the int32 field) is kept in ``errors`` and
+answered with EMCY 0x1000 from that node, and no TPDO1 of that SYNC is sent; any other exception
+in the serving thread is kept in ``errors`` and answered with EMCY 0x1000 from every node. The plant's time follows the master's TIME back when it goes back (a chain that outlives one run
 serves the next), and one SYNC catches up at most ``MAX_CATCH_UP`` periods.
 
 Fault injection for tests: ``silent_nodes`` stop answering SYNC from the ``silent_from_sync``-th
@@ -163,7 +165,10 @@ class SimulatedDriveChain:
             if self.master_t < self.t - 1e-9:  # the master's time went back (a new run): follow it, move nothing
                 self.t = self.master_t
         elif kind == "sync":
-            if all(self.state[n] == w.STATE_OPERATIONAL for n in self.nodes):
+            # each drive acts on SYNC for itself (CiA 301: PDOs only in OPERATIONAL); the plant moves
+            # while any is OPERATIONAL, the others holding their latched targets. Until 18 Dec one
+            # node out of OPERATIONAL silenced all seven, and the master's error named every node
+            if any(self.state[n] == w.STATE_OPERATIONAL for n in self.nodes):
                 self._on_sync()
 
     def _nmt(self, n: int, command: int) -> None:
@@ -198,8 +203,17 @@ class SimulatedDriveChain:
         g_vel = float(p.data.qvel[p.finger_vadr].mean())
         self.syncs += 1
         silent = self.silent if self.syncs > self.silent_from_sync else set()
-        for i, n in enumerate(self.joint_nodes):
-            if n not in silent:
-                self._send(*w.tpdo1(n, float(s.joint_pos[i]), float(s.joint_vel[i])))
-        if self.gripper_node not in silent:
-            self._send(*w.tpdo1(self.gripper_node, s.gripper, g_vel))
+        readings = {n: (float(s.joint_pos[i]), float(s.joint_vel[i])) for i, n in enumerate(self.joint_nodes)}
+        readings[self.gripper_node] = (float(s.gripper), g_vel)
+        frames = []
+        for n, (pos, vel) in readings.items():  # all encoded before any is sent
+            if n in silent or self.state[n] != w.STATE_OPERATIONAL:
+                continue
+            try:
+                frames.append(w.tpdo1(n, pos, vel))
+            except w.WireError as e:  # a reading the wire cannot carry: that drive reports a fault
+                self.errors.append(f"node {n}: TPDO1 not encodable: {e}")
+                self._send(*w.emcy(n, w.EMCY_GENERIC))
+                return
+        for frame in frames:
+            self._send(*frame)

@@ -76,8 +76,16 @@ class MujocoTwin(Backend):
         if abs(m.opt.timestep - self.profile.rates.sim_dt) > 1e-12:
             m.opt.timestep = self.profile.rates.sim_dt
         self.data = mujoco.MjData(m)
-        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
-        aid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)  # noqa: E731
+        def named(kind: str, name: str) -> int:
+            """The id of a named element the twin needs; mj_name2id's -1 for a missing one indexed the
+            last element (a scene without 'place_point' moved the TCP site), so it is an error."""
+            i = mujoco.mj_name2id(m, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name)
+            if i < 0:
+                raise BackendError(f"robot.scene {path}: no {kind} named {name!r}, which the twin needs")
+            return i
+
+        jid = lambda n: named("joint", n)  # noqa: E731
+        aid = lambda n: named("actuator", n)  # noqa: E731
         self.arm_qadr = np.array([m.jnt_qposadr[jid(n)] for n in ARM_JOINTS])
         self.arm_vadr = np.array([m.jnt_dofadr[jid(n)] for n in ARM_JOINTS])
         self.finger_qadr = np.array([m.jnt_qposadr[jid(n)] for n in FINGER_JOINTS])
@@ -87,9 +95,9 @@ class MujocoTwin(Backend):
         block_j = jid("block_free")
         self.block_qadr = m.jnt_qposadr[block_j]
         self.block_vadr = m.jnt_dofadr[block_j]
-        self.block_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "block")
-        self.place_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "place_point")
-        self.tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self.profile.robot.tcp_frame)
+        self.block_body = named("body", "block")
+        self.place_site = named("site", "place_point")
+        self.tcp_site = named("site", self.profile.robot.tcp_frame)
         # the hot path indexes with slices where the addresses are consecutive (they are in the
         # shipped model): a slice is a view, where an index array costs a gather and a copy
         self._arm_q, self._arm_v, self._fin_q = (_as_slice(a) for a in (self.arm_qadr, self.arm_vadr, self.finger_qadr))
