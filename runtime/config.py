@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import types
 import typing
@@ -284,9 +285,26 @@ def _merge(base: dict, child: dict) -> dict:
     return out
 
 
-def _read_toml(path: Path, chain: tuple[str, ...] = ()) -> dict:
-    """The profile's table, with ``extends = "<profile>"`` resolved (a base profile's tables, overridden)."""
+def _keys(table: dict, prefix: str = "") -> list[str]:
+    """Every dotted key of a TOML table, tables and leaves (``backend``, ``backend.options.drives``)."""
+    out = []
+    for k, v in table.items():
+        out.append(prefix + k)
+        if isinstance(v, dict):
+            out += _keys(v, f"{prefix}{k}.")
+    return out
+
+
+def _read_toml(path: Path, chain: tuple[str, ...] = (), origin: dict[str, str] | None = None) -> dict:
+    """The profile's table, with ``extends = "<profile>"`` resolved (a base profile's tables, overridden).
+    ``origin`` is filled with the file each dotted key was last set in (a base's, or this one's).
+
+    A file that sets another ``backend.type`` than its base starts that backend's ``options``
+    afresh: they belong to a backend type, and TOML cannot empty a table, so the base's options
+    merged in were unknown fields of the new type (a CAN profile extending a twin profile with
+    ``read_delay_ticks``)."""
     src = str(path)
+    origin = {} if origin is None else origin
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
@@ -297,6 +315,7 @@ def _read_toml(path: Path, chain: tuple[str, ...] = ()) -> dict:
         raise ProfileError(f"{src}: cannot read the profile: {e.strerror or e}") from None
     base = data.pop("extends", None)
     if base is None:
+        origin.update(dict.fromkeys(_keys(data), src))
         return data
     if not isinstance(base, str):
         raise ProfileError(f"{src}: field 'extends' must be a profile name or path, got {base!r}")
@@ -307,9 +326,33 @@ def _read_toml(path: Path, chain: tuple[str, ...] = ()) -> dict:
     key = str(base_path.resolve())
     if key in chain or key == str(path.resolve()):
         raise ProfileError(f"{src}: field 'extends' makes a cycle through {base_path}")
-    parent = _read_toml(base_path, (*chain, str(path.resolve())))
+    parent = _read_toml(base_path, (*chain, str(path.resolve())), origin)
     parent.pop("name", None)  # a derived profile is named by its own file unless it says otherwise
+    mine, theirs = data.get("backend"), parent.get("backend")
+    if isinstance(mine, dict) and isinstance(theirs, dict) and "type" in mine and mine["type"] != theirs.get("type"):
+        parent["backend"] = {k: v for k, v in theirs.items() if k != "options"}
+        for k in [k for k in origin if k.startswith("backend.options")]:
+            del origin[k]
+    origin.update(dict.fromkeys(_keys(data), src))
     return _merge(parent, data)
+
+
+_FIELD = re.compile(r"(?:field '|\[)([A-Za-z0-9_.]+)")
+
+
+def _blame(e: ProfileError, src: str, origin: dict[str, str]) -> ProfileError:
+    """``e`` (about the merged profile ``src``) with the file that set its field named, when that is a
+    base profile: an error in a base was reported as the derived file's, which does not say it."""
+    m = _FIELD.search(str(e))
+    if not m or "missing field" in str(e):  # a field no file set has no file to blame
+        return e
+    key = m.group(1)
+    while key and key not in origin:
+        key = key.rpartition(".")[0]  # a list index or an unset child: the nearest table that was set
+    where = origin.get(key)
+    if where is None or where == src:
+        return e
+    return ProfileError(f"{e} (set in {where}, which {Path(src).name} extends)")
 
 
 def load_profile(name_or_path: str) -> Profile:
@@ -317,9 +360,13 @@ def load_profile(name_or_path: str) -> Profile:
     tables and overrides only what the file sets (e.g. ``[policy]`` for another pair of policies)."""
     path = resolve_profile_path(name_or_path)
     src = str(path)
-    data = _read_toml(path)
+    origin: dict[str, str] = {}
+    data = _read_toml(path, origin=origin)
     data.setdefault("name", path.stem)
-    prof = _build(Profile, data, "", src)
-    prof = dataclasses.replace(prof, path=src)
-    _semantic_checks(prof, src)
+    try:
+        prof = _build(Profile, data, "", src)
+        prof = dataclasses.replace(prof, path=src)
+        _semantic_checks(prof, src)
+    except ProfileError as e:
+        raise _blame(e, src, origin) from None
     return prof

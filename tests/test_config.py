@@ -125,6 +125,39 @@ def test_extends_overrides_key_by_key_and_reports_errors_in_the_child(tmp_path):
         load_profile(write(tmp_path, 'extends = "no_such"\n', "orphan.toml"))
 
 
+def test_an_error_set_in_a_base_profile_names_the_base(tmp_path):
+    """The merged table was checked as the derived file's: an unknown field in a base was reported
+    as the derived file's, which does not contain it."""
+    write(tmp_path, 'extends = "ned_sim"\n[rates]\nctrl_hz = 25\n[limits]\njoint_vel_scale = 2.0\n', "base.toml")
+    child = write(tmp_path, 'extends = "base.toml"\n', "child.toml")
+    with pytest.raises(ProfileError, match=r"child\.toml: unknown field 'rates\.ctrl_hz' .*\(set in .*base\.toml, which child\.toml extends\)$"):
+        load_profile(child)
+    fixed = write(tmp_path, 'extends = "base.toml"\n[rates]\nctrl_dt = 0.04\n', "fixed.toml")
+    write(tmp_path, 'extends = "ned_sim"\n[limits]\njoint_vel_scale = 2.0\n', "base.toml")
+    with pytest.raises(ProfileError, match=r"field 'limits\.joint_vel_scale' must be in \(0, 1\] \(set in .*base\.toml"):
+        load_profile(fixed)  # a semantic check too
+    own = write(tmp_path, 'extends = "base.toml"\n[limits]\njoint_vel_scale = 3.0\n', "own.toml")
+    with pytest.raises(ProfileError) as e:
+        load_profile(own)
+    assert "set in" not in str(e.value) and "own.toml: field 'limits.joint_vel_scale'" in str(e.value)
+
+
+def test_a_profile_that_changes_backend_type_starts_its_options_afresh(tmp_path):
+    """TOML cannot empty a table, so a base's backend.options merged into another backend type's
+    were unknown fields of it: no CAN profile could extend the bus-latency twin profile."""
+    from vias.runtime.backends.can_drives import parse_options
+
+    can = write(tmp_path, 'extends = "ned_sim_bus_latency"\n[backend]\ntype = "can"\n[backend.options]\n'
+                          'drives = "simulated"\nperception = "simulated"\n', "lat_can.toml")
+    p = load_profile(can)
+    assert p.backend.type == "can" and dict(p.backend.options) == {"drives": "simulated", "perception": "simulated"}
+    assert parse_options(p).drives == "simulated"
+    twin = load_profile(write(tmp_path, 'extends = "ned_can_sim"\n[backend]\ntype = "mujoco"\n', "twin.toml"))
+    assert twin.backend.type == "mujoco" and dict(twin.backend.options) == {}
+    same = load_profile(write(tmp_path, 'extends = "ned_can_sim"\n[backend.options]\nsync_timeout_ms = 80.0\n', "same.toml"))
+    assert same.backend.options["sync_timeout_ms"] == 80.0 and same.backend.options["drives"] == "simulated"  # same type: merged
+
+
 def test_extends_cycle_is_refused(tmp_path):
     a = tmp_path / "a.toml"
     b = tmp_path / "b.toml"
