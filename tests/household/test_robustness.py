@@ -89,6 +89,10 @@ def test_set_wrong_key_or_value_is_a_one_line_error(kv, words, capsys, tmp_path)
     (dict(eval_episodes=0), "eval_episodes"), (dict(final_eval_episodes=0), "final_eval_episodes"),
     (dict(agent="vias_no_vi", beta_half_life=0), "beta_half_life"), (dict(agent="vias", d0_size=0), "d0_size"),
     (dict(agent="vias_no_as", d0_size=0), "d0_size"),
+    # from a review (18 Dec): a negative lr reached Adam after result.json was deleted, a traceback
+    (dict(lr=-1.0), "lr must be a positive number"), (dict(lr=float("nan")), "lr must be a positive number"),
+    (dict(seed=-1), "seed must be >= 0"), (dict(gamma=0.0), "gamma must be in"),
+    (dict(agent="vias", buffer_size=7, critic_batch=8, as_every=1), r"buffer_size must be >= critic_batch \* as_every = 8 for agent vias"),
 ])
 def test_unusable_settings_fail_before_any_file_is_touched(kw, name, tmp_path):
     out = tmp_path / "run"
@@ -225,3 +229,92 @@ def test_write_text_atomic_keeps_the_old_file_when_writing_fails(tmp_path):
     assert p.read_text() == "old\n" and sorted(q.name for q in tmp_path.iterdir()) == ["x.md"]
     write_text_atomic(p, "a\r\nb\n", newline="")
     assert p.read_bytes() == b"a\r\nb\n"
+
+
+# --- from a review of the household code (18 Dec) ----------------------------------------------
+class _GarbageCritic:
+    """A critic whose every answer failed to parse."""
+
+    def __init__(self, domain, mode):
+        self.domain, self.mode = domain, mode
+
+    def evaluate(self, items):
+        import numpy as np
+
+        from vias.training.critic.base import CriticResult, Provenance
+
+        provs = [Provenance("p", "I cannot say", 0.0, False, False, "garbage", "garbage", "v", 0.0, 0, 0, "no number")
+                 for _ in items]
+        return CriticResult(np.zeros(len(items), np.float32), provs)
+
+    def stats(self):
+        return {}
+
+
+def test_a_critic_that_never_answers_in_form_is_one_error_not_a_crash_in_pretraining():
+    from vias.training.household.domain import HouseholdDomain
+    from vias.training.critic import CriticMode
+    from vias.training.household.train import ArgsError
+
+    critic = _GarbageCritic(HouseholdDomain("setup_table"), CriticMode.Q)
+    with pytest.raises(ArgsError, match=r"none of the 64 Value Initialization answers parsed .*'I cannot say'"):
+        train(_tiny(agent="vias"), critic=critic)
+
+
+def test_a_grid_checks_its_critic_before_any_run_trains(capsys, tmp_path, monkeypatch):
+    """A bad --critic was found at the grid's first critic run, after the TDQN runs before it."""
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    _one_line_error(capsys, ["fig3", "--out", str(tmp_path), *SMALL, "--critic", "sim-nosy"], "--critic sim-nosy", "unknown critic spec")
+    _one_line_error(capsys, ["fig3", "--out", str(tmp_path), *SMALL, "--critic", "openai:gpt-4o"], "needs an API key")
+    assert not (tmp_path / "runs").exists()  # no TDQN run trained first
+
+
+def test_llm_policy_with_a_chooser_that_cannot_be_made_is_one_line(capsys, tmp_path):
+    _one_line_error(capsys, ["llm-policy", "--out", str(tmp_path), "--tasks", "setup_table", "--episodes", "1",
+                             "--choosers", "bogus"], "--choosers bogus", "unknown critic spec")
+    _one_line_error(capsys, ["llm-policy", "--out", str(tmp_path), "--tasks", "setup_table", "--episodes", "1",
+                             "--critic", "bogus"], "--critic bogus")
+    _one_line_error(capsys, ["llm-policy", "--out", str(tmp_path), "--tasks", "setup_table", "--episodes", "1",
+                             "--choosers", "sim-clean", "sim-clean"], "lists 'sim-clean' twice")
+
+
+def test_a_task_listed_twice_is_refused_not_trained_and_counted_twice(capsys, tmp_path):
+    _one_line_error(capsys, ["fig3", "--out", str(tmp_path), *SMALL, "--tasks", "setup_table", "setup_table"],
+                    "'setup_table' is listed twice")
+    with pytest.raises(ValueError, match="lists 'sim-clean' twice"):
+        E.table2(Grid(out=str(tmp_path), tasks=("setup_table",), seeds=1), ["sim-clean", "sim-clean"])
+    assert not (tmp_path / "runs").exists()
+
+
+def test_export_of_a_run_whose_model_does_not_load_is_a_one_line_error(capsys, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "model.pt").write_bytes(b"not a torch file")
+    write_json_atomic(run / "result.json", {"args": {"task": "setup_table", "hidden": 32}})
+    _one_line_error(capsys, ["export", "--run", str(run)], "model.pt is not a TDQN model")
+    write_json_atomic(run / "result.json", {"args": {"task": "no_such_task", "hidden": 32}})
+    _one_line_error(capsys, ["export", "--run", str(run)], "names task 'no_such_task'")
+
+
+def test_steps_scale_rounds_the_budget():
+    g = Grid(steps_scale=0.57, tasks=("setup_table",))
+    assert run_args(g, "sim-noisy", "setup_table", "tdqn", 0).total_steps == 5700  # int() made it 5,699
+
+
+def test_a_mean_curve_of_exactly_0_9_reaches_0_9():
+    """Ten per-seed rates whose mean is 0.9 can add up to 0.8999999999999998 in floating point."""
+    rates = [0.8, 0.9, 0.9, 1.0, 1.0, 0.8, 1.0, 1.0, 1.0, 0.6]
+    assert sum(rates) / 10 < 0.9  # the round-off this guards against
+    rs = [{"task": "setup_table", "agent": "vias", "critic": "sim-noisy", "wall_s": 1.0, "final_success_100": r,
+           "steps_to_0.9": None, "curve": [{"step": 0, "success_rate": 0.0}, {"step": 100, "success_rate": r}]}
+          for r in rates]
+    t = E.curves_table(rs, key=lambda r: r["agent"])[("setup_table", "vias")]
+    assert t["mean_curve_steps_to_0.9"] == 100
+
+
+def test_a_subset_of_agents_writes_its_own_folder_not_over_the_whole_figure(capsys, tmp_path):
+    (tmp_path / "fig3").mkdir()
+    (tmp_path / "fig3" / "fig3.md").write_text("the whole figure")
+    main(["fig3", "--out", str(tmp_path), *SMALL, "--agents", "tdqn"])
+    assert (tmp_path / "fig3" / "fig3.md").read_text() == "the whole figure"
+    assert "| TDQN |" in (tmp_path / "fig3_agents-tdqn" / "fig3.md").read_text()

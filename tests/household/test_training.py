@@ -156,7 +156,7 @@ def test_fig3_agents_subset_and_runs_of_an_older_agent_revision_are_not_reused(t
     grid = Grid(out=str(tmp_path / "res"), tasks=("setup_table",), seeds=1, steps_scale=0.02, overrides=over)
     out = fig3(grid, ["rshape", "tdqn"])
     assert [r["agent"] for r in out["results"]] == ["tdqn", "rshape"]  # the experiment's order
-    md = (tmp_path / "res" / "fig3" / "fig3.md").read_text()
+    md = (tmp_path / "res" / "fig3_agents-tdqn-rshape" / "fig3.md").read_text()  # a subset's own folder
     assert "R Shaping" in md and "Q Shaping" not in md and "| VIAS |" not in md
     runs = tmp_path / "res" / "runs" / "sim-noisy" / "setup_table"
     for agent, rev in (("tdqn", 1), ("rshape", 2)):
@@ -187,7 +187,7 @@ def test_llm_policy_counts_its_fallbacks_and_uses_the_runs_discount(tmp_path, mo
     monkeypatch.setattr(D, "HouseholdDomain", Recording)
     grid = Grid(out=str(tmp_path / "res"), tasks=("setup_table",), seeds=1, critic="sim-poor", overrides={"gamma": 0.8})
     rows = llm_policy(grid, episodes=4, choosers=["sim-poor"])["rows"]
-    assert gammas == [0.8]
+    assert gammas and set(gammas) == {0.8}  # the up-front check of the chooser, then its run
     (row,) = rows
     unparsed, decisions = (int(x) for x in row["unparsed_answers"].split(" / "))
     assert decisions == round(row["avg_steps"] * 4)  # one decision per step of the 4 episodes

@@ -75,7 +75,7 @@ class ExperimentArgs(TrainingGridArgs):
 class CurveArgs(ExperimentArgs):
     agents: tuple[str, ...] = ()
     """only these of the experiment's agents (default: all), e.g. --agents rshape to rerun one baseline;
-    the outputs then show only them, so give such a run its own --out"""
+    the outputs then show only them and go to their own folder (fig3_agents-rshape), beside the whole figure's"""
 
 
 @dataclass

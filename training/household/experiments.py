@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from vias.training.files import replacing, write_text_atomic
-from vias.training.household.train import Args, ArgsError, agent_revision, steps_to
+from vias.training.household.train import Args, ArgsError, agent_revision, critic_mode, steps_to
 from vias.training.household.world import TASKS
 
 TASK_TITLES = {"setup_table": "Setup Table", "prepare_food": "Prepare Food", "turn_on_tv": "Turn on TV"}
@@ -71,13 +71,14 @@ class Grid:
     def seed_list(self) -> range:
         return range(self.seed_start, self.seed_start + self.seeds)
 
-    def folder(self, name: str) -> Path:
+    def folder(self, name: str, subset: str = "") -> Path:
         """An experiment's output folder; one run on other seeds than 0.. gets its own (fig3_seeds10-19),
-        and so does one with another critic than the default (fig3_sim-clean): a second experiment in
-        the same --out must not replace the first one's figures. Table II names its critics itself."""
+        and so does one with another critic than the default (fig3_sim-clean) or on a subset of the
+        experiment's agents (``subset``, e.g. fig3_agents-rshape): a second experiment in the same
+        --out must not replace the first one's figures. Table II names its critics itself."""
         tag = "" if self.seed_start == 0 else f"_seeds{self.seed_start}-{self.seed_start + self.seeds - 1}"
         crit = "" if self.critic == Grid.critic or name == "table2" else f"_{self.critic}"
-        return Path(self.out) / f"{name}{crit}{tag}"
+        return Path(self.out) / f"{name}{subset}{crit}{tag}"
 
     @property
     def seeds_text(self) -> str:
@@ -90,6 +91,8 @@ def grid_problem(g: Grid) -> str | None:
         return "no task given (tasks: " + ", ".join(TASKS) + ")"
     if bad := [t for t in g.tasks if t not in TASK_STEPS]:
         return f"unknown task {bad[0]!r} (tasks: {', '.join(TASKS)})"
+    if twice := _repeated(g.tasks):
+        return f"task {twice!r} is listed twice: each (task, agent, seed) is one run, and would be trained and counted twice"
     if g.seeds < 1:
         return f"seeds must be >= 1, got {g.seeds}"
     if g.seed_start < 0:
@@ -99,6 +102,26 @@ def grid_problem(g: Grid) -> str | None:
     if not g.steps_scale > 0:
         return f"steps_scale must be > 0, got {g.steps_scale}"
     return overrides_problem(g.overrides)
+
+
+def _repeated(names: Sequence[str]) -> str | None:
+    """The first name that ``names`` lists more than once (None: all distinct)."""
+    seen: set[str] = set()
+    return next((n for n in names if n in seen or seen.add(n)), None)
+
+
+def critic_problem(spec: str) -> str | None:
+    """Why the critic ``spec`` cannot be made (unknown spec, missing key or SDK), or None. It is built
+    once, with no cache file and no request sent: a typo is one line before any run of a grid trains
+    (a grid found it only at its first critic run, after the TDQN runs before it)."""
+    from vias.training.critic import BackendConfigError, CriticMode, make_critic  # noqa: PLC0415
+    from vias.training.household.domain import HouseholdDomain  # noqa: PLC0415
+
+    try:
+        make_critic(spec, HouseholdDomain(TASKS[0]), CriticMode.Q, cache_path=None).close()
+    except (ValueError, TypeError, BackendConfigError) as e:
+        return f"--critic {spec}: {e}"
+    return None
 
 
 def overrides_problem(overrides: dict) -> str | None:
@@ -193,7 +216,7 @@ def run_dir(grid: Grid, critic: str, task: str, agent: str, seed: int) -> Path:
 
 
 def run_args(grid: Grid, critic: str, task: str, agent: str, seed: int) -> Args:
-    steps = max(1, int(TASK_STEPS[task] * grid.steps_scale))
+    steps = max(1, round(TASK_STEPS[task] * grid.steps_scale))  # round: int() made 0.57 x 10,000 = 5,699
     args = Args(task=task, agent=agent, seed=seed, total_steps=steps, critic=critic,
                 critic_cache=str(Path(grid.out) / "critic_cache.sqlite"),
                 out=str(run_dir(grid, critic, task, agent, seed)))
@@ -230,6 +253,9 @@ def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callabl
     """Run every (critic, task, agent, seed) job not already complete; return all results."""
     from tqdm import tqdm  # noqa: PLC0415
 
+    for spec in dict.fromkeys(c for c, _, agent, _ in jobs if critic_mode(agent) is not None):
+        if problem := critic_problem(spec):
+            raise ArgsError(problem)
     todo, results = [], {}
     for job in jobs:
         args = run_args(grid, *job)
@@ -254,12 +280,18 @@ def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callabl
             with ProcessPoolExecutor(max_workers=grid.workers) as pool:
                 futs = {pool.submit(_run_one, asdict(args)): job for job, args in todo}
                 pending = set(futs)
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fu in finished:
-                        results[futs[fu]] = fu.result()
-                        bar.set_postfix_str(_short(results[futs[fu]]))
-                        bar.update()
+                try:
+                    while pending:
+                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                        for fu in finished:
+                            results[futs[fu]] = fu.result()
+                            bar.set_postfix_str(_short(results[futs[fu]]))
+                            bar.update()
+                except BaseException:
+                    # the runs not started are not started (the pool's exit waited for every queued
+                    # one); those running finish, each a complete run of its own
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
         bar.close()
         log(f"ran {len(todo)} runs in {time.perf_counter() - t0:.0f} s")
     return [results[j] for j in jobs]
@@ -292,7 +324,8 @@ def curves_table(results: list[dict], key: Callable[[dict], str]) -> dict[tuple[
         out[(task, label)] = {
             "steps": steps, "success": mat, "mean": mean, "std": mat.std(0),
             "seed_steps_to_0.9": [r["steps_to_0.9"] for r in rs],
-            "mean_curve_steps_to_0.9": next((s for s, m in zip(steps, mean) if m >= 0.9), None),
+            # with a tolerance: a mean of exactly 0.9 over 10 seeds can add up to 0.8999999999999998
+            "mean_curve_steps_to_0.9": next((s for s, m in zip(steps, mean) if m >= 0.9 - 1e-9), None),
             "final": np.array([final_success_100(r) for r in rs]),
             "wall_s": float(sum(r["wall_s"] for r in rs)), "n": len(rs),
             "critic": rs[0]["critic"],
@@ -421,7 +454,9 @@ def curve_experiment(name: str, grid: Grid, agents: Sequence[str], baseline: str
     results = run_grid(grid, jobs)
     wall = time.perf_counter() - t0
     table = curves_table(results, key=lambda r: AGENT_LABELS[r["agent"]])
-    out = grid.folder(name)
+    # a subset of the agents (one baseline rerun) writes its own folder, not over the whole figure
+    subset = "" if tuple(agents) == EXPERIMENT_AGENTS[name] else "_agents-" + "-".join(agents)
+    out = grid.folder(name, subset)
     out.mkdir(parents=True, exist_ok=True)
     labels = [AGENT_LABELS[a] for a in agents]
     note = critic_note(grid.critic)
@@ -438,6 +473,7 @@ def curve_experiment(name: str, grid: Grid, agents: Sequence[str], baseline: str
 
 FIG3_AGENTS = ("tdqn", "rshape", "qshape", "vias")
 FIG4_AGENTS = ("vias", "vias_no_as", "vias_no_vi")
+EXPERIMENT_AGENTS = {"fig3": FIG3_AGENTS, "fig4": FIG4_AGENTS}
 
 
 def _pick(name: str, all_agents: Sequence[str], only: Sequence[str] | None) -> tuple[str, ...]:
@@ -530,6 +566,8 @@ def table2_critics(include_real: bool = True) -> list[str]:
 
 def table2(grid: Grid, critics: Sequence[str] | None = None) -> dict:
     critics = list(critics or table2_critics())
+    if twice := _repeated(critics):
+        raise ArgsError(f"--critics lists {twice!r} twice")
     jobs = [(c, task, "vias", seed) for c in critics for task in grid.tasks for seed in grid.seed_list]
     t0 = time.perf_counter()
     results = run_grid(grid, jobs)
@@ -600,6 +638,16 @@ def llm_policy(grid: Grid, episodes: int = 100, choosers: Sequence[str] | None =
     if episodes < 1:
         raise ArgsError(f"episodes must be >= 1, got {episodes}")
     specs = list(choosers or dict.fromkeys([grid.critic, "sim-clean"]))
+    if twice := _repeated(specs):
+        raise ArgsError(f"--choosers lists {twice!r} twice")
+    from vias.training.critic import BackendConfigError  # noqa: PLC0415
+
+    gamma = run_args(grid, grid.critic, grid.tasks[0], "vias", grid.seed_start).gamma
+    for spec in specs:  # before any episode: a typo or a missing key is one line, not a traceback
+        try:
+            make_action_chooser(spec, HouseholdDomain(grid.tasks[0], gamma=gamma), seed=0, cache_path=None).close()
+        except (ValueError, TypeError, BackendConfigError) as e:
+            raise ArgsError(f"{'--choosers' if choosers else '--critic'} {spec}: {e}") from None
     # the VIAS policies: complete Fig 3 runs (result.json written last) made with this grid's settings
     policies = {task: [] for task in grid.tasks}
     for task in grid.tasks:

@@ -49,9 +49,17 @@ def load_policy(run: str | Path):
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
         raise ArgsError(f"--run {run}: result.json is not a training result ({type(e).__name__}: {e})") from None
     args = res["args"]
-    env = HouseholdEnv(args["task"])
+    try:
+        env = HouseholdEnv(args["task"])
+    except (KeyError, ValueError, FileNotFoundError) as e:
+        raise ArgsError(f"--run {run}: result.json names task {args['task']!r}, which cannot be loaded ({type(e).__name__}: {e})") from None
     q = make_tdqn(env.world, env.tokenizer, args["hidden"])
-    q.load_state_dict(torch.load(run / "model.pt", weights_only=True))
+    try:
+        q.load_state_dict(torch.load(run / "model.pt", weights_only=True))
+    except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, EOFError, ... for a bad file
+        why = " ".join(str(e).split())[:300]
+        raise ArgsError(f"--run {run}: model.pt is not a TDQN model of this run's task {args['task']!r} and width "
+                        f"{args['hidden']} ({type(e).__name__}: {why})") from None
     q.eval()
     return q, env, res
 

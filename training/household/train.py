@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import math
 import random
 import time
 from dataclasses import asdict, dataclass
@@ -196,6 +197,17 @@ def args_problem(a: Args) -> str | None:
             return f"{name} must be >= 0, got {getattr(a, name)}"
     if not 0.0 <= a.vi_holdout < 1.0:
         return f"vi_holdout must be in [0, 1), got {a.vi_holdout}"
+    if a.seed < 0:
+        return f"seed must be >= 0, got {a.seed}"
+    if not (math.isfinite(a.lr) and a.lr > 0):
+        return f"lr must be a positive number, got {a.lr}"
+    if not 0.0 < a.gamma <= 1.0:
+        return f"gamma must be in (0, 1], got {a.gamma}"
+    if uses_as(a.agent) and a.buffer_size < a.critic_batch * a.as_every:
+        # AS answers are written back to the replay slots their questions were asked for, up to
+        # critic_batch * as_every steps later: a buffer that wraps sooner would give them to newer steps
+        return (f"buffer_size must be >= critic_batch * as_every = {a.critic_batch * a.as_every} for agent {a.agent} "
+                f"(it uses AS), got {a.buffer_size}")
     return None
 
 
@@ -453,6 +465,9 @@ def train(args: Args, critic=None, progress=None) -> dict:
         result = critic.evaluate(items)
         d0_actions = np.array([it.action for it in items], np.int64)
         ok = parsed_mask(result)  # an unparseable answer is no label (not the critic's fallback value)
+        if not ok.any():
+            raise ArgsError(f"--critic {args.critic}: none of the {len(items)} Value Initialization answers parsed as a "
+                            f"value in [0, 1] (first: {result.provenance[0].raw_answer if result.provenance else None!r}); there is nothing to pre-train on")
         before, after = pretrain_q(q_net, optimizer, d0_tokens[ok], d0_actions[ok], result.values[ok],
                                    args.vi_updates, args.vi_batch_size, rng, holdout=args.vi_holdout, info=vi)
         vi |= {"d0_size": len(items), "d0_mse_before": before, "d0_mse_after": after,
