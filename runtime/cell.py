@@ -124,7 +124,13 @@ class NedCell:
         """Put's start as the paper defines it, the pose at the end of Grab: a Grab episode through the
         full pipeline, run by ``grab_policy`` (obs -> action, e.g. the shipped Grab ONNX policy, as the
         runtime chains the skills) or by the scripted controller, then the same hand-over hold as the
-        runtime and a fresh placement point. A failed Grab is replaced by a new one (10 tries)."""
+        runtime and a fresh placement point. A failed Grab is replaced by a new one (10 tries).
+
+        Two ways this is not exactly the runtime's chain, kept because the shipped Put policies were
+        trained with them: the Grab is given ``max_ticks`` = 150 ticks where the runtime's profile
+        gives it task.max_ticks (100; a review counted 1 of 100 shipped-policy Grabs succeeding
+        at ticks 101-150), and the placement point is drawn anew after the Grab, where the runtime's
+        Put keeps the one the Grab saw."""
         from .tasks import scripted
 
         act = grab_policy or scripted.grab

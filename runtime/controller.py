@@ -163,12 +163,17 @@ class ArmController:
         Up to ``START_LIMIT_TOL`` past a limit (encoder round-off, a joint resting on its stop) the
         start is clamped onto the limit and a ``start_clamped`` fault goes out with the next tick;
         further out it raises :class:`BackendError` and nothing is sent."""
-        if setpoint is None:
-            q = self._measured_start(state.joint_pos, tick, state.t)
-        else:
-            q = setpoint.joint_pos
+        start = state if setpoint is None else setpoint
+        what = "measured" if setpoint is None else "set-point"
+        q_in, g_in = np.asarray(start.joint_pos, float), float(start.gripper)
+        # a non-finite start passed every check below (NaN compares false), and each later set-point,
+        # refused as non-finite, fell back to a dead stop at that same start: NaN sent every tick
+        if not (np.isfinite(q_in).all() and math.isfinite(g_in)):
+            raise BackendError(f"the start state is not finite ({what} joints {np.array2string(q_in, precision=4)}, "
+                               f"gripper {g_in}): the controller does not start a motion from it")
+        q = self._measured_start(q_in, tick, state.t) if setpoint is None else q_in
         self.tg.reset(q)
-        self._gripper_cmd = float(state.gripper if setpoint is None else setpoint.gripper)
+        self._gripper_cmd = g_in
         self.tick = tick
 
     def _measured_start(self, q: np.ndarray, tick: int, t: float) -> np.ndarray:

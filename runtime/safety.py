@@ -41,8 +41,16 @@ class FaultLog:
 
 
 def validate_action(action: np.ndarray, dim: int) -> tuple[np.ndarray | None, str | None, str]:
-    """Return (clipped action, None, "") or (None, fault kind, detail)."""
-    a = np.asarray(action, dtype=np.float64)
+    """Return (clipped action, None, "") or (None, fault kind, detail). Only real numbers are an
+    action: strings ("1"), complex values (whose imaginary part a cast drops) or a ragged list are
+    a bad action, held like a wrong shape, not cast or raised."""
+    try:
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "fiub":
+            return None, "bad_action_shape", f"expected {dim} real numbers, got dtype {raw.dtype}"
+        a = raw.astype(np.float64, copy=False)
+    except (TypeError, ValueError) as e:
+        return None, "bad_action_shape", f"expected {dim} real numbers, got {type(action).__name__} ({e})"
     if a.shape != (dim,):
         return None, "bad_action_shape", f"expected shape ({dim},), got {a.shape}"
     vals = a.tolist()  # a handful of floats: Python's min/max/isfinite cost less than NumPy's calls

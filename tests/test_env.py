@@ -357,3 +357,17 @@ def test_put_a_block_let_go_past_the_drop_radius_ends_the_episode_as_a_drop():
     d = float(np.linalg.norm(o["block_pos"][:2] - o["place_pos"][:2]))
     assert 2 * ned.PLACE_RADIUS + 0.005 < d < 0.06, d
     env.close()
+
+
+def test_with_read_latency_a_put_after_grab_sees_its_own_placement_point_from_the_first_tick():
+    """The marker moved after the Grab, but the delayed readings still held the Grab's point: with
+    read_delay_ticks >= 1 the first Put observation showed it (1.4 cm off, then a jump)."""
+    from vias.runtime.config import load_profile
+
+    env = NedSkillEnv("put", profile=load_profile("ned_sim_bus_latency"), put_start="after_grab")
+    obs, _ = env.reset(seed=0)
+    truth = env.cell.backend.data.site_xpos[env.cell.backend.place_site]
+    np.testing.assert_allclose(obs[6:9], truth, rtol=0, atol=1e-6)  # float32 observation; the bug was 1.4 cm
+    obs, *_ = env.step(np.zeros(4, np.float32))
+    np.testing.assert_allclose(obs[6:9], truth, rtol=0, atol=1e-6)
+    env.close()

@@ -249,3 +249,52 @@ def test_what_is_commanded_stays_in_the_workspace_box_on_every_side():
         # not vacuous: the arm did get to every face it was pushed against
         bound = np.where(push > 0, hi, lo)
         np.testing.assert_allclose(p[push != 0], bound[push != 0], atol=1e-3, err_msg=str(push))
+
+
+@pytest.mark.parametrize("bad", [["1", "0", "0", "1"], np.array([0, 0, 0, 1j]), [0, 0, [0], 0]],
+                         ids=["strings", "complex", "ragged"])
+def test_an_action_that_is_not_real_numbers_is_held_not_cast_or_raised(bad):
+    """A ragged list raised out of the loop; strings were cast to numbers; a complex value lost its
+    imaginary part, turning "close" into "open" (a review, 18 Dec)."""
+    a, kind, detail = validate_action(bad, 4)
+    assert a is None and kind == "bad_action_shape" and "real numbers" in detail
+    cell = mock_cell()
+    r = cell.step(bad)
+    assert [f.kind for f in r.tick.faults] == ["bad_action_shape"]
+    assert np.all(np.isfinite(r.tick.command.joint_pos))
+
+
+@pytest.mark.parametrize("joint, gripper", [(np.nan, 0.0), (0.0, np.nan), (np.inf, 0.0)])
+def test_a_start_state_that_is_not_finite_is_refused(joint, gripper):
+    """A NaN measured start passed every check (NaN compares false), and every later set-point,
+    refused as non-finite, fell back to a dead stop at that same start: NaN was sent every tick."""
+    from vias.runtime.backends import BackendError, JointCommand, RobotState
+    from vias.runtime.controller import ArmController
+
+    p = load_profile("ned_sim")
+    ctrl = ArmController(p)
+    q = np.array([0.0, -0.35, 0.3, 0.0, -0.65, 0.0])
+    q[2] = joint if np.isnan(joint) or np.isinf(joint) else q[2]
+    state = RobotState(t=0.0, joint_pos=q, joint_vel=np.zeros(6), gripper=gripper,
+                       objects={"block": np.zeros(3), "place_point": np.zeros(3)})
+    with pytest.raises(BackendError, match="the start state is not finite"):
+        ctrl.reset(state)
+    with pytest.raises(BackendError, match="set-point joints"):
+        ctrl.reset(dataclasses.replace(state, joint_pos=np.zeros(6), gripper=0.0), setpoint=JointCommand(q, gripper))
+
+
+def test_the_twin_refuses_a_command_that_is_not_finite():
+    """Clipping passed NaN through to MuJoCo, which reset its state and wrote MUJOCO_LOG.TXT."""
+    from vias.runtime.backends import BackendError, JointCommand, make_backend
+
+    b = make_backend(load_profile("ned_sim"))
+    b.connect()
+    b.activate(0)
+    try:
+        s = b.read(0.0, 0.04)
+        for q, g in ((np.array([0, 0, np.nan, 0, 0, 0.0]), 0.0), (s.joint_pos, np.nan)):
+            with pytest.raises(BackendError, match="not finite"):
+                b.write(0.0, 0.04, JointCommand(q, g))
+        np.testing.assert_array_equal(b.read(0.0, 0.04).joint_pos, s.joint_pos)
+    finally:
+        b.disconnect()

@@ -7,6 +7,7 @@ set-point linearly from the previous command to the new one, so a 25 Hz command 
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, replace
 
@@ -146,9 +147,14 @@ class MujocoTwin(Backend):
         self._late.clear()  # a reset is instantaneous: no reading from before it is handed out
 
     def set_place_point(self, place_pos: np.ndarray) -> None:
-        """Move the placement marker, leaving the arm and the block as they are."""
+        """Move the placement marker, leaving the arm and the block as they are. Delayed readings
+        (``read_delay_ticks``) show the new point too: it is part of the scene's reset, and a
+        Put episode after a Grab began with the Grab's point for read_delay_ticks ticks."""
         self.model.site_pos[self.place_site] = place_pos
         mujoco.mj_forward(self.model, self.data)
+        point = self.data.site_xpos[self.place_site]
+        for i, late in enumerate(self._late):  # new readings, not edits of ones handed out already
+            self._late[i] = replace(late, objects={**late.objects, "place_point": point.copy()})
 
     def settle(self, seconds: float) -> None:
         """Step physics with the current set-points held (used to settle a grasp at reset)."""
@@ -212,6 +218,8 @@ class MujocoTwin(Backend):
         m, d = self.model, self.data
         q_new = np.minimum(np.maximum(command.joint_pos, self._arm_lo), self._arm_hi)  # np.clip, minus its call overhead
         g_new = float(min(max(float(command.gripper), self.finger_range[0]), self.finger_range[1]))
+        if not (math.isfinite(g_new) and np.isfinite(q_new).all()):  # clipping passes NaN through
+            raise BackendError(f"command not applied: not finite (joints {command.joint_pos}, gripper {command.gripper})")
         q_old, g_old = self._last_cmd.joint_pos, self._last_cmd.gripper
         dq, dg = q_new - q_old, g_new - g_old
         n = max(1, int(round(dt / m.opt.timestep)))
