@@ -337,22 +337,35 @@ def _read_toml(path: Path, chain: tuple[str, ...] = (), origin: dict[str, str] |
     return _merge(parent, data)
 
 
-_FIELD = re.compile(r"(?:field '|\[)([A-Za-z0-9_.]+)")
+_DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
 
 
 def _blame(e: ProfileError, src: str, origin: dict[str, str]) -> ProfileError:
-    """``e`` (about the merged profile ``src``) with the file that set its field named, when that is a
-    base profile: an error in a base was reported as the derived file's, which does not say it."""
-    m = _FIELD.search(str(e))
-    if not m or "missing field" in str(e):  # a field no file set has no file to blame
+    """``e`` (about the merged profile ``src``) with the file that set its field(s) named, when that
+    is a base profile: an error in a base was reported as the derived file's, which does not say it.
+    Every dotted field the message names counts (``'rates.ctrl_dt' must be an integer multiple of
+    rates.sim_dt`` names two, perhaps set in two files); only the text after ``src: `` is read."""
+    text = str(e)
+    body = text[len(src) + 2:] if text.startswith(f"{src}: ") else text
+    if "missing field" in body:  # a field no file set has no file to blame
         return e
-    key = m.group(1)
-    while key and key not in origin:
-        key = key.rpartition(".")[0]  # a list index or an unset child: the nearest table that was set
-    where = origin.get(key)
-    if where is None or where == src:
+    tables = {k for k in origin if "." not in k}
+    where: dict[str, str] = {}
+    for field_ in dict.fromkeys(_DOTTED.findall(body)):
+        if field_.split(".")[0] not in tables:
+            continue  # a file name, a value: not a field
+        key = field_
+        while key and key not in origin:
+            key = key.rpartition(".")[0]  # a list index or an unset child: the nearest table that was set
+        if key:
+            where[field_] = origin[key]
+    if not where or set(where.values()) == {src}:
         return e
-    return ProfileError(f"{e} (set in {where}, which {Path(src).name} extends)")
+    name = Path(src).name
+    if len(set(where.values())) == 1:
+        return ProfileError(f"{e} (set in {next(iter(where.values()))}, which {name} extends)")
+    parts = ", ".join(f"{f} in {'this file' if o == src else o}" for f, o in where.items())
+    return ProfileError(f"{e} (set in: {parts}; {name} extends the others)")
 
 
 def load_profile(name_or_path: str) -> Profile:

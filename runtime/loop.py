@@ -339,11 +339,20 @@ def run(
             try:
                 try:
                     cell.close()  # the drives first: back to a safe state before the log's flush takes its time
+                except KeyboardInterrupt as e:
+                    # a Ctrl-C (or SIGTERM) while the drives are confirming pre-operational: the bus is
+                    # closed all the same (Backend.disconnect), and the run says it was cut short there
+                    summary.interrupted = summary.interrupted or ("SIGTERM" if isinstance(e, Terminated) else "Ctrl-C")
+                    summary.warnings.append("taking the drives down was interrupted: not every drive may have "
+                                            "confirmed pre-operational (the bus was closed)")
                 except BackendError as e:
                     # the drives could not all be taken down (a node that did not confirm
                     # pre-operational): logged, and the run's error unless one is already on its way
                     if recorder:
-                        recorder.log_event(tick, cell.t, "error", f"taking the drives down: {e}", level="ERROR")
+                        try:
+                            recorder.log_event(tick, cell.t, "error", f"taking the drives down: {e}", level="ERROR")
+                        except Exception:  # noqa: BLE001 - the recorder may be what failed; keep this error
+                            pass
                     if summary.error is not None:
                         summary.warnings.append(f"taking the drives down also failed: {e}")
                     else:

@@ -692,3 +692,32 @@ def test_a_reading_the_wire_cannot_carry_is_an_emcy_from_that_drive(drives):
     with pytest.raises(BackendError, match=r"node 3 \(joint_3\) sent EMCY 0x1000"):
         drives.read(0.04, 0.04)
     assert peer.errors and peer.errors[0].startswith("node 3: TPDO1 not encodable")
+
+
+def test_emcys_queued_at_shutdown_do_not_hide_the_drives_confirmations(drives):
+    """Each EMCY read while waiting for the pre-operational heartbeats ended that round: two queued
+    EMCYs (several drives reporting one undervoltage) made a clean shutdown report all seven drives
+    as perhaps still OPERATIONAL, their heartbeats unread behind the EMCYs (a review, 18 Dec)."""
+    peer = drives.peer
+    bus = sniffer(drives)
+    try:
+        for n in (1, 2):
+            i, d = w.emcy(n, w.EMCY_GENERIC)
+            bus.send(can.Message(arbitration_id=i, data=d, is_extended_id=False))
+        time.sleep(0.05)
+        drives.disconnect()  # no error: every node confirmed
+    finally:
+        bus.shutdown()
+    assert set(peer.state.values()) == {w.STATE_PRE_OPERATIONAL}
+
+
+def test_a_ctrl_c_while_the_drives_confirm_pre_operational_is_an_interrupted_run(tmp_path, monkeypatch):
+    """It escaped run() as a KeyboardInterrupt, and the CLI then said the run was stopped while
+    starting, before anything was sent."""
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(CanDrives, "_deactivate", interrupted)
+    s = _episode(tmp_path, "ctrl_c_down")
+    assert s.interrupted == "Ctrl-C" and s.ticks > 0
+    assert any("taking the drives down was interrupted" in w for w in s.warnings)

@@ -140,6 +140,16 @@ def test_an_error_set_in_a_base_profile_names_the_base(tmp_path):
     with pytest.raises(ProfileError) as e:
         load_profile(own)
     assert "set in" not in str(e.value) and "own.toml: field 'limits.joint_vel_scale'" in str(e.value)
+    # a message about two fields set in two files names both (it blamed the first field's file alone)
+    write(tmp_path, 'extends = "ned_sim"\n[rates]\nctrl_dt = 0.04\n', "rates.toml")
+    two = write(tmp_path, 'extends = "rates.toml"\n[rates]\nsim_dt = 0.003\n', "two.toml")
+    with pytest.raises(ProfileError, match=r"must be an integer multiple of rates\.sim_dt \(set in: rates\.ctrl_dt in "
+                                          r".*rates\.toml, rates\.sim_dt in this file; two\.toml extends the others\)$"):
+        load_profile(two)
+    sub = tmp_path / "run[1]"  # a bracket in the path is not a field
+    sub.mkdir()
+    with pytest.raises(ProfileError, match=r"\(set in .*base\.toml, which c\.toml extends\)$"):
+        load_profile(write(sub, 'extends = "../base.toml"\n', "c.toml"))
 
 
 def test_a_profile_that_changes_backend_type_starts_its_options_afresh(tmp_path):

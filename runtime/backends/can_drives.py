@@ -103,6 +103,10 @@ def parse_options(profile) -> CanOptions:
     return o
 
 
+class _BusFailure(BackendError):
+    """The bus itself refused a send or a receive (not a drive's report)."""
+
+
 class CanDrives(Backend):
     name = "can"
     simulated = False  # the loop paces on the monotonic clock and counts deadline misses
@@ -141,7 +145,7 @@ class CanDrives(Backend):
         try:
             self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
         except can.CanError as e:
-            raise BackendError(f"CAN send on {self.where} failed: {e}") from None
+            raise _BusFailure(f"CAN send on {self.where} failed: {e}") from None
         self.frames_out += 1
 
     def _recv(self, timeout: float) -> can.Message | None:
@@ -152,7 +156,7 @@ class CanDrives(Backend):
             try:
                 msg = self.bus.recv(timeout=max(0.0, deadline - time.monotonic()))
             except can.CanError as e:
-                raise BackendError(f"CAN receive on {self.where} failed: {e}") from None
+                raise _BusFailure(f"CAN receive on {self.where} failed: {e}") from None
             if msg is None:
                 return None
             self.frames_in += 1
@@ -216,12 +220,24 @@ class CanDrives(Backend):
         return ", ".join(f"{n} ({self._node_name(n)})" for n in sorted(nodes))
 
     def _gather(self, want: frozenset[int], kind: str, timeout_s: float, got: dict[int, can.Message],
-                accept=lambda data: True) -> None:
+                accept=lambda data: True, reports: list[str] | None = None) -> None:
         """Frames of ``kind`` from the nodes in ``want`` into ``got``, until all arrived or the
-        timeout (``got`` keeps what came if a frame on the way raises)."""
+        timeout (``got`` keeps what came if a frame on the way raises). With ``reports``, a drive's
+        report on the way (an EMCY, a heartbeat out of state) is noted there and the gathering goes
+        on; a failure of the bus itself still raises."""
         deadline = time.monotonic() + timeout_s
         while len(got) < len(want):
-            msg = self._recv(deadline - time.monotonic())
+            try:
+                msg = self._recv(deadline - time.monotonic())
+            except _BusFailure:
+                raise
+            except BackendError as e:
+                if reports is None:
+                    raise
+                reports.append(str(e))
+                if time.monotonic() >= deadline:
+                    return
+                continue
             if msg is not None:
                 k, node = w.kind_of(msg.arbitration_id)
                 if k == kind and node in want and accept(bytes(msg.data)):
@@ -299,9 +315,11 @@ class CanDrives(Backend):
                         self._send(*w.nmt(w.NMT_PRE_OPERATIONAL, n))
                 else:
                     self._send(*w.nmt(w.NMT_PRE_OPERATIONAL))
+                # EMCYs on the way (several drives reporting one undervoltage) are noted, and the
+                # heartbeats queued behind them still read: one ended the round before
                 self._gather(frozenset(pending), "heartbeat", timeout, got,
-                             accept=lambda d: len(d) == 1 and d[0] == w.STATE_PRE_OPERATIONAL)
-            except BackendError as e:
+                             accept=lambda d: len(d) == 1 and d[0] == w.STATE_PRE_OPERATIONAL, reports=problems)
+            except BackendError as e:  # the bus refused a send or a receive: try once more, then report
                 problems.append(str(e))
             pending -= set(got)
             if not pending:

@@ -318,3 +318,16 @@ def test_a_subset_of_agents_writes_its_own_folder_not_over_the_whole_figure(caps
     main(["fig3", "--out", str(tmp_path), *SMALL, "--agents", "tdqn"])
     assert (tmp_path / "fig3" / "fig3.md").read_text() == "the whole figure"
     assert "| TDQN |" in (tmp_path / "fig3_agents-tdqn" / "fig3.md").read_text()
+
+
+def test_rebuilding_figures_from_complete_runs_needs_no_critic(capsys, tmp_path, monkeypatch):
+    """The up-front critic check covers only the runs to train: a figure rebuilt from complete runs
+    of an LLM critic must not ask for its key."""
+    main(["fig3", "--out", str(tmp_path), *SMALL, "--agents", "qshape"])
+    capsys.readouterr()
+    calls = []
+    monkeypatch.setattr(E, "critic_problem", lambda spec: calls.append(spec) or "needs an API key")
+    main(["fig3", "--out", str(tmp_path), *SMALL, "--agents", "qshape"])  # complete: nothing to train
+    assert calls == []
+    _one_line_error(capsys, ["fig3", "--out", str(tmp_path), *SMALL, "--agents", "qshape", "--force"], "needs an API key")
+    assert calls == ["sim-noisy"]

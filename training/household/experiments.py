@@ -253,9 +253,6 @@ def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callabl
     """Run every (critic, task, agent, seed) job not already complete; return all results."""
     from tqdm import tqdm  # noqa: PLC0415
 
-    for spec in dict.fromkeys(c for c, _, agent, _ in jobs if critic_mode(agent) is not None):
-        if problem := critic_problem(spec):
-            raise ArgsError(problem)
     todo, results = [], {}
     for job in jobs:
         args = run_args(grid, *job)
@@ -267,6 +264,10 @@ def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callabl
             results[job] = res
         else:
             todo.append((job, args))
+    # the critics of the runs to train (only those: figures rebuilt from complete runs need no key)
+    for spec in dict.fromkeys(job[0] for job, _ in todo if critic_mode(job[2]) is not None):
+        if problem := critic_problem(spec):
+            raise ArgsError(problem)
     log(f"{len(jobs)} runs: {len(results)} complete, {len(todo)} to do, {grid.workers} worker(s)")
     if todo:
         t0 = time.perf_counter()
