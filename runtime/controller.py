@@ -263,9 +263,12 @@ class ArmController:
         elif self._limit_fault(stop.q, q_prev)[0] is None:
             return stop
         speed = float(np.max(np.abs(sent[1])))
-        if speed > 1e-9:  # not the round-off Ruckig leaves at rest
+        accel = float(np.max(np.abs(sent[2])))
+        if speed > 1e-9 or accel > 1e-9:  # not the round-off Ruckig leaves at rest
+            # at rest in velocity but still accelerating (a reversal point), the halt breaks the jerk limit
+            broken = "acceleration and jerk limits" if speed > 1e-9 else "jerk limit"
             faults.append(self.faults.record(tick, t, "dead_stop", f"no stop within the limits: halted from {speed:.3f} rad/s "
-                                             f"in one tick, over the acceleration and jerk limits"))
+                                             f"and {accel:.3f} rad/s^2 in one tick, over the {broken}"))
         return self.tg.stop_at(q_prev)
 
     def _limit_fault(self, q: np.ndarray, q_prev: np.ndarray) -> tuple[str | None, str]:

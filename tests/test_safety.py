@@ -171,6 +171,22 @@ def test_a_ruckig_refusal_while_moving_with_no_stop_possible_is_a_dead_stop_faul
     np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
 
 
+def test_a_refusal_at_zero_velocity_while_accelerating_is_a_dead_stop_fault():
+    """At a reversal point the set-point is at rest in velocity but still accelerating: halting
+    there in one tick breaks the jerk limit, and that is on record (it passed unreported when only
+    the velocity was looked at)."""
+    cell = mock_cell()
+    tg = cell.ctrl.tg
+    q = np.array(tg.q)
+    tg.restore(q, np.zeros_like(q), np.full_like(q, 0.5))
+    tg.otg = _RefusingRuckig()
+    r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
+    assert [f.kind for f in r.tick.faults] == ["trajectory", "dead_stop"]
+    assert "0.000 rad/s and 0.500 rad/s^2" in r.tick.faults[-1].detail and "jerk limit" in r.tick.faults[-1].detail
+    np.testing.assert_array_equal(r.tick.command.joint_pos, q)
+    assert np.all(r.tick.traj.qdd == 0)
+
+
 def test_a_rejected_setpoint_while_moving_is_followed_by_a_smooth_stop():
     """Moving at speed when a set-point is rejected: the stop is planned from the state last sent,
     so the command keeps within the acceleration limit instead of stopping dead in one tick."""
