@@ -10,6 +10,7 @@ control loop, trivially picklable) and the error format exactly one line.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import re
@@ -111,6 +112,9 @@ class Profile:
     ik: IKConfig = field(default_factory=IKConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     path: str = ""  # where it was loaded from (set by the loader, not by the file)
+    # which file of an extends chain set each dotted key (set by the loader): lets the errors of
+    # tables checked later, such as backend.options, name the base file that set the bad field
+    origin: dict[str, str] = field(default_factory=dict, compare=False, repr=False)
 
     def resolve(self, rel: str) -> Path:
         """Resolve a path from the profile: absolute, else relative to the repository root."""
@@ -169,7 +173,7 @@ def _check(value: Any, tp: Any, where: str, src: str) -> Any:
 
 def _build(cls: type, data: dict, prefix: str, src: str) -> Any:
     hints = typing.get_type_hints(cls)
-    declared = {f.name: f for f in dataclasses.fields(cls) if f.name != "path"}
+    declared = {f.name: f for f in dataclasses.fields(cls) if not (cls is Profile and f.name in ("path", "origin"))}
     unknown = sorted(set(data) - set(declared))
     if unknown:
         where = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
@@ -368,6 +372,16 @@ def _blame(e: ProfileError, src: str, origin: dict[str, str]) -> ProfileError:
     return ProfileError(f"{e} (set in: {parts}; {name} extends the others)")
 
 
+@contextlib.contextmanager
+def blamed(profile: Profile):
+    """Checks of a profile's tables made after loading (a backend's ``backend.options``): a
+    ProfileError raised inside names the base file that set the field, as the loader's own do."""
+    try:
+        yield
+    except ProfileError as e:
+        raise _blame(e, profile.path or profile.name, profile.origin) from None
+
+
 def load_profile(name_or_path: str) -> Profile:
     """Load and validate a profile. ``extends = "ned_sim"`` at the top of a file takes that profile's
     tables and overrides only what the file sets (e.g. ``[policy]`` for another pair of policies)."""
@@ -378,7 +392,7 @@ def load_profile(name_or_path: str) -> Profile:
     data.setdefault("name", path.stem)
     try:
         prof = _build(Profile, data, "", src)
-        prof = dataclasses.replace(prof, path=src)
+        prof = dataclasses.replace(prof, path=src, origin=dict(origin))
         _semantic_checks(prof, src)
     except ProfileError as e:
         raise _blame(e, src, origin) from None

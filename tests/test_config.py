@@ -152,6 +152,26 @@ def test_an_error_set_in_a_base_profile_names_the_base(tmp_path):
         load_profile(write(sub, 'extends = "../base.toml"\n', "c.toml"))
 
 
+@pytest.mark.parametrize("backend", ["mujoco", "can", "mirror_mock"])
+def test_a_bad_backend_option_set_in_a_base_profile_names_the_base(tmp_path, backend):
+    """backend.options are checked by the backend, after loading: their errors named the loaded
+    file even when a base profile set the field."""
+    from vias.runtime.backends import make_backend
+
+    base = {"mujoco": "ned_sim", "can": "ned_can_sim", "mirror_mock": "ned_mock"}[backend]
+    bad = {"mujoco": "read_delay_ticks = -1", "can": "bitrate = 0", "mirror_mock": "block = [0.1, 0.2]"}[backend]
+    field_ = bad.split(" ")[0]
+    write(tmp_path, f'extends = "{base}"\n[backend.options]\n{bad}\n', "base.toml")
+    child = load_profile(write(tmp_path, 'extends = "base.toml"\n[task]\nepisodes = 2\n', "child.toml"))
+    with pytest.raises(ProfileError, match=rf"child\.toml: field 'backend\.options\.{field_}' .*"
+                                          rf"\(set in .*base\.toml, which child\.toml extends\)$"):
+        make_backend(child)
+    own = load_profile(write(tmp_path, f'extends = "base.toml"\n[backend.options]\n{bad}\n', "own.toml"))
+    with pytest.raises(ProfileError) as e:  # set in the loaded file itself: nothing to add
+        make_backend(own)
+    assert "set in" not in str(e.value) and f"own.toml: field 'backend.options.{field_}'" in str(e.value)
+
+
 def test_a_profile_that_changes_backend_type_starts_its_options_afresh(tmp_path):
     """TOML cannot empty a table, so a base's backend.options merged into another backend type's
     were unknown fields of it: no CAN profile could extend the bus-latency twin profile."""

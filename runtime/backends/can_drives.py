@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from ..config import ProfileError, parse_table
+from ..config import ProfileError, blamed, parse_table
 from ..kinematics import ARM_JOINTS, joint_ranges
 from . import can_wire as w
 from .base import Backend, BackendError, JointCommand, RobotState, check_points
@@ -71,6 +71,12 @@ class CanOptions:
 
 
 def parse_options(profile) -> CanOptions:
+    """The CAN backend's ``backend.options``, checked; an error names the file that set the field."""
+    with blamed(profile):
+        return _parse_options(profile)
+
+
+def _parse_options(profile) -> CanOptions:
     src = profile.path or profile.name
     o = parse_table(CanOptions, dict(profile.backend.options), "backend.options", src)
     nodes = [*o.joint_nodes, o.gripper_node]

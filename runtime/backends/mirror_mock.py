@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import parse_table
+from ..config import blamed, parse_table
 from .base import Backend, JointCommand, RobotState, check_points
 
 
@@ -34,8 +34,9 @@ class MirrorMock(Backend):
     def __init__(self, profile) -> None:
         super().__init__(profile)
         src = profile.path or profile.name
-        self.opts = parse_table(MockOptions, dict(profile.backend.options), "backend.options", src)
-        check_points(self.opts, ("block", "place_point"), src)
+        with blamed(profile):
+            self.opts = parse_table(MockOptions, dict(profile.backend.options), "backend.options", src)
+            check_points(self.opts, ("block", "place_point"), src)
 
     def _connect(self) -> None:
         self.arm_range = np.deg2rad(NED2_LIMITS_DEG)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
-from ..config import ProfileError, parse_table
+from ..config import ProfileError, blamed, parse_table
 from .base import Backend, BackendError, JointCommand, RobotState
 
 
@@ -55,9 +55,10 @@ class MujocoTwin(Backend):
         super().__init__(profile)
         # a typo (or a table inherited from another backend) is an error, not ignored
         src = profile.path or profile.name
-        self.opts = parse_table(TwinOptions, dict(profile.backend.options), "backend.options", src)
-        if self.opts.read_delay_ticks < 0:
-            raise ProfileError(f"{src}: field 'backend.options.read_delay_ticks' must be >= 0, got {self.opts.read_delay_ticks}")
+        with blamed(profile):
+            self.opts = parse_table(TwinOptions, dict(profile.backend.options), "backend.options", src)
+            if self.opts.read_delay_ticks < 0:
+                raise ProfileError(f"{src}: field 'backend.options.read_delay_ticks' must be >= 0, got {self.opts.read_delay_ticks}")
         self._delay = self.opts.read_delay_ticks
         self._late: deque[RobotState] = deque(maxlen=max(1, self._delay))  # readings taken before the last writes
         self.model: mujoco.MjModel | None = None
