@@ -51,6 +51,21 @@ def test_ik_failure_holds_and_records_residual():
     assert "residual" in ev.detail and "mm" in ev.detail
 
 
+def test_on_an_ik_failure_the_arm_holds_and_the_gripper_follows_the_action():
+    """README, Safety: only the arm's target was unreachable, so the gripper keeps following a[3]
+    (the training envs share this controller, so the shipped policies were trained with it)."""
+    cell = mock_cell(workspace_min=[-2.0, -2.0, -1.0], workspace_max=[2.0, 2.0, 2.0], ee_step=0.5)
+    closed, g_step = cell.ctrl.gripper_closed, cell.profile.limits.gripper_speed * cell.ctrl.ctrl_dt
+    moved_while_failed = 0
+    for _ in range(12):
+        g_before = cell.ctrl._gripper_cmd
+        r = cell.step(np.array([1.0, 0, 0, 1.0]))  # far out, and close the gripper
+        if "ik_failure" in [f.kind for f in r.tick.faults]:
+            assert r.tick.command.gripper == pytest.approx(g_before + np.clip(closed - g_before, -g_step, g_step))
+            moved_while_failed += r.tick.command.gripper != g_before
+    assert moved_while_failed >= 1
+
+
 def test_workspace_clamp_keeps_target_in_box():
     cell = mock_cell()
     for _ in range(40):
