@@ -156,6 +156,71 @@ def test_the_bus_path_matches_the_twin_open_loop():
         bus.disconnect()
 
 
+# -- the garbage collector ----------------------------------------------------------------------
+def test_no_full_garbage_collection_runs_while_the_drives_are_active():
+    """A full collection traverses the whole heap (180-330 ms in a big-heap process, against the
+    50 ms SYNC timeout) and stops every thread: between a SYNC and its replies it ended runs on a
+    timeout no drive caused. While active, the backend keeps them off; the young generations still
+    run; the thresholds come back on deactivate, and after an activation that failed."""
+    import gc
+
+    from vias.runtime.backends import gc_guard
+
+    before = gc.get_threshold()
+    full, young = [], []
+
+    def count(phase, info):
+        if phase == "start":
+            (full if info["generation"] == 2 else young).append(1)
+
+    def survivors():  # enough long-lived containers to start full collections at the default thresholds
+        return [[i] for i in range(600_000)]  # lists: the collector tracks them (a dict of atomic values it does not)
+
+    b = make_backend(can_profile())
+    b.connect()
+    gc.callbacks.append(count)
+    try:
+        b.activate(0)
+        assert gc_guard.held()
+        full.clear(), young.clear()  # activation itself collects once, before the drives go OPERATIONAL
+        keep = survivors()
+        b.read(0.0, 0.04)
+        assert full == [] and len(young) > 100
+        b.deactivate()
+        assert gc.get_threshold() == before and not gc_guard.held()
+        del keep
+        keep = survivors()  # the same load with the drives down: full collections run again
+        assert len(full) >= 1
+        del keep
+
+        def refused(*a, **k):
+            raise BackendError("stubbed: no OPERATIONAL heartbeat")
+
+        b._nmt_and_wait = refused
+        with pytest.raises(BackendError, match="stubbed"):
+            b.activate(0)
+        assert gc.get_threshold() == before and not gc_guard.held()
+    finally:
+        gc.callbacks.remove(count)
+        b.disconnect()
+    assert gc.get_threshold() == before
+
+
+def test_gc_guard_nests_and_ignores_extra_releases():
+    import gc
+
+    from vias.runtime.backends import gc_guard
+
+    before = gc.get_threshold()
+    gc_guard.hold()
+    gc_guard.hold()  # two backends, say
+    gc_guard.release()
+    assert gc_guard.held() and gc.get_threshold()[2] > 10**8 and gc.get_threshold()[:2] == before[:2]
+    gc_guard.release()
+    gc_guard.release()
+    assert not gc_guard.held() and gc.get_threshold() == before
+
+
 # -- faults -----------------------------------------------------------------------------------
 def test_a_drive_that_does_not_answer_sync_is_named():
     b = CanDrives(can_profile(sync_timeout_ms=30.0), silent_nodes=(3,))

@@ -47,6 +47,7 @@ import numpy as np
 from ..config import ProfileError, blamed, parse_table
 from ..kinematics import ARM_JOINTS, joint_ranges
 from . import can_wire as w
+from . import gc_guard
 from .base import Backend, BackendError, JointCommand, RobotState, check_points
 
 DRIVES = ("hardware", "simulated")
@@ -127,6 +128,7 @@ class CanDrives(Backend):
         self._fault: str | None = None  # the last EMCY, raised again by read/write until the next activate
         self._rtts: list[float] = []  # [s] SYNC sent -> the last node's TPDO1 received, one per read
         self._operational = False  # between a confirmed activate and deactivate: every heartbeat must say OPERATIONAL
+        self._gc_held = False  # between activate and deactivate: no full garbage collections (gc_guard)
         self.frames_out = self.frames_in = 0
 
     # -- naming ---------------------------------------------------------------------------------
@@ -300,11 +302,22 @@ class CanDrives(Backend):
     def _activate(self, seed: int | None) -> None:
         self._fault = None
         self._operational = False
+        if not self._gc_held:  # no full garbage collection while the drives run on SYNC deadlines
+            gc_guard.hold()
+            self._gc_held = True
         self._drain()
         self._nmt_and_wait(w.NMT_START, w.STATE_OPERATIONAL, "OPERATIONAL heartbeat")
         self._operational = True
 
     def _deactivate(self) -> None:
+        try:
+            self._take_drives_down()
+        finally:
+            if self._gc_held:
+                self._gc_held = False
+                gc_guard.release()
+
+    def _take_drives_down(self) -> None:
         """Also after a fault: the drives must leave OPERATIONAL whatever happened before. NMT
         pre-operational to all; the nodes that do not confirm it get it again, addressed to each.
         An EMCY or a refused send on the way does not stop the attempt. A node that never confirms
