@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:<34} {len(rows)} of {len(ta)} rows differ; first at tick {ta[i]}, {gap}")
     n = len(set(a) | set(b))
     if n == 0:  # nothing compared is no evidence that two runs agree
-        print("no scalar stream on a 'tick' timeline in either file (a vias-runtime recording has 17): nothing compared")
+        print("no scalar stream on a 'tick' timeline in either file (a vias-runtime recording of the twin has 17): nothing compared")
         return 1
     print(f"{n - differ} of {n} scalar streams bit-identical" + ("" if differ == 0 else f"; {differ} differ"))
     return 1 if differ else 0
