@@ -265,10 +265,14 @@ class ArmController:
         speed = float(np.max(np.abs(sent[1])))
         accel = float(np.max(np.abs(sent[2])))
         if speed > 1e-9 or accel > 1e-9:  # not the round-off Ruckig leaves at rest
-            # at rest in velocity but still accelerating (a reversal point), the halt breaks the jerk limit
-            broken = "acceleration and jerk limits" if speed > 1e-9 else "jerk limit"
+            # halting in one tick takes the velocity to 0 (an acceleration of at least v / dt) and the
+            # acceleration to 0 (a jerk of at least a / dt): the limits those lower bounds break, if any
+            dt, tg = self.ctrl_dt, self.tg
+            broken = [name for name, need, lim in (("acceleration", np.abs(sent[1]) / dt, tg.a_max), ("jerk", np.abs(sent[2]) / dt, tg.j_max))
+                      if np.any(need > lim)]
+            over = f"over the {' and '.join(broken)} limit{'s' if len(broken) > 1 else ''}" if broken else "not a planned stop"
             faults.append(self.faults.record(tick, t, "dead_stop", f"no stop within the limits: halted from {speed:.3f} rad/s "
-                                             f"and {accel:.3f} rad/s^2 in one tick, over the {broken}"))
+                                             f"and {accel:.3f} rad/s^2 in one tick, {over}"))
         return self.tg.stop_at(q_prev)
 
     def _limit_fault(self, q: np.ndarray, q_prev: np.ndarray) -> tuple[str | None, str]:

@@ -381,7 +381,9 @@ def _profile_text(profile: Profile) -> str:
     """The log's ``run/profile``: the file as written and the settings in effect. A profile that
     ``extends`` another sets only part of them in its own file (ned_sim_ppo: only the policies), so
     the file alone would leave a log reviewer without the rates and limits the run used."""
-    effective = json.dumps(dataclasses.asdict(profile), indent=1)
+    settings = dataclasses.asdict(profile)
+    settings.pop("origin", None)  # the loader's map of which file set each key: not a setting
+    effective = json.dumps(settings, indent=1)
     try:
         with open(profile.path) as f:
             written = f"{profile.path}:\n\n```toml\n{f.read()}\n```"

@@ -186,18 +186,20 @@ def test_a_ruckig_refusal_while_moving_with_no_stop_possible_is_a_dead_stop_faul
     np.testing.assert_array_equal(r.tick.command.joint_pos, q_sent)
 
 
-def test_a_refusal_at_zero_velocity_while_accelerating_is_a_dead_stop_fault():
+@pytest.mark.parametrize("acc, over", [(5.0, "over the jerk limit"), (0.5, "not a planned stop")])
+def test_a_refusal_at_zero_velocity_while_accelerating_is_a_dead_stop_fault(acc, over):
     """At a reversal point the set-point is at rest in velocity but still accelerating: halting
-    there in one tick breaks the jerk limit, and that is on record (it passed unreported when only
-    the velocity was looked at)."""
+    there in one tick is not a planned stop, and it was not reported when only the velocity was
+    looked at. It breaks the jerk limit (60 rad/s^3) when a / dt does: 5 / 0.04 does, 0.5 / 0.04
+    does not."""
     cell = mock_cell()
     tg = cell.ctrl.tg
     q = np.array(tg.q)
-    tg.restore(q, np.zeros_like(q), np.full_like(q, 0.5))
+    tg.restore(q, np.zeros_like(q), np.full_like(q, acc))
     tg.otg = _RefusingRuckig()
     r = cell.step(np.array([1.0, 0.0, 0.0, 0.0]))
     assert [f.kind for f in r.tick.faults] == ["trajectory", "dead_stop"]
-    assert "0.000 rad/s and 0.500 rad/s^2" in r.tick.faults[-1].detail and "jerk limit" in r.tick.faults[-1].detail
+    assert r.tick.faults[-1].detail.endswith(f"halted from 0.000 rad/s and {acc:.3f} rad/s^2 in one tick, {over}")
     np.testing.assert_array_equal(r.tick.command.joint_pos, q)
     assert np.all(r.tick.traj.qdd == 0)
 
