@@ -2,6 +2,7 @@
 answered by the simulated drive chain (MuJoCo plant), plus wire-format and fault tests."""
 
 import dataclasses
+import gc
 import itertools
 import re
 import subprocess
@@ -14,6 +15,7 @@ import pytest
 
 from vias.runtime.backends import BackendError, JointCommand, make_backend
 from vias.runtime.backends import can_wire as w
+from vias.runtime.backends import gc_guard
 from vias.runtime.backends.can_drives import CanDrives
 from vias.runtime.config import REPO_ROOT, ProfileError, load_profile
 from vias.runtime.recorder import read_scalars
@@ -26,6 +28,21 @@ def can_profile(**options):
     prof = load_profile("ned_can_sim")
     opts = {**prof.backend.options, "channel": f"vias-test-{next(_channels)}", **options}
     return dataclasses.replace(prof, backend=dataclasses.replace(prof.backend, options=opts))
+
+
+@pytest.fixture(autouse=True)
+def _gc_guard_released():
+    """Every test ends with the gc guard released: a hold left behind would keep full collections
+    off for every later test of the process (two tests that stubbed _deactivate did so)."""
+    before = gc.get_threshold()
+    yield
+    leaked = gc_guard.held()
+    if leaked:  # put things back, so that one failure does not spread
+        gc_guard._owners.clear()
+        gc.set_threshold(*(gc_guard._saved or before))
+        gc_guard._saved = None
+    assert not leaked, "the test left the gc guard held"
+    assert gc.get_threshold() == before
 
 
 @pytest.fixture
@@ -162,10 +179,6 @@ def test_no_full_garbage_collection_runs_while_the_drives_are_active():
     50 ms SYNC timeout) and stops every thread: between a SYNC and its replies it ended runs on a
     timeout no drive caused. While active, the backend keeps them off; the young generations still
     run; the thresholds come back on deactivate, and after an activation that failed."""
-    import gc
-
-    from vias.runtime.backends import gc_guard
-
     before = gc.get_threshold()
     full, young = [], []
 
@@ -206,19 +219,45 @@ def test_no_full_garbage_collection_runs_while_the_drives_are_active():
     assert gc.get_threshold() == before
 
 
-def test_gc_guard_nests_and_ignores_extra_releases():
-    import gc
-
-    from vias.runtime.backends import gc_guard
-
+def test_gc_guard_counts_owners_and_ignores_extra_releases():
+    """Two backends hold it; one releasing twice does not end the other's hold."""
     before = gc.get_threshold()
-    gc_guard.hold()
-    gc_guard.hold()  # two backends, say
-    gc_guard.release()
-    assert gc_guard.held() and gc.get_threshold()[2] > 10**8 and gc.get_threshold()[:2] == before[:2]
-    gc_guard.release()
-    gc_guard.release()
-    assert not gc_guard.held() and gc.get_threshold() == before
+    a, b = object(), object()
+    try:
+        gc_guard.hold(a)
+        gc_guard.hold(b)
+        gc_guard.hold(a)  # twice is one hold
+        gc_guard.release(a)
+        gc_guard.release(a)
+        assert gc_guard.held() and gc.get_threshold()[2] > 10**8 and gc.get_threshold()[:2] == before[:2]
+        gc_guard.release(b)
+        assert not gc_guard.held() and gc.get_threshold() == before
+    finally:
+        gc_guard.release(a)
+        gc_guard.release(b)
+
+
+def test_an_interrupt_inside_the_gc_guard_leaves_a_state_a_release_undoes(monkeypatch):
+    """A Ctrl-C can land between any two steps. Stopped right after the thresholds are put back
+    (before the owner leaves the count), a second release still ends the hold."""
+    before = gc.get_threshold()
+    owner = object()
+    real_set = gc.set_threshold
+    calls = []
+
+    def interrupt_after(*t):
+        real_set(*t)
+        calls.append(t)
+        if len(calls) == 2:  # the release's restore
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(gc, "set_threshold", interrupt_after)
+    gc_guard.hold(owner)
+    with pytest.raises(KeyboardInterrupt):
+        gc_guard.release(owner)
+    assert gc.get_threshold() == before and gc_guard.held()  # restored, still counted
+    gc_guard.release(owner)  # the backend's next way out (_shutdown) releases again
+    assert not gc_guard.held() and gc.get_threshold() == before and gc_guard._saved is None
 
 
 # -- faults -----------------------------------------------------------------------------------
@@ -369,7 +408,7 @@ def test_the_can_backend_needs_a_whole_millisecond_period():
     [
         ({"bogus": 1}, "unknown field 'backend.options.bogus'"),
         ({"drives": "maybe"}, "'backend.options.drives' must be one of hardware, simulated"),
-        ({"drives": "hardware", "perception": "simulated"}, "perception' = 'simulated' needs drives = 'simulated'"),
+        ({"drives": "hardware", "perception": "simulated"}, "perception' = 'simulated' needs backend.options.drives = 'simulated'"),
         ({"joint_nodes": [1, 2, 3, 4, 5, 7]}, "must be distinct node ids"),
         ({"sync_timeout_ms": "fast"}, "'backend.options.sync_timeout_ms' must be a number"),
         ({"block": [0.25]}, "'backend.options.block' must list 3 finite numbers (x, y, z), got [0.25]"),
@@ -457,7 +496,7 @@ def test_real_drives_cannot_reset_the_scene_and_say_so(tmp_path):
     from vias.runtime.backends.can_sim_drives import SimulatedDriveChain
     from vias.runtime.cell import NedCell
 
-    with pytest.raises(ProfileError, match="'task.start' = 'reset' needs drives = 'simulated'"):
+    with pytest.raises(ProfileError, match="'task.start' = 'reset' needs backend.options.drives = 'simulated'"):
         make_backend(can_profile(drives="hardware", perception="static"))
     prof = _homing_profile(can_profile(drives="hardware", perception="static"))
     chain = SimulatedDriveChain(prof, interface="virtual", channel=prof.backend.options["channel"],
@@ -613,10 +652,11 @@ def test_disconnect_closes_the_link_even_if_deactivating_is_interrupted():
     def interrupted():
         raise KeyboardInterrupt  # e.g. a second Ctrl-C while waiting for the heartbeats
 
-    b._deactivate = interrupted
+    b._take_drives_down = interrupted  # the real _deactivate around it: the gc guard is released all the same
     with pytest.raises(KeyboardInterrupt):
         b.disconnect()
     assert not b.is_connected and not b.is_active and b.bus is None and not peer._thread.is_alive()
+    assert not gc_guard.held()
 
 
 def test_wire_byte_layout_is_the_documented_little_endian_one():
@@ -782,7 +822,7 @@ def test_a_ctrl_c_while_the_drives_confirm_pre_operational_is_an_interrupted_run
     def interrupted(self):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(CanDrives, "_deactivate", interrupted)
+    monkeypatch.setattr(CanDrives, "_take_drives_down", interrupted)
     s = _episode(tmp_path, "ctrl_c_down")
     assert s.interrupted == "Ctrl-C" and s.ticks > 0
     assert any("taking the drives down was interrupted" in w for w in s.warnings)

@@ -172,6 +172,17 @@ def test_a_bad_backend_option_set_in_a_base_profile_names_the_base(tmp_path, bac
     assert "set in" not in str(e.value) and f"own.toml: field 'backend.options.{field_}'" in str(e.value)
 
 
+def test_a_cross_field_backend_option_error_names_the_file_of_each_field(tmp_path):
+    """The user's own `drives` edit against the base's `perception`: the message sent them to the
+    base alone, since it named the second field without its table."""
+    from vias.runtime.backends import make_backend
+
+    child = load_profile(write(tmp_path, 'extends = "ned_can_sim"\n[backend.options]\ndrives = "hardware"\n', "child.toml"))
+    with pytest.raises(ProfileError, match=r"needs backend\.options\.drives = 'simulated' \(set in: backend\.options\.perception in "
+                                          r".*ned_can_sim\.toml, backend\.options\.drives in this file; child\.toml extends the others\)$"):
+        make_backend(child)
+
+
 def test_a_profile_that_changes_backend_type_starts_its_options_afresh(tmp_path):
     """TOML cannot empty a table, so a base's backend.options merged into another backend type's
     were unknown fields of it: no CAN profile could extend the bus-latency twin profile."""

@@ -90,9 +90,9 @@ def _parse_options(profile) -> CanOptions:
     if o.perception not in PERCEPTION:
         raise ProfileError(f"{src}: field 'backend.options.perception' must be one of {', '.join(PERCEPTION)}, got {o.perception!r}")
     if o.perception == "simulated" and o.drives != "simulated":
-        raise ProfileError(f"{src}: field 'backend.options.perception' = 'simulated' needs drives = 'simulated'")
+        raise ProfileError(f"{src}: field 'backend.options.perception' = 'simulated' needs backend.options.drives = 'simulated'")
     if o.drives == "hardware" and profile.task.start == "reset":
-        raise ProfileError(f"{src}: field 'task.start' = 'reset' needs drives = 'simulated' (real drives cannot reset the scene; use start = 'home')")
+        raise ProfileError(f"{src}: field 'task.start' = 'reset' needs backend.options.drives = 'simulated' (real drives cannot reset the scene; use start = 'home')")
     check_points(o, ("block", "place_point"), src)
     if o.bitrate <= 0:
         raise ProfileError(f"{src}: field 'backend.options.bitrate' must be positive, got {o.bitrate}")
@@ -103,7 +103,7 @@ def _parse_options(profile) -> CanOptions:
     if o.perception == "static" and profile.task.start == "reset":
         raise ProfileError(f"{src}: field 'backend.options.perception' = 'static' cannot follow a scene reset "
                            f"(task.start = 'reset' moves the block; static perception would report the fixed "
-                           f"backend.options.block): use perception = 'simulated' or task.start = 'home'")
+                           f"backend.options.block): use backend.options.perception = 'simulated' or task.start = 'home'")
     ms = profile.rates.ctrl_dt * 1000.0
     if abs(ms - round(ms)) > 1e-9 or round(ms) < 1:
         raise ProfileError(f"{src}: field 'rates.ctrl_dt' must be a whole number of milliseconds for the CAN backend (TIME frames carry ms)")
@@ -128,7 +128,6 @@ class CanDrives(Backend):
         self._fault: str | None = None  # the last EMCY, raised again by read/write until the next activate
         self._rtts: list[float] = []  # [s] SYNC sent -> the last node's TPDO1 received, one per read
         self._operational = False  # between a confirmed activate and deactivate: every heartbeat must say OPERATIONAL
-        self._gc_held = False  # between activate and deactivate: no full garbage collections (gc_guard)
         self.frames_out = self.frames_in = 0
 
     # -- naming ---------------------------------------------------------------------------------
@@ -302,9 +301,7 @@ class CanDrives(Backend):
     def _activate(self, seed: int | None) -> None:
         self._fault = None
         self._operational = False
-        if not self._gc_held:  # no full garbage collection while the drives run on SYNC deadlines
-            gc_guard.hold()
-            self._gc_held = True
+        gc_guard.hold(self)  # no full garbage collection while the drives run on SYNC deadlines
         self._drain()
         self._nmt_and_wait(w.NMT_START, w.STATE_OPERATIONAL, "OPERATIONAL heartbeat")
         self._operational = True
@@ -313,9 +310,7 @@ class CanDrives(Backend):
         try:
             self._take_drives_down()
         finally:
-            if self._gc_held:
-                self._gc_held = False
-                gc_guard.release()
+            gc_guard.release(self)
 
     def _take_drives_down(self) -> None:
         """Also after a fault: the drives must leave OPERATIONAL whatever happened before. NMT
@@ -352,6 +347,7 @@ class CanDrives(Backend):
         self._shutdown()
 
     def _shutdown(self) -> None:
+        gc_guard.release(self)  # a no-op after deactivate; here for a way out that skipped it
         try:
             if self.peer is not None:
                 self.peer.close()
