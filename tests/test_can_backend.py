@@ -826,3 +826,13 @@ def test_a_ctrl_c_while_the_drives_confirm_pre_operational_is_an_interrupted_run
     s = _episode(tmp_path, "ctrl_c_down")
     assert s.interrupted == "Ctrl-C" and s.ticks > 0
     assert any("taking the drives down was interrupted" in w for w in s.warnings)
+
+
+def test_bench_can_gc_runs_and_the_guard_row_has_no_full_collection():
+    """The benchmark behind the README's garbage-collector figures still runs (a short session)."""
+    out = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "bench_can_gc.py"), "--ticks", "20", "--heap", "50000",
+                          "--modes", "guard", "none"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = {line.split()[0]: line.split() for line in out.stdout.splitlines() if line.split() and line.split()[0] in ("guard", "none")}
+    assert set(rows) == {"guard", "none"}, out.stdout
+    assert rows["guard"][1] == "0" and "all 20 ticks" in " ".join(rows["guard"]), out.stdout
