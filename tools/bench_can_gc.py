@@ -1,12 +1,12 @@
 #!/usr/bin/env python
 """The garbage collector against the CAN backend's SYNC deadline, in a process with a large heap.
 
-    .venv/bin/python tools/bench_can_gc.py [--ticks 300] [--modes none guard freeze] [--heap 300000]
+    .venv/bin/python tools/bench_can_gc.py [--ticks 300] [--heap 300000] [--alloc 3000] [--modes none guard freeze]
 
 For each mode, in a fresh subprocess (the collector's state is per process): torch imported and
-``--heap`` long-lived containers built (a training process, or the test suite, looks like this),
+``--heap`` long-lived entries built (each a dict holding a list: two tracked containers) (a training process, or the test suite, looks like this),
 then a session of the CAN backend with the simulated drive chain on a virtual bus, ``--ticks``
-read/write exchanges, each tick allocating ``--alloc`` small containers and keeping a tenth of
+read/write exchanges, each tick allocating ``--alloc`` such entries and keeping a tenth of
 them (so the heap grows, as a long run's does). Prints per mode: full (generation-2) collections
 during the session and their durations, the young collections, SYNC round-trip median / p99 / max,
 and the error that ended the session, if any.
@@ -88,15 +88,15 @@ def session(mode: str, ticks: int, heap_n: int, alloc: int) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ticks", type=int, default=300)
-    ap.add_argument("--heap", type=int, default=300_000, help="long-lived containers built before the session")
-    ap.add_argument("--alloc", type=int, default=3000, help="containers allocated per tick (a tenth kept)")
+    ap.add_argument("--heap", type=int, default=300_000, help="long-lived entries (a dict holding a list) built before the session")
+    ap.add_argument("--alloc", type=int, default=3000, help="entries allocated per tick (a tenth kept)")
     ap.add_argument("--modes", nargs="+", default=["none", "guard", "freeze"], choices=["none", "guard", "freeze"])
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
         print(json.dumps(session(a.child, a.ticks, a.heap, a.alloc)))
         return 0
-    print(f"CAN session of {a.ticks} ticks, simulated drives, torch imported, {a.heap:,} long-lived containers, "
+    print(f"CAN session of {a.ticks} ticks, simulated drives, torch imported, {a.heap:,} long-lived entries, "
           f"{a.alloc:,} allocated per tick ({a.alloc // 10:,} kept); a fresh process per mode")
     print(f"{'mode':<7} {'full GCs':>8} {'full GC ms (min-max)':>21} {'young GCs':>9} {'SYNC rtt ms med/p99/max':>24}  ended")
     for mode in a.modes:

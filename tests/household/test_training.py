@@ -243,6 +243,11 @@ def test_step_ratio_measured_bound_and_missing():
     b = step_ratio(9000, None, 30000)  # TDQN never reached 0.9 in 30k: ratio < 0.3
     assert b["bound"] and b["ratio"] == pytest.approx(0.3) and b["met"] and b["text"] == "< 0.30 (bound)"
     assert step_ratio(12000, None, 30000)["met"] is False  # a bound of 0.4 proves nothing about 1/3
+    # a bound is rounded up, never down to a tighter one; an exact hundredth stays as it is
+    assert step_ratio(14000, None, 48000)["text"] == "< 0.30 (bound)"  # 0.2917
+    assert step_ratio(9000, None, 42000)["text"] == "< 0.22 (bound)"  # 0.2143
+    assert step_ratio(12000, None, 48000)["text"] == "< 0.25 (bound)"  # 0.25 exactly
+    assert step_ratio(6000, None, 30000)["text"] == "< 0.20 (bound)"  # 0.2, which float division leaves at 0.2
     assert step_ratio(None, 5000, 30000) == {"ratio": None, "bound": False, "met": False,
                                               "text": "VIAS never reached 0.9"}
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 import sys
 import time
@@ -406,7 +407,9 @@ def step_ratio(vias_steps: int | None, tdqn_steps: int | None, tdqn_budget: int 
         return {"ratio": None, "bound": False, "met": False, "text": "VIAS never reached 0.9"}
     if tdqn_steps is None:
         r = vias_steps / tdqn_budget
-        return {"ratio": r, "bound": True, "met": r <= target, "text": f"< {r:.2f} (bound)"}
+        # an upper bound is rounded up: 14,000 / 48,000 = 0.2917 is "< 0.30", not "< 0.29" (the text
+        # rounded to nearest until 25 Dec, which stated a tighter bound than the runs support)
+        return {"ratio": r, "bound": True, "met": r <= target, "text": f"< {math.ceil(round(r * 100, 9)) / 100:.2f} (bound)"}
     r = vias_steps / tdqn_steps
     return {"ratio": r, "bound": False, "met": r <= target, "text": f"{r:.2f}"}
 
