@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import numpy as np
+
 from vias.runtime.config import REPO_ROOT
 
 
@@ -173,8 +175,15 @@ def test_settings_that_cannot_make_a_figure_are_refused_before_any_run(tmp_path)
     for bad, flag in ((dict(every_m=0), "--every-m"), (dict(every_m=-2), "--every-m"), (dict(beta0=-1.0), "--beta0"),
                       (dict(beta0=float("nan")), "--beta0"), (dict(beta_decay_fraction=1.5), "--beta-decay-fraction"),
                       (dict(f_map="fixed", f_scale=0.0), "--f-scale"), (dict(smooth_points=0), "--smooth-points"),
-                      (dict(seeds=0), "--seeds"), (dict(workers=0), "--workers"), (dict(total_timesteps=0), "--total-timesteps")):
+                      (dict(seeds=0), "--seeds"), (dict(workers=0), "--workers"), (dict(total_timesteps=0), "--total-timesteps"),
+                      # from a review: the training scripts refuse these, but fig2 calls train() directly, so they
+                      # passed (-1 evaluated at every step; 0 episodes made every point NaN; a negative seed failed
+                      # in every worker; a repeated task trained each run twice at once)
+                      (dict(eval_every=-1), "--eval-every"), (dict(eval_every=256, eval_episodes=0), "--eval-episodes"),
+                      (dict(seed_start=-3), "--seed-start"), (dict(seed_start=2**32 - 2, seeds=5), "--seed-start"),
+                      (dict(tasks=("grab", "grab")), "--tasks"), (dict(agents=("ppo", "vias", "ppo")), "--agents")):
         assert flag in (args_problem(Args(**bad)) or ""), bad
+    assert args_problem(Args(eval_every=0, eval_episodes=0)) is None  # no evaluation grid: the episodes are unused
     assert args_problem(Args(every_m=0, agents=("ppo",))) is None  # PPO alone queries no critic
     assert args_problem(Args(beta0=0.0, beta_decay_fraction=0.0)) is None  # beta = 0 is plain PPO: allowed
     for module, flag in (("vias.training.fig2", "--out"), ("vias.training.vias_ppo", "--run-dir")):
@@ -182,6 +191,18 @@ def test_settings_that_cannot_make_a_figure_are_refused_before_any_run(tmp_path)
                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
         assert r.returncode == 2 and "needs --no-norm-reward" in r.stderr, (module, r.stderr[-500:])
         assert not (tmp_path / module).exists() or not any((tmp_path / module).iterdir())
+
+
+def test_a_level_ppo_never_reaches_has_no_ratio():
+    """It read 1.00 (NaN > 0 is false, so the fallback for PPO itself applied)."""
+    from vias.training.fig2 import _reach_cells
+
+    steps = np.array([1024, 2048, 3072])
+    _, ratio = _reach_cells(steps, np.array([0.0, 1.0, 2.0]), steps, np.array([0.0, np.nan, np.nan]), 1.5, 1, is_ppo=False)
+    assert ratio == "-"
+    _, ratio = _reach_cells(steps, np.array([0.0, 1.0, 2.0]), steps, np.array([0.0, 2.0, 2.0]), 1.5, 1, is_ppo=False)
+    assert ratio == "1.50"  # VIAS at 3072, PPO at 2048
+    assert _reach_cells(steps, np.array([0.0, 1.0, 2.0]), steps, np.array([0.0, 1.0, 2.0]), 1.5, 1, is_ppo=True)[1] == "1.00"
 
 
 def test_vias_training_refuses_bad_shaping_settings_before_making_a_run_folder(tmp_path):

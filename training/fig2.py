@@ -338,7 +338,8 @@ def steps_cell(t: float, steps: np.ndarray) -> str:
 def _reach_cells(steps, mean, steps_p, mean_p, level: float, k: int, is_ppo: bool) -> tuple[str, str]:
     """Table cells for one level: the agent's steps to reach it ("never (> last)") and the ratio to PPO's."""
     t, t_ppo = steps_to_reach(steps, mean, level, k), steps_to_reach(steps_p, mean_p, level, k)
-    ratio = t / t_ppo if not is_ppo and t_ppo > 0 else 1.0
+    # PPO against itself is 1; a level PPO never reaches (NaN) gives no ratio, shown as "-" (it read 1.00)
+    ratio = 1.0 if is_ppo else (t / t_ppo if t_ppo > 0 else float("nan"))
     return steps_cell(t, steps), f"{ratio:.2f}" if np.isfinite(ratio) else "-"
 
 
@@ -506,12 +507,21 @@ def args_problem(a: Args) -> str | None:
             return f"{flag}: unknown {', '.join(map(repr, unknown))} (known: {', '.join(known)})"
         if not given:
             return f"{flag} needs at least one of: {', '.join(known)}"
+        if dup := sorted({x for x in given if given.count(x) > 1}):
+            return f"{flag}: {', '.join(map(repr, dup))} given twice (each run would be trained twice at once)"
     if "vias" in a.agents and (problem := vias_args_problem(a)):
         return problem
     for flag, value in (("--seeds", a.seeds), ("--smooth-points", a.smooth_points), ("--workers", a.workers),
                         ("--total-timesteps", a.total_timesteps), ("--n-envs", a.n_envs)):
         if value < 1:
             return f"{flag} must be >= 1, got {value}"
+    # the training scripts' own checks (vias-train-ppo refuses these; the runs here call train() directly)
+    if not (0 <= a.seed_start and a.seed_start + a.seeds - 1 < 2**32):
+        return f"--seed-start: seeds must be in 0 .. 2**32 - 1 (numpy's seed range), got {a.seed_start} .. {a.seed_start + a.seeds - 1}"
+    if a.eval_every < 0:
+        return f"--eval-every must be >= 0 (0: no evaluation curve), got {a.eval_every}"
+    if a.eval_every > 0 and a.eval_episodes < 1:
+        return f"--eval-episodes must be >= 1 with --eval-every > 0, got {a.eval_episodes}"
     if a.curve == "eval" and a.eval_every <= 0:
         return "--curve eval needs --eval-every N > 0 (the deterministic evaluation grid it plots)"
     return None
