@@ -141,6 +141,22 @@ def test_training_success_table_counts_successes_and_steps_to_each_level(tmp_pat
     assert f"| put | vias | 1 | 100 / 200 | 1.00 | {15 * 1024} | {19 * 1024} |" in md
 
 
+def test_half_of_ppos_gain_is_not_a_level_when_ppo_gained_nothing(tmp_path):
+    """PPO ending lower than it began made "half of PPO's gain" a level below its start, reached by
+    both agents at the first point: a ratio of 1.00 that said nothing (from a review)."""
+    from vias.training.fig2 import Args, aggregate
+
+    _fake_run(tmp_path, "put", "ppo", [0.5] * 10 + [0.1] * 10)  # mean return 5 falling to 1
+    _fake_run(tmp_path, "put", "vias", [0.5] * 20)
+    md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path)))
+    row = next(line for line in md.splitlines() if line.startswith("| put | vias |"))
+    assert row.endswith("| - (PPO gained nothing: 3.00) | - |"), row
+    _fake_run(tmp_path / "up", "put", "ppo", [0.0] * 10 + [0.5] * 10)  # and a PPO that learns keeps the column
+    _fake_run(tmp_path / "up", "put", "vias", [0.0] * 5 + [0.5] * 15)
+    md = aggregate(Args(tasks=("put",), seeds=1, out=str(tmp_path / "up")))
+    assert "| put | vias | 1 | 5.00 +- 0.00 | 0.50 | 15360 | 0.75 | 10240 (2.50) | 0.67 |" in md, md
+
+
 def test_seed_start_selects_the_seeds_aggregated(tmp_path):
     from vias.training.fig2 import Args, aggregate
 

@@ -424,7 +424,11 @@ def aggregate(a: Args) -> str:
         for agent, (steps, ys) in curves.items():
             if "ppo" in curves:
                 cells = [_reach_cells(steps, ys.mean(0), steps_p, ys_p.mean(0), lv, k, agent == "ppo") for lv in (level, half)]
-                reach = f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]}"
+                if half <= float(sm_p[0]):  # PPO ended no higher than it started: no gain to go half of
+                    cells[1] = (f"- (PPO gained nothing: {half:.2f})", "-")
+                    reach = f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} | -"
+                else:
+                    reach = f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]}"
             else:  # PPO not in this aggregation: no level to reach, but the agent's own figures still count
                 reach = "- | - | - | -"
             succ = [float(json.loads((run_path(out, task, agent, s) / "result.json").read_text()).get("eval_success_rate", float("nan")))
