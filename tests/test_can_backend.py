@@ -186,8 +186,13 @@ def test_no_full_garbage_collection_runs_while_the_drives_are_active():
         if phase == "start":
             (full if info["generation"] == 2 else young).append(1)
 
-    def survivors():  # enough long-lived containers to start full collections at the default thresholds
-        return [[i] for i in range(600_000)]  # lists: the collector tracks them (a dict of atomic values it does not)
+    # enough long-lived containers to start full collections at the default thresholds: CPython runs
+    # one only once those promoted since the last exceed a quarter of the heap it left, so the count
+    # follows this process's heap (the suite's grows as it runs), half of it at least
+    n = max(600_000, len(gc.get_objects()) // 2)
+
+    def survivors():
+        return [[i] for i in range(n)]  # lists: the collector tracks them (a dict of atomic values it does not)
 
     b = make_backend(can_profile())
     b.connect()
