@@ -25,7 +25,7 @@ from .backends.base import BackendError
 from .cell import NedCell
 from .config import Profile
 from .controller import Stopwatch, policy_spec
-from .policy import OnnxPolicy
+from .policy import OnnxPolicy, PolicyError
 from .recorder import RunRecorder
 
 
@@ -159,8 +159,16 @@ def policy_provenance(policy: OnnxPolicy) -> str:
 def load_policies(profile: Profile) -> dict[str, OnnxPolicy]:
     out = {}
     for task in dict.fromkeys(profile.task.sequence):
-        path = profile.resolve(getattr(profile.policy, task))
-        out[task] = OnnxPolicy(path, expect=policy_spec(task, profile))
+        given = getattr(profile.policy, task)
+        path = profile.resolve(given)
+        try:
+            out[task] = OnnxPolicy(path, expect=policy_spec(task, profile))
+        except PolicyError as e:
+            if not path.exists() and not Path(given).is_absolute():  # say where a relative path was looked for
+                raise PolicyError(f"{e} (policy.{task} = {given!r}: a relative policy path is taken from the repository "
+                                  f"root, not from the profile's folder; give an absolute path for a file elsewhere)") from None
+            raise
+    return out
     return out
 
 
@@ -362,6 +370,8 @@ def run(
             finally:
                 if recorder:
                     recorder.close()  # and the log closed even if taking the drives down failed
+                    if recorder.close_warning:
+                        summary.warnings.append(recorder.close_warning)
     return summary
 
 

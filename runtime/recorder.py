@@ -77,6 +77,15 @@ def _obs_slice(name: str) -> slice:
 _OBS_TCP = _obs_slice("tcp_pos")  # the TCP after the tick, from the observation built from the state after it
 
 
+def _no_display() -> bool:
+    """Linux without an X or Wayland display, where the viewer cannot open a window."""
+    import os
+    import sys
+
+    return sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+                                                    or os.environ.get("WAYLAND_SOCKET"))
+
+
 class RunRecorder:
     def __init__(self, path: str | Path | None, *, recording_id: str, flush_ticks: int = 250, spawn: bool = False,
                  diagnostics=None) -> None:
@@ -88,6 +97,13 @@ class RunRecorder:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(self.path)))
         self.warning: str | None = None
+        self.close_warning: str | None = None  # a live viewer that could not be reached at the end
+        self._live = False
+        if spawn and _no_display():
+            # the viewer would start, fail to open a window and exit, and the stream to it would
+            # then fail the log's last flush after 7 s of retries (a traceback, no summary)
+            spawn = False
+            self.warning = "live viewer not started (no display: DISPLAY and WAYLAND_DISPLAY are unset); recording to file only"
         if spawn:
             try:
                 # the viewer binary is installed beside this interpreter (rerun-sdk's `rerun`)
@@ -99,6 +115,7 @@ class RunRecorder:
                     os.environ["PATH"] = bindir + os.pathsep + os.environ.get("PATH", "")
                 self.rec.spawn(connect=False)
                 sinks.append(rr.GrpcSink())
+                self._live = True
             except Exception as e:  # no viewer binary or no display: keep the file, say so
                 first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
                 self.warning = f"live viewer not started ({first}); recording to file only"
@@ -237,6 +254,13 @@ class RunRecorder:
         finally:
             try:
                 self.rec.flush()
+            except Exception as e:  # noqa: BLE001
+                if not self._live:
+                    raise
+                # the live viewer went away (closed, or it could not open a window): the file sink
+                # was flushed with the rest; the run says so instead of ending on a traceback
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                self.close_warning = f"live viewer unreachable at the end ({first}); the file is complete"
             finally:
                 self.rec.disconnect()  # the file is closed even if sending the last ticks failed
                 self._closed = True

@@ -389,6 +389,8 @@ def test_the_summary_says_when_a_skill_was_not_run_after_the_one_before_failed()
         (["--profile", "nope"], "no such profile"),
         (["--profile", "BAD"], "unknown field 'rates.ctrl_hz'"),
         (["--profile", "MISSING_POLICY"], "policy file not found"),
+        # a relative path is the repository root's, not the profile folder's: the error says so
+        (["--profile", "RELATIVE_POLICY"], "a relative policy path is taken from the repository root"),
         (["--profile", "WRONG_POLICY"], "policy is for task 'put', expected 'grab'"),
         (["--profile", "TINY", "--seed", "-1"], "--seed must be >= 0, got -1"),  # a traceback after activation before
         (["--profile", "TINY", "--episodes", "0"], "--episodes must be at least 1, got 0"),
@@ -404,6 +406,10 @@ def test_bad_input_gives_one_clear_line(args, needle, tmp_path, tiny_profile):
     elif args[1] == "MISSING_POLICY":
         p = tmp_path / "missing.toml"
         p.write_text(text.replace(str(tiny_profile.parent / "grab.onnx"), str(tmp_path / "nowhere.onnx")))
+        args = ["--profile", str(p)]
+    elif args[1] == "RELATIVE_POLICY":
+        p = tmp_path / "relative.toml"
+        p.write_text(text.replace(str(tiny_profile.parent / "grab.onnx"), "my_runs/grab.onnx"))
         args = ["--profile", str(p)]
     elif args[1] == "WRONG_POLICY":
         p = tmp_path / "wrong.toml"
@@ -581,6 +587,60 @@ def test_a_recorder_warning_is_in_the_summary_even_when_quiet(tiny_profile, tmp_
     summary = run(prof, seed=0, episodes=1, rrd_path=str(tmp_path / "w.rrd"), progress=None)
     assert summary.warnings == ["live viewer not started (test); recording to file only"]
     assert "  warning         live viewer not started (test)" in summary.format()
+
+
+def test_a_live_viewer_without_a_display_is_a_warning_not_a_traceback(tmp_path, monkeypatch):
+    """--spawn-viewer on a headless machine: the viewer started, failed to open a window and exited;
+    the log's last flush then raised after 7 s of gRPC retries, so the run ended on a traceback and
+    no summary (a new user's walkthrough). Without a display nothing is spawned; a viewer that is
+    gone by the end is a warning, and the file is still closed."""
+    import rerun as rr
+
+    from vias.runtime import loop
+    from vias.runtime.recorder import RunRecorder
+
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(var, raising=False)
+
+    def no_spawn(self, *a, **k):
+        raise AssertionError("spawned a viewer with no display")
+
+    monkeypatch.setattr(rr.RecordingStream, "spawn", no_spawn)
+    rec = RunRecorder(tmp_path / "v.rrd", recording_id="v", spawn=True)
+    assert "no display" in rec.warning and "recording to file only" in rec.warning
+    rec.close()
+    assert rec.close_warning is None and (tmp_path / "v.rrd").stat().st_size > 0
+
+    class GoneViewer:  # the stream whose live sink cannot be reached at the end
+        def __init__(self, real):
+            self.real = real
+
+        def flush(self):
+            raise RuntimeError("gRPC has been unable to connect for 7s\nmore")
+
+        def disconnect(self):
+            self.real.disconnect()
+
+    for live in (True, False):
+        rec = RunRecorder(tmp_path / f"g{live}.rrd", recording_id="g")
+        rec._live, rec.rec = live, GoneViewer(rec.rec)
+        if live:
+            rec.close()
+            assert rec.close_warning == "live viewer unreachable at the end (gRPC has been unable to connect for 7s); the file is complete"
+        else:  # no live viewer: a failing flush is the file's, and stays an error
+            with pytest.raises(RuntimeError):
+                rec.close()
+        assert rec._closed
+
+    class Gone(loop.RunRecorder):
+        def close(self):
+            super().close()
+            self.close_warning = "live viewer unreachable at the end (test); the file is complete"
+
+    monkeypatch.setattr(loop, "RunRecorder", Gone)
+    summary = run(load_profile("ned_sim"), seed=0, episodes=1, rrd_path=str(tmp_path / "w.rrd"), progress=None)
+    assert summary.warnings == ["live viewer unreachable at the end (test); the file is complete"]
+    assert "  warning         live viewer unreachable at the end (test)" in summary.format()
 
 
 @pytest.mark.parametrize("which", ["shipped", "trained"])

@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vias-critic", description="VIAS critic tools (cache, audit, demo).")
     sub = p.add_subparsers(dest="command", required=True)
 
-    c = sub.add_parser("cache", help="export, import or inspect a critic cache (SQLite)")
+    c = sub.add_parser("cache", help="export, import, summarise (info) or check (verify) a critic cache (SQLite)")
     csub = c.add_subparsers(dest="action", required=True)
     for action, help_text in (("export", "write every row to a JSONL file"),
                               ("import", "add the rows of a JSONL export (existing keys are kept)"),
