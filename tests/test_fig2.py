@@ -164,7 +164,7 @@ def test_seed_start_selects_the_seeds_aggregated(tmp_path):
         _fake_run(tmp_path, "put", agent, [0.0] * 20, seed=0)
         _fake_run(tmp_path, "put", agent, [1.0] * 20, seed=1)
     md = aggregate(Args(tasks=("put",), seeds=1, seed_start=1, out=str(tmp_path)))
-    assert "1 seeds requested (1..1)" in md
+    assert "1 seed requested (1..1)" in md
     assert "| put | vias | 1 | 200 / 200 | 1.00 |" in md  # seed 1's runs, not seed 0's
 
 

@@ -379,7 +379,7 @@ def aggregate(a: Args) -> str:
     grid = (f"mean accumulated reward of the training episodes finished in each rollout (every {a.n_envs * VArgs.n_steps:,} steps)"
             if a.curve == "train"
             else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
-    seed_text = f"{a.seeds} seeds requested" + (f" ({a.seed_start}..{a.seed_start + a.seeds - 1})" if a.seed_start else "")
+    seed_text = f"{a.seeds} seed{'s' if a.seeds != 1 else ''} requested" + (f" ({a.seed_start}..{a.seed_start + a.seeds - 1})" if a.seed_start else "")
     lines.append(f"{seed_text}, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
                  f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}, critic gamma {a.critic_gamma}; reward {a.reward}, "

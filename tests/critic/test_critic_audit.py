@@ -164,6 +164,9 @@ def test_audit_cli_prints_table_writes_png_and_json(tmp_path, capsys):
 def test_audit_cli_on_a_missing_path_is_a_clear_error(tmp_path, capsys):
     assert cli_main(["audit", str(tmp_path / "nope")]) == 2
     assert "no critic log" in capsys.readouterr().err
+    (tmp_path / "ppo_run").mkdir()  # a folder with no log, e.g. a plain-PPO run: the error says why there is none
+    assert cli_main(["audit", str(tmp_path / "ppo_run")]) == 2
+    assert "plain PPO and TDQN do not" in capsys.readouterr().err
 
 
 def test_console_script_demo_end_to_end(tmp_path):

@@ -234,7 +234,8 @@ def read_critic_log(path: str | os.PathLike) -> list[dict[str, Any]]:
     """All records from a log file, or from every ``critic_log*.jsonl`` under a run directory."""
     files = find_logs(path)
     if not files:
-        raise FileNotFoundError(f"no {LOG_FILENAME} under {path}")
+        raise FileNotFoundError(f"no {LOG_FILENAME} under {path} (a run that asked a critic writes one: VIAS and the "
+                                f"household's shaped agents do, plain PPO and TDQN do not)")
     out = []
     for file in files:
         out.extend(_iter_file(file))
