@@ -423,12 +423,13 @@ def aggregate(a: Args) -> str:
             half = float(sm_p[0]) + 0.5 * (level - float(sm_p[0]))
         for agent, (steps, ys) in curves.items():
             if "ppo" in curves:
-                cells = [_reach_cells(steps, ys.mean(0), steps_p, ys_p.mean(0), lv, k, agent == "ppo") for lv in (level, half)]
+                t, r = _reach_cells(steps, ys.mean(0), steps_p, ys_p.mean(0), level, k, agent == "ppo")
                 if half <= float(sm_p[0]):  # PPO ended no higher than it started: no gain to go half of
-                    cells[1] = (f"- (PPO gained nothing: {half:.2f})", "-")
-                    reach = f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} | -"
+                    half_cells = f"- (PPO gained nothing: {half:.2f}) | -"
                 else:
-                    reach = f"{cells[0][0]} | {cells[0][1]} | {cells[1][0]} ({half:.2f}) | {cells[1][1]}"
+                    t_h, r_h = _reach_cells(steps, ys.mean(0), steps_p, ys_p.mean(0), half, k, agent == "ppo")
+                    half_cells = f"{t_h} ({half:.2f}) | {r_h}"
+                reach = f"{t} | {r} | {half_cells}"
             else:  # PPO not in this aggregation: no level to reach, but the agent's own figures still count
                 reach = "- | - | - | -"
             succ = [float(json.loads((run_path(out, task, agent, s) / "result.json").read_text()).get("eval_success_rate", float("nan")))
@@ -519,13 +520,16 @@ def args_problem(a: Args) -> str | None:
                         ("--total-timesteps", a.total_timesteps), ("--n-envs", a.n_envs)):
         if value < 1:
             return f"{flag} must be >= 1, got {value}"
-    # the training scripts' own checks (vias-train-ppo refuses these; the runs here call train() directly)
     if not (0 <= a.seed_start and a.seed_start + a.seeds - 1 < 2**32):
         return f"--seed-start: seeds must be in 0 .. 2**32 - 1 (numpy's seed range), got {a.seed_start} .. {a.seed_start + a.seeds - 1}"
-    if a.eval_every < 0:
-        return f"--eval-every must be >= 0 (0: no evaluation curve), got {a.eval_every}"
-    if a.eval_every > 0 and a.eval_episodes < 1:
-        return f"--eval-episodes must be >= 1 with --eval-every > 0, got {a.eval_episodes}"
+    # the training scripts' own checks on the settings the runs share (the runs call train()
+    # directly, so vias-train-ppo's check never saw them: --eval-every -1 evaluated every step)
+    from .ppo_ned import Args as PA
+    from .ppo_ned import ppo_args_problem
+
+    for task in a.tasks:
+        if problem := ppo_args_problem(PA(**run_settings(task, "ppo", a.seed_start, a))):
+            return problem
     if a.curve == "eval" and a.eval_every <= 0:
         return "--curve eval needs --eval-every N > 0 (the deterministic evaluation grid it plots)"
     return None
