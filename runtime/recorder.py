@@ -77,6 +77,11 @@ def _obs_slice(name: str) -> slice:
 _OBS_TCP = _obs_slice("tcp_pos")  # the TCP after the tick, from the observation built from the state after it
 
 
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
 def _no_display() -> bool:
     """Linux without an X or Wayland display, where the viewer cannot open a window."""
     import os
@@ -117,8 +122,7 @@ class RunRecorder:
                 sinks.append(rr.GrpcSink())
                 self._live = True
             except Exception as e:  # no viewer binary or no display: keep the file, say so
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                self.warning = f"live viewer not started ({first}); recording to file only"
+                self.warning = f"live viewer not started ({_first_line(e)}); recording to file only"
         if sinks:
             self.rec.set_sinks(*sinks)
         rr.set_log_time_enabled(False, recording=self.rec)
@@ -259,8 +263,7 @@ class RunRecorder:
                     raise
                 # the live viewer went away (closed, or it could not open a window): the file sink
                 # was flushed with the rest; the run says so instead of ending on a traceback
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                self.close_warning = f"live viewer unreachable at the end ({first}); the file is complete"
+                self.close_warning = f"live viewer unreachable at the end ({_first_line(e)}); the file is complete"
             finally:
                 self.rec.disconnect()  # the file is closed even if sending the last ticks failed
                 self._closed = True

@@ -4,8 +4,8 @@
     .venv/bin/python tools/bench_can_gc.py [--ticks 300] [--heap 300000] [--alloc 3000] [--modes none guard freeze]
 
 For each mode, in a fresh subprocess (the collector's state is per process): torch imported and
-``--heap`` long-lived entries built (each a dict holding a list: two tracked containers) (a training process, or the test suite, looks like this),
-then a session of the CAN backend with the simulated drive chain on a virtual bus, ``--ticks``
+``--heap`` long-lived entries built, each a dict holding a list (a training process, or the test
+suite, looks like this), then a session of the CAN backend with the simulated drive chain on a virtual bus, ``--ticks``
 read/write exchanges, each tick allocating ``--alloc`` such entries and keeping a tenth of
 them (so the heap grows, as a long run's does). Prints per mode: full (generation-2) collections
 during the session and their durations, the young collections, SYNC round-trip median / p99 / max,
@@ -36,6 +36,7 @@ def session(mode: str, ticks: int, heap_n: int, alloc: int) -> dict:
     import gc
     import time
 
+    import numpy as np
     import torch  # noqa: F401  (a big-heap process)
 
     from vias.runtime.backends import BackendError, JointCommand, gc_guard, make_backend
@@ -79,8 +80,6 @@ def session(mode: str, ticks: int, heap_n: int, alloc: int) -> dict:
         gc.callbacks.remove(count)
         rtts = [x * 1e3 for x in b._rtts]
         b.disconnect()
-    import numpy as np
-
     return dict(mode=mode, ticks=done, full_ms=full_ms, young=young[0], error=err, heap=len(heap),
                 rtt=[float(np.median(rtts)), float(np.percentile(rtts, 99)), float(np.max(rtts))] if rtts else None)
 
