@@ -175,8 +175,8 @@ def test_the_bus_path_matches_the_twin_open_loop():
 
 # -- the garbage collector ----------------------------------------------------------------------
 def test_no_full_garbage_collection_runs_while_the_drives_are_active():
-    """A full collection traverses the whole heap (180-330 ms in a big-heap process, against the
-    50 ms SYNC timeout) and stops every thread: between a SYNC and its replies it ended runs on a
+    """A full collection traverses the whole heap (166-221 ms in a big-heap process by
+    tools/bench_can_gc.py, against the 50 ms SYNC timeout) and stops every thread: between a SYNC and its replies it ended runs on a
     timeout no drive caused. While active, the backend keeps them off; the young generations still
     run; the thresholds come back on deactivate, and after an activation that failed."""
     before = gc.get_threshold()

@@ -2,7 +2,7 @@
 
 CPython's cyclic collector runs a full (generation-2) collection now and then, and it traverses
 every container object in the process: in a process with a large heap (torch imported, a few
-hundred thousand objects) one took 179-330 ms here, several times the CAN backend's 50 ms SYNC
+hundred thousand objects) one took 166-221 ms in ``tools/bench_can_gc.py``, several times the CAN backend's 50 ms SYNC
 timeout. All threads wait for it, so one falling between a SYNC and its replies ends the run on a
 SYNC timeout that no drive caused.
 
@@ -20,9 +20,8 @@ not, and CPython 3.11 starts a full collection only once the objects promoted si
 exceed a quarter of those that one left in generation 2, a count from which the frozen heap is
 then missing: full collections come more often. ``tools/bench_can_gc.py`` (300 CAN ticks in a
 big-heap process, 3,000 allocations a tick, 300 kept) measured 17 full collections of 13-33 ms after
-a freeze, 7 of 166-221 ms with neither, none under this guard (25 Dec); a trial of freezing on
-18 Dec missed SYNC deadlines in every big-heap run. ``gc.disable()`` would also stop the young collections, so a
-long session would keep all its cyclic garbage.
+a freeze, 7 of 166-221 ms with neither, none under this guard (25 Dec). ``gc.disable()`` would
+also stop the young collections, so a long session would keep all its cyclic garbage.
 """
 
 from __future__ import annotations
