@@ -462,8 +462,25 @@ def test_ctrl_c_is_one_line_and_keeps_the_runs_for_a_resume(tmp_path):
 def test_unknown_tasks_or_agents_are_refused_before_any_run_and_make_no_folder(tmp_path):
     """--tasks grap started the pool, failed every run one by one and left their folders behind."""
     for flags, says in ((["--tasks", "grap"], "--tasks: unknown 'grap' (known: grab, put)"),
-                        (["--agents", "foo"], "--agents: unknown 'foo' (known: ppo, vias)")):
+                        (["--agents", "foo"], "--agents: unknown 'foo' (known: ppo, vias, vias_vi)")):
         r = subprocess.run([sys.executable, "-m", "vias.training.fig2", *flags, "--seeds", "1", "--out", str(tmp_path / "out")],
                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
         assert r.returncode == 2 and r.stderr.strip() == f"vias-fig2: error: {says}", r.stderr[-800:]
         assert not (tmp_path / "out").exists()
+
+
+def test_the_vias_vi_agent_initializes_v_before_the_same_shaping(tmp_path):
+    """--agents vias_vi: VIAS with Value Initialization of V on --vi-samples states; the count is part
+    of the run's settings, the VI fit is in result.json and the summary names it. With
+    --vi-samples 0 it would be the vias agent under another name, and is refused."""
+    base = [sys.executable, "-m", "vias.training.fig2", "--tasks", "grab", "--agents", "vias_vi", "--seeds", "1", "--total-timesteps", "512",
+            "--n-envs", "2", "--workers", "1", "--out", str(tmp_path / "out")]
+    r = subprocess.run([*base, "--vi-samples", "64"], capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "out" / "grab_vias_vi_seed0" / "result.json").read_text())
+    assert res["settings"]["vi_samples"] == 64 and res["vi_labels"] == 64 and res["vi_final_mse"] < res["vi_initial_mse"]
+    assert res["critic_stats"]["queries"] == 64 + 512  # VI's labels, then AS on every step
+    md = (tmp_path / "out" / "fig2.md").read_text()
+    assert "| grab | vias_vi | 1 |" in md and "Value Initialization on 64 random-action states" in md
+    bad = subprocess.run([*base, "--vi-samples", "0"], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert bad.returncode == 2 and bad.stderr.strip() == "vias-fig2: error: --vi-samples must be >= 1 for the vias_vi agent, got 0"

@@ -314,12 +314,44 @@ def test_fixed_f_map_divides_by_the_return_scale_when_rewards_are_normalised(tmp
 
 
 def test_value_initialization_fits_v_to_the_critic_before_learning(tmp_path):
-    """VI (off by default for PPO, as in the paper): V regressed onto f * vi_scale on random-action
-    states, before the first rollout; the fit is recorded and lowers the error to the critic."""
-    a = train_vias(tiny(tmp_path, "vi", vi_samples=64, vi_epochs=30, vi_scale=2.0))
-    assert a["vi_samples"] == 64
+    """VI (off by default for PPO, as in the paper): V regressed, before the first rollout, onto f
+    mapped into return units by the affine map fitted on the random rollouts' returns; the fit is
+    recorded, lowers the error to the labels and is deterministic."""
+    a = train_vias(tiny(tmp_path, "vi", vi_samples=64, vi_epochs=30))
+    assert a["vi_samples"] == 64 and a["vi_labels"] == 64
     assert a["vi_final_mse"] < 0.5 * a["vi_initial_mse"]
+    assert a["vi_map_lo"] < a["vi_map_hi"] <= 0.0  # dense Grab rewards of a random policy are costs
+    assert a["vi_map_lo"] <= a["vi_label_mean"] <= a["vi_map_hi"]
     assert a["critic_stats"]["queries"] == 64 + 512 // 2  # VI's labels, then AS on every 2nd step of 2 envs
+    b = train_vias(tiny(tmp_path, "vi2", vi_samples=64, vi_epochs=30))
+    assert {k: v for k, v in a.items() if k.startswith("vi_")} == {k: v for k, v in b.items() if k.startswith("vi_")}
+
+
+def test_discounted_returns_end_at_episode_ends_and_after_the_last_step():
+    from vias.training.vias_ppo import discounted_returns
+
+    r = np.array([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])
+    d = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
+    G = discounted_returns(r, d, 0.5)
+    assert G[:, 0].tolist() == [1.0 + 0.5 * 2.0, 2.0, 3.0]  # env 0's episode ends at step 1
+    assert G[:, 1].tolist() == [1.0 + 0.5 * (1.0 + 0.5), 1.0 + 0.5, 1.0]
+
+
+def test_value_initialization_labels_follow_the_f_map(tmp_path, monkeypatch):
+    """With --f-map fixed the labels are f * f_scale / VecNormalize's return scale, the shaping's map;
+    with a constant critic answer every label is that one value."""
+    from vias.training.critic.base import CriticResult, Provenance
+    from vias.training.critic.critic import PromptCritic
+
+    def half(self, items):
+        provs = [Provenance(prompt="p", raw_answer="0.5", value=0.5, parsed=True, cache_hit=False, backend="b", model="m",
+                            template_version="t") for _ in items]
+        return CriticResult(np.full(len(items), 0.5, np.float32), provs)
+
+    monkeypatch.setattr(PromptCritic, "evaluate", half)
+    a = train_vias(tiny(tmp_path, "fixed", vi_samples=64, vi_epochs=30, f_map="fixed", f_scale=10.0, norm_reward=False, beta0=0.0))
+    assert a["vi_label_mean"] == pytest.approx(5.0)
+    assert "vi_map_lo" not in a
 
 
 def test_value_initialization_labels_only_the_states_whose_answer_is_feedback(tmp_path, monkeypatch):
@@ -336,7 +368,7 @@ def test_value_initialization_labels_only_the_states_whose_answer_is_feedback(tm
         return CriticResult(np.array([p.value for p in provs], np.float32), provs)
 
     monkeypatch.setattr(PromptCritic, "evaluate", fake_evaluate)
-    kw = dict(vi_samples=60, vi_epochs=30, vi_scale=2.0, beta0=0.0)
+    kw = dict(vi_samples=60, vi_epochs=30, beta0=0.0)
     skip = train_vias(tiny(tmp_path, "skip", invalid_feedback="skip", **kw))
     fallback = train_vias(tiny(tmp_path, "fallback", **kw))
     assert skip["vi_labels"] == 20 and fallback["vi_labels"] == 40  # never the 20 with no answer

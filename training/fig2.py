@@ -49,7 +49,8 @@ class Args:
     tasks: tuple[str, ...] = ("grab", "put")
     """skills to learn: grab, put"""
     agents: tuple[str, ...] = ("ppo", "vias")
-    """ppo (plain PPO) and/or vias (VIAS-PPO: Adaptive Shaping of V by the critic)"""
+    """ppo (plain PPO), vias (VIAS-PPO: Adaptive Shaping of V by the critic) and/or vias_vi (the same
+    with Value Initialization of V first, --vi-samples states; not in the paper's Fig 2)"""
     seeds: int = 5
     """seeds per (task, agent)"""
     seed_start: int = 0
@@ -97,6 +98,8 @@ class Args:
     """VecNormalize reward scaling, for both agents"""
     invalid_feedback: Literal["fallback", "skip"] = VArgs.invalid_feedback
     """VIAS: shape with an unparsed answer's fallback 0 (the issue's rule), or skip that state"""
+    vi_samples: int = 4096
+    """vias_vi: random-action states labelled by the critic for Value Initialization"""
 
 
 # Options added after the first runs, with the value every run made before the option existed had.
@@ -110,16 +113,23 @@ def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
     """Everything that determines one run's result; a completed run is reused only if these match."""
     common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
                   n_envs=a.n_envs, gae_lambda=a.gae_lambda)
-    later = ("reward", "norm_reward") + (("f_map", "critic_gamma", "invalid_feedback") if agent == "vias" else ())
-    if agent == "vias":
+    shaped = agent in VIAS_AGENTS
+    later = ("reward", "norm_reward") + (("f_map", "critic_gamma", "invalid_feedback") if shaped else ())
+    if shaped:
         common |= dict(critic=a.critic, critic_seed=seed, every_m=a.every_m, beta0=a.beta0, beta_decay_fraction=a.beta_decay_fraction,
                        shape_gae=a.shape_gae)
     for name in later:
         if getattr(a, name) != SETTINGS_BEFORE_OPTION[name]:
             common[name] = getattr(a, name)
-    if agent == "vias" and a.f_map == "fixed":
+    if shaped and a.f_map == "fixed":
         common["f_scale"] = a.f_scale
+    if agent == "vias_vi":
+        common["vi_samples"] = a.vi_samples
     return common
+
+
+VIAS_AGENTS = ("vias", "vias_vi")
+AGENTS = ("ppo", *VIAS_AGENTS)
 
 
 def run_path(out: Path, task: str, agent: str, seed: int) -> Path:
@@ -185,7 +195,7 @@ def _run_one_locked(run_dir: Path, task: str, agent: str, seed: int, a: Args) ->
         from .ppo_ned import train
 
         res = train(PA(**settings, **paths))
-    elif agent == "vias":
+    elif agent in VIAS_AGENTS:
         from .vias_ppo import Args as VA
         from .vias_ppo import train_vias
 
@@ -253,7 +263,7 @@ def run_code_version(run_dir: Path, result: dict) -> str:
 
 
 SUCCESS_LEVELS = (0.5, 0.9)
-LABELS = {"ppo": "PPO", "vias": "VIAS (AS)"}
+LABELS = {"ppo": "PPO", "vias": "VIAS (AS)", "vias_vi": "VIAS (VI + AS)"}
 
 
 def success_curves(out: Path, task: str, agents: tuple[str, ...], seeds: list[int]) -> dict:
@@ -380,9 +390,12 @@ def aggregate(a: Args) -> str:
             if a.curve == "train"
             else f"deterministic evaluation every {a.eval_every} steps on {a.eval_episodes} episodes")
     seed_text = f"{a.seeds} seed{'s' if a.seeds != 1 else ''} requested" + (f" ({a.seed_start}..{a.seed_start + a.seeds - 1})" if a.seed_start else "")
+    vi_text = (f"; vias_vi: Value Initialization on {a.vi_samples} random-action states (labels: f by the same f map, fitted on "
+               "their returns), then the same AS" if "vias_vi" in a.agents else "")
     lines.append(f"{seed_text}, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
-                 f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}, critic gamma {a.critic_gamma}; reward {a.reward}, "
+                 f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}, critic gamma {a.critic_gamma}"
+                 f"{vi_text}; reward {a.reward}, "
                  f"norm_reward {a.norm_reward}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
                  "seed-mean curve, and the +- beside the final mean return is the std over seeds of each seed's final return smoothed the same "
                  "way; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
@@ -507,15 +520,17 @@ def args_problem(a: Args) -> str | None:
         return problem
     from vias.runtime.tasks import ned  # noqa: PLC0415
 
-    for flag, given, known in (("--tasks", a.tasks, ned.TASKS), ("--agents", a.agents, ("ppo", "vias"))):
+    for flag, given, known in (("--tasks", a.tasks, ned.TASKS), ("--agents", a.agents, AGENTS)):
         if unknown := [x for x in given if x not in known]:
             return f"{flag}: unknown {', '.join(map(repr, unknown))} (known: {', '.join(known)})"
         if not given:
             return f"{flag} needs at least one of: {', '.join(known)}"
         if dup := sorted({x for x in given if given.count(x) > 1}):
             return f"{flag}: {', '.join(map(repr, dup))} given twice (each run would be trained twice at once)"
-    if "vias" in a.agents and (problem := vias_args_problem(a)):
+    if set(VIAS_AGENTS) & set(a.agents) and (problem := vias_args_problem(a)):
         return problem
+    if "vias_vi" in a.agents and a.vi_samples < 1:
+        return f"--vi-samples must be >= 1 for the vias_vi agent, got {a.vi_samples}"
     for flag, value in (("--seeds", a.seeds), ("--smooth-points", a.smooth_points), ("--workers", a.workers),
                         ("--total-timesteps", a.total_timesteps), ("--n-envs", a.n_envs)):
         if value < 1:
@@ -551,7 +566,7 @@ def main() -> None:
     if a.aggregate_only:  # nothing is made in --out unless there is something to aggregate
         print(_aggregate_or_exit(a))
         return
-    if "vias" in a.agents and (problem := critic_problem(a.critic, a.critic_gamma)):  # not needed to aggregate
+    if set(VIAS_AGENTS) & set(a.agents) and (problem := critic_problem(a.critic, a.critic_gamma)):  # not needed to aggregate
         usage_error("vias-fig2", problem)
     Path(a.out).mkdir(parents=True, exist_ok=True)
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds

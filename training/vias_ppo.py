@@ -52,8 +52,9 @@ M = 1, beta0 = 3 was the only setting that reached PPO's final Grab return clear
 none did. The paper does not give its M or beta for PPO.
 
 Value Initialization is not used for on-policy PPO (as in the paper), but stays available with
-``--vi-samples N``: N states from random-action rollouts are labelled by the critic and V is
-regressed onto ``f * vi_scale`` before learning.
+``--vi-samples N``: N states from random-action rollouts are labelled by the critic, f is mapped
+onto the return scale by the same ``--f-map``, fitted on those rollouts' returns, and V is
+regressed onto it before learning (:func:`value_initialization`).
 
 The critic's statistics (queries, cache hits, invalid answers) and f against the learned V are
 printed every rollout, written to a critic log (``vias-critic audit`` reads it), to
@@ -110,8 +111,10 @@ class Args(PPOArgs):
     previous state's target (through gamma V'_t) and this rollout's advantages, not its own state's"""
     vi_samples: int = 0
     """Value Initialization states (0: off, as in the paper for on-policy PPO)"""
-    vi_scale: float = 1.0
-    vi_epochs: int = 50
+    vi_epochs: int = 20
+    """VI: passes over the labelled states"""
+    vi_batch_size: int = 256
+    vi_lr: float = 1e-3
     cache: str = ""
     """critic cache (SQLite); default <run_dir>/critic.sqlite"""
     rerun: bool = True
@@ -269,13 +272,7 @@ class AdaptiveShaping(BaseCallback):
         write_json_atomic(self.history_path, self.history, indent=1)
 
     def _f_hat(self, f: np.ndarray) -> np.ndarray:
-        if self.calibration is not None:
-            return self.calibration(f)
-        if self.args.f_map == "fixed":
-            env = self.model.get_env()
-            scale = float(np.sqrt(env.ret_rms.var + env.epsilon)) if getattr(env, "norm_reward", False) else 1.0
-            return f * (self.args.f_scale / scale)
-        return self.lo + f * (self.hi - self.lo)
+        return map_f(self.args, f, self.lo, self.hi, self.calibration, return_scale(self.model.get_env()))
 
     def _on_training_end(self) -> None:
         self.log.close()
@@ -284,36 +281,94 @@ class AdaptiveShaping(BaseCallback):
             self.rr.disconnect()
 
 
+VI_TAIL_STEPS = 100
+"""random steps per env past the last labelled state, so that every labelled state's return-to-go
+sees a whole episode ahead (an episode is at most ``max_ticks`` = 100 steps by default)"""
+
+
+def discounted_returns(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> np.ndarray:
+    """Returns-to-go ``G_t = r_t + gamma (1 - done_t) G_{t+1}`` of [steps, envs] arrays, 0 after the
+    last step. An episode's end, terminal or time limit, ends its return (a random policy has no V
+    to bootstrap a time limit with)."""
+    G = np.zeros(rewards.shape, np.float64)
+    nxt = np.zeros(rewards.shape[1], np.float64)
+    for t in range(len(rewards) - 1, -1, -1):
+        nxt = rewards[t] + gamma * (1.0 - dones[t]) * nxt
+        G[t] = nxt
+    return G
+
+
+def map_f(args: Args, f: np.ndarray, lo: float, hi: float, calibration, return_scale: float) -> np.ndarray:
+    """f in [0, 1] onto the return scale by ``--f-map`` (module docstring): the one map that both the
+    shaping (fitted on each rollout's targets) and Value Initialization (fitted on its random
+    rollouts' returns) use."""
+    if args.f_map == "calibrated":
+        return calibration(f)
+    if args.f_map == "fixed":
+        return f * (args.f_scale / return_scale)
+    return lo + f * (hi - lo)
+
+
+def return_scale(env) -> float:
+    """VecNormalize's divisor of the rewards (1 when rewards are not normalised)."""
+    return float(np.sqrt(env.ret_rms.var + env.epsilon)) if getattr(env, "norm_reward", False) else 1.0
+
+
 def value_initialization(model, critic, args: Args) -> dict:
-    """Optional VI for PPO: regress V onto critic feedback on random-action states (off by default).
-    Only the states whose answer is feedback (:func:`feedback_mask`) are labels."""
+    """Optional VI for PPO (off by default, as in the paper): regress V onto critic feedback on the
+    states of random-action rollouts before learning.
+
+    V is in (normalised) return units and f in [0, 1], so the labels are f mapped by the same
+    ``--f-map`` as the shaping, fitted to what those states' returns are: the discounted returns-to-go
+    ``G`` of the random rollouts (PPO's gamma, rewards normalised with VecNormalize's statistics at
+    the end of the rollouts; ``VI_TAIL_STEPS`` more steps per env so the last labels see a whole
+    episode). Affine: ``lo, hi`` = 5th / 95th percentiles of ``G``, as the shaping takes them of
+    each rollout's targets; calibrated: E[G | f] in bins of f; fixed: ``f * f_scale / scale``.
+    Observations are normalised with the statistics at the end of the rollouts, the ones learning
+    starts with. Only the states whose answer is feedback (:func:`feedback_mask`) are labels. The
+    shaping's own map is not seeded from VI's: it is fitted on the first rollout as without VI, so
+    VI with AS differs from AS alone only in the V that learning starts from."""
     env = model.get_env()
-    raws, normed = [], []
-    obs = env.reset()
+    n = env.num_envs
+    labelled_steps = -(-args.vi_samples // n)
     rng = np.random.default_rng(args.seed)
-    while len(raws) * env.num_envs < args.vi_samples:
+    env.reset()
+    raws, rewards, dones = [], [], []
+    for _ in range(labelled_steps + VI_TAIL_STEPS):
         raws.append(env.get_original_obs().copy())
-        normed.append(obs.copy())
-        obs, *_ = env.step(rng.uniform(-1, 1, size=(env.num_envs, 4)).astype(np.float32))
-    raw = np.concatenate(raws)[: args.vi_samples]
+        _, _, done, _ = env.step(rng.uniform(-1, 1, size=(n, 4)).astype(np.float32))
+        rewards.append(env.get_original_reward().astype(np.float64))
+        dones.append(done.astype(np.float64))
+    raw_rewards = np.stack(rewards)
+    norm_rewards = np.stack([np.asarray(env.normalize_reward(r), np.float64) for r in raw_rewards])
+    G = discounted_returns(norm_rewards, np.stack(dones), model.gamma)[:labelled_steps].reshape(-1)[: args.vi_samples]
+    raw = np.concatenate(raws[:labelled_steps])[: args.vi_samples]
     res = critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw])
     # the same rule as the shaping: a request that got no answer is no label, an unparsed answer's
     # fallback 0 only with --invalid-feedback fallback
     keep = feedback_mask(res, args.invalid_feedback)
-    x = torch.as_tensor(np.concatenate(normed)[: args.vi_samples][keep], dtype=torch.float32)
-    y = torch.as_tensor(res.values[keep] * args.vi_scale, dtype=torch.float32)
+    f = res.values.astype(np.float64)[keep]
+    lo, hi = float(np.percentile(G, 5)), float(np.percentile(G, 95))
+    calibration = None
+    if args.f_map == "calibrated" and keep.any():
+        calibration = FCalibration()
+        calibration.update(f, G[keep])
+    y = torch.as_tensor(map_f(args, f, lo, hi, calibration, return_scale(env)) if keep.any() else np.zeros(0), dtype=torch.float32)
+    x = torch.as_tensor(np.asarray(env.normalize_obs(raw), np.float32)[keep])
 
-    def mse() -> torch.Tensor:
-        return ((model.policy.predict_values(x).squeeze(-1) - y) ** 2).mean()
+    def mse(xb=x, yb=y) -> torch.Tensor:
+        return ((model.policy.predict_values(xb).squeeze(-1) - yb) ** 2).mean()
 
     with torch.no_grad():
         initial = float(mse()) if len(y) else float("nan")
-    opt = torch.optim.Adam(model.policy.parameters(), lr=1e-3)
+    opt = torch.optim.Adam(model.policy.parameters(), lr=args.vi_lr)
+    gen = torch.Generator().manual_seed(args.seed)
     for _ in range(args.vi_epochs if len(y) else 0):  # no label at all (e.g. an outage): V is left as it is
-        loss = mse()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        for idx in torch.randperm(len(y), generator=gen).split(args.vi_batch_size):
+            loss = mse(x[idx], y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
     # SB3 took its first observation before the callbacks started; VI's random steps moved the envs
     # on, so learning starts from a fresh reset, and SB3 must start from that one too (else the first
     # transition of each env pairs the old observation with the new state)
@@ -323,7 +378,15 @@ def value_initialization(model, critic, args: Args) -> dict:
         final = float(mse()) if len(y) else float("nan")
     if not len(y):
         print(f"[{args.task}/vias] Value Initialization skipped: none of the {len(raw)} critic answers is feedback", flush=True)
-    return {"vi_samples": len(raw), "vi_labels": int(keep.sum()), "vi_initial_mse": initial, "vi_final_mse": final}
+    corr = float(np.corrcoef(f, G[keep])[0, 1]) if keep.sum() > 1 and f.std() > 0 and G[keep].std() > 0 else float("nan")
+    out = {"vi_samples": len(raw), "vi_labels": int(keep.sum()), "vi_initial_mse": initial, "vi_final_mse": final,
+           "vi_return_mean": float(G.mean()), "vi_corr_f_return": corr, "vi_label_mean": float(y.mean()) if len(y) else float("nan")}
+    if args.f_map == "affine":
+        out |= {"vi_map_lo": lo, "vi_map_hi": hi}
+    if args.progress:
+        print(f"[{args.task}/vias] Value Initialization: {out['vi_labels']} labels on {len(raw)} random-action states, "
+              f"f map {f_map_text(args.f_map, args.f_scale)}, corr(f, return) {corr:+.2f}, MSE {initial:.3f} -> {final:.3f}", flush=True)
+    return out
 
 
 class _VIAtStart(BaseCallback):
