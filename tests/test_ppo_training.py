@@ -439,3 +439,19 @@ def test_settings_that_cannot_train_are_one_line_errors_before_any_run_folder(tm
     env = NedSkillEnv("grab")
     assert env.max_ticks == env.profile.task.max_ticks
     env.close()
+
+
+def test_the_evaluation_curve_starts_with_the_untrained_policy_at_step_0(tmp_path, capsys):
+    """The first deterministic evaluation is of the untrained policy and is logged as step 0 (it
+    ran at the first env step and was logged as step n_envs, before any update)."""
+    import csv
+
+    train(dataclasses.replace(tiny(tmp_path, "ev"), eval_every=128, eval_episodes=1, progress=True))
+    rows = list(csv.DictReader(open(tmp_path / "ev" / "curve.csv")))
+    assert [int(r["timesteps"]) for r in rows] == [0, 128, 256]
+    assert "[grab] step        0  return" in capsys.readouterr().out
+    # evaluating (on its own env, deterministic actions) leaves the training itself untouched
+    plain = train(tiny(tmp_path, "plain"))
+    pa = PPO.load(f"{plain['run_dir']}/model.zip", device="cpu").policy.state_dict()
+    pb = PPO.load(f"{tmp_path}/ev/model.zip", device="cpu").policy.state_dict()
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)

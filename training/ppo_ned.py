@@ -121,15 +121,24 @@ class EvalCurve(BaseCallback):
                 self._returns.append(float(info["episode"]["r"]))
                 self._successes.append(float(info.get("success", False)))
         if self.args.eval_every and self.num_timesteps >= self.next_eval:
-            self.next_eval += self.args.eval_every
-            vec = self.model.get_env()
-            ret, succ = evaluate(lambda o: self.model.predict(vec.normalize_obs(o), deterministic=True)[0], self.args, self.args.eval_episodes, seed0=50_000)
-            row = {"timesteps": self.num_timesteps, "mean_return": ret, "success_rate": succ}
-            self.rows.append(row)
-            write_csv(self.csv_path, self.rows)
-            if self.args.progress:
-                print(f"[{self.args.task}] step {self.num_timesteps:>8d}  return {ret:8.2f}  success {succ:.2f}", flush=True)
+            self._evaluate()
         return True
+
+    def _on_training_start(self) -> None:
+        # the untrained policy at step 0 (it was evaluated at the first step and logged as step
+        # n_envs, though no update had happened)
+        if self.args.eval_every:
+            self._evaluate()
+
+    def _evaluate(self) -> None:
+        self.next_eval += self.args.eval_every
+        vec = self.model.get_env()
+        ret, succ = evaluate(lambda o: self.model.predict(vec.normalize_obs(o), deterministic=True)[0], self.args, self.args.eval_episodes, seed0=50_000)
+        row = {"timesteps": self.num_timesteps, "mean_return": ret, "success_rate": succ}
+        self.rows.append(row)
+        write_csv(self.csv_path, self.rows)
+        if self.args.progress:
+            print(f"[{self.args.task}] step {self.num_timesteps:>8d}  return {ret:8.2f}  success {succ:.2f}", flush=True)
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
