@@ -99,7 +99,7 @@ class Args(PPOArgs):
     f_map: Literal["affine", "calibrated", "fixed"] = "affine"
     """how f in [0, 1] is mapped onto the return scale (see the module docstring)"""
     f_scale: float = ned.SUCCESS_BONUS
-    """--f-map fixed: the return that f = 1 stands for, in raw reward units (default: the success bonus)"""
+    """--f-map fixed: the return that f = 1 stands for, in raw reward units (the success bonus)"""
     invalid_feedback: Literal["fallback", "skip"] = "fallback"
     """an answer that did not parse: "fallback" shapes with the fallback value 0 (the issue's rule);
     "skip" shapes nothing at that state (as the household learners do). A failed request, where

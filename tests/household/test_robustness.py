@@ -331,3 +331,23 @@ def test_rebuilding_figures_from_complete_runs_needs_no_critic(capsys, tmp_path,
     assert calls == []
     _one_line_error(capsys, ["fig3", "--out", str(tmp_path), *SMALL, "--agents", "qshape", "--force"], "needs an API key")
     assert calls == ["sim-noisy"]
+
+
+def test_cli_help_is_plain_text_without_rest_literal_marks(capsys):
+    """The module docstring is the --help text; its reST ``literal`` marks are left out there."""
+    with pytest.raises(SystemExit) as ex:
+        main(["--help"])
+    assert ex.value.code == 0
+    out = capsys.readouterr().out
+    assert "vias-household: train one agent" in out and "--out (default results/household)" in out
+    assert "``" not in out
+
+
+def test_a_finished_runs_progress_line_shows_the_summaries_final_success():
+    """The line showed the curve's last point (10 episodes) under the name "final", while the
+    summaries' final success is the 100 final episodes."""
+    res = {"task": "setup_table", "agent": "vias", "seed": 0, "final_success": 0.9, "final_success_100": 0.97, "wall_s": 12.3,
+           "args": {"final_eval_episodes": 100}}
+    assert E._short(res) == "setup_table/vias/s0: final success 0.97 (100 episodes) (12s)"
+    old = {k: v for k, v in res.items() if k != "final_success_100"}
+    assert E._short(old) == "setup_table/vias/s0: last curve point 0.90 (12s)"

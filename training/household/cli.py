@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> None:
                 "bench": BenchArgs,
             },
             args=argv,
-            description=__doc__,
+            description=__doc__.replace("``", ""),  # the module docstring, without its reST literal marks
             prog="vias-household",
         )
         _dispatch(cmd, argv)

@@ -300,7 +300,13 @@ def run_grid(grid: Grid, jobs: Sequence[tuple[str, str, str, int]], log: Callabl
 
 
 def _short(res: dict) -> str:
-    return f"{res['task']}/{res['agent']}/s{res['seed']}: final {res['final_success']:.2f} ({res['wall_s']:.0f}s)"
+    """A finished run's progress line; its success is the summaries' figure, from the final
+    episodes after training (a run made before they existed shows its curve's last point, marked so)."""
+    if "final_success_100" in res:
+        final = f"final success {res['final_success_100']:.2f} ({res.get('args', {}).get('final_eval_episodes', 100)} episodes)"
+    else:
+        final = f"last curve point {res['final_success']:.2f}"
+    return f"{res['task']}/{res['agent']}/s{res['seed']}: {final} ({res['wall_s']:.0f}s)"
 
 
 # --- aggregation --------------------------------------------------------------------------------
