@@ -7,6 +7,7 @@
     vias-household table2 --seeds 3 --workers 2        # VIAS under sim-clean / sim-noisy / sim-poor (+ real LLMs if keys)
     vias-household llm-policy --episodes 100           # LLM-as-policy vs the VIAS-trained policy
     vias-household export --run results/household/runs/sim-noisy/setup_table/vias/seed0
+    vias-household play --policy results/household/runs/sim-noisy/setup_table/vias/seed0/export/policy.onnx
     vias-household bench                               # text-world steps/s
 
 Experiments are resumable: rerun the same command and completed runs are skipped. Outputs go under
@@ -22,13 +23,14 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Annotated
 
 import tyro
 
 from vias.training.household.experiments import Grid, fig3, fig4, llm_policy, parse_overrides, ratio_experiment, table2
-from vias.training.household.train import Args, ArgsError, train
+from vias.training.household.train import FINAL_SEED_BASE, Args, ArgsError, train
 from vias.training.household.world import TASKS
 
 
@@ -112,6 +114,21 @@ class ExportArgs:
 
 
 @dataclass
+class PlayArgs:
+    policy: str
+    """an exported policy.onnx (vias-household export); task, tokenizer and actions come from its metadata"""
+    episodes: int = 100
+    """greedy episodes to run"""
+    seed_base: int = FINAL_SEED_BASE
+    """first episode seed (default: the training's final-evaluation episodes, so the success rate is
+    the run's final_success_100)"""
+    show: int = 0
+    """print the transcript (observation text, chosen action) of the first N episodes"""
+    out: str | None = None
+    """also write the summary and the shown transcripts as JSON to this file"""
+
+
+@dataclass
 class BenchArgs:
     steps: int = 100_000
     """environment steps per task"""
@@ -128,6 +145,7 @@ def main(argv: list[str] | None = None) -> None:
                 "table2": Table2Args,
                 "llm-policy": PolicyArgs,
                 "export": ExportArgs,
+                "play": PlayArgs,
                 "bench": BenchArgs,
             },
             args=argv,
@@ -162,10 +180,48 @@ def _dispatch(cmd, argv) -> None:
         from vias.training.household.export import export_run  # noqa: PLC0415
 
         print(json.dumps(export_run(cmd.run, cmd.out), indent=1))
+    elif isinstance(cmd, PlayArgs):
+        _play(cmd)
     elif isinstance(cmd, BenchArgs):
         from vias.training.household.bench import main as bench  # noqa: PLC0415
 
         bench(cmd.steps)
+
+
+def _play(cmd: PlayArgs) -> None:
+    from vias.training.household.play import HouseholdOnnxPolicy, HouseholdPolicyError, play  # noqa: PLC0415
+
+    for flag, value, least in (("--episodes", cmd.episodes, 1), ("--show", cmd.show, 0), ("--seed-base", cmd.seed_base, 0)):
+        if value < least:
+            raise ArgsError(f"{flag} must be >= {least}, got {value}")
+    try:
+        policy = HouseholdOnnxPolicy(cmd.policy)
+    except HouseholdPolicyError as e:
+        raise ArgsError(f"--policy {e}") from None
+    from tqdm import tqdm  # noqa: PLC0415
+
+    with tqdm(total=cmd.episodes, desc=f"play {policy.task}", unit="ep", file=sys.stderr, leave=False) as bar:
+        res = play(policy, cmd.episodes, cmd.seed_base, record=cmd.show, progress=lambda i, n: bar.update(1))
+    for lg in res["logs"][: cmd.show]:
+        print(f"--- episode seed {lg.episode_seed}: {'success' if lg.success else 'no success'} in {lg.steps} steps")
+        for t, (text, action) in enumerate(lg.transcript, 1):
+            print(f"[{t}] " + text.replace("\n", "\n    "))
+            print(f"    -> {action}")
+    critic = res["critic"] or "none"
+    simulated = " (SIMULATED)" if str(critic).startswith("sim") else ""
+    steps = f", {res['mean_steps_success']:.1f} steps per success" if res["successes"] else ""
+    print(f"{res['task']}: {res['successes']}/{res['episodes']} episodes succeeded ({res['success_rate']:.2f}), episode seeds "
+          f"{res['seed_base']}..{res['seed_base'] + res['episodes'] - 1}{steps}; policy {res['policy']} (agent {res['agent']}, "
+          f"seed {res['seed']}, critic {critic}{simulated})")
+    if cmd.out:
+        from dataclasses import asdict  # noqa: PLC0415
+
+        from vias.training.files import write_json_atomic  # noqa: PLC0415
+
+        summary = {k: v for k, v in res.items() if k != "logs"}
+        summary["shown"] = [asdict(lg) for lg in res["logs"][: cmd.show]]
+        summary["episode_success"] = [lg.success for lg in res["logs"]]
+        write_json_atomic(Path(cmd.out), summary, indent=1)
 
 
 def _subcommand(argv) -> str:
