@@ -350,8 +350,12 @@ def test_value_initialization_labels_follow_the_f_map(tmp_path, monkeypatch):
 
     monkeypatch.setattr(PromptCritic, "evaluate", half)
     a = train_vias(tiny(tmp_path, "fixed", vi_samples=64, vi_epochs=30, f_map="fixed", f_scale=10.0, norm_reward=False, beta0=0.0))
-    assert a["vi_label_mean"] == pytest.approx(5.0)
+    assert a["vi_return_scale"] == 1.0 and a["vi_label_mean"] == pytest.approx(5.0)
     assert "vi_map_lo" not in a
+    # with rewards normalised, in normalised return units: divided by VecNormalize's scale after VI's steps
+    b = train_vias(tiny(tmp_path, "fixed_norm", vi_samples=64, vi_epochs=30, f_map="fixed", f_scale=10.0, beta0=0.0))
+    assert abs(b["vi_return_scale"] - 1.0) > 0.2  # far from 1, so a missing division shows
+    assert b["vi_label_mean"] == pytest.approx(5.0 / b["vi_return_scale"], rel=1e-5)
 
 
 def test_value_initialization_labels_only_the_states_whose_answer_is_feedback(tmp_path, monkeypatch):

@@ -281,11 +281,6 @@ class AdaptiveShaping(BaseCallback):
             self.rr.disconnect()
 
 
-VI_TAIL_STEPS = 100
-"""random steps per env past the last labelled state, so that every labelled state's return-to-go
-sees a whole episode ahead (an episode is at most ``max_ticks`` = 100 steps by default)"""
-
-
 def discounted_returns(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> np.ndarray:
     """Returns-to-go ``G_t = r_t + gamma (1 - done_t) G_{t+1}`` of [steps, envs] arrays, 0 after the
     last step. An episode's end, terminal or time limit, ends its return (a random policy has no V
@@ -321,20 +316,22 @@ def value_initialization(model, critic, args: Args) -> dict:
     V is in (normalised) return units and f in [0, 1], so the labels are f mapped by the same
     ``--f-map`` as the shaping, fitted to what those states' returns are: the discounted returns-to-go
     ``G`` of the random rollouts (PPO's gamma, rewards normalised with VecNormalize's statistics at
-    the end of the rollouts; ``VI_TAIL_STEPS`` more steps per env so the last labels see a whole
+    the end of the rollouts; ``max_ticks`` more steps per env, so the last labels see a whole
     episode). Affine: ``lo, hi`` = 5th / 95th percentiles of ``G``, as the shaping takes them of
     each rollout's targets; calibrated: E[G | f] in bins of f; fixed: ``f * f_scale / scale``.
     Observations are normalised with the statistics at the end of the rollouts, the ones learning
     starts with. Only the states whose answer is feedback (:func:`feedback_mask`) are labels. The
-    shaping's own map is not seeded from VI's: it is fitted on the first rollout as without VI, so
-    VI with AS differs from AS alone only in the V that learning starts from."""
+    shaping's own map is not seeded from VI's: it is fitted on the first rollout as without VI.
+    VI with AS still differs from AS alone in more than the V that learning starts from: VI's
+    random steps also update VecNormalize's observation and return statistics (kept, since V was
+    fitted on observations normalised with them), and learning starts from other episodes."""
     env = model.get_env()
     n = env.num_envs
     labelled_steps = -(-args.vi_samples // n)
     rng = np.random.default_rng(args.seed)
     env.reset()
     raws, rewards, dones = [], [], []
-    for _ in range(labelled_steps + VI_TAIL_STEPS):
+    for _ in range(labelled_steps + args.max_ticks):
         raws.append(env.get_original_obs().copy())
         _, _, done, _ = env.step(rng.uniform(-1, 1, size=(n, 4)).astype(np.float32))
         rewards.append(env.get_original_reward().astype(np.float64))
@@ -380,7 +377,7 @@ def value_initialization(model, critic, args: Args) -> dict:
         print(f"[{args.task}/vias] Value Initialization skipped: none of the {len(raw)} critic answers is feedback", flush=True)
     corr = float(np.corrcoef(f, G[keep])[0, 1]) if keep.sum() > 1 and f.std() > 0 and G[keep].std() > 0 else float("nan")
     out = {"vi_samples": len(raw), "vi_labels": int(keep.sum()), "vi_initial_mse": initial, "vi_final_mse": final,
-           "vi_return_mean": float(G.mean()), "vi_corr_f_return": corr, "vi_label_mean": float(y.mean()) if len(y) else float("nan")}
+           "vi_return_mean": float(G.mean()), "vi_corr_f_return": corr, "vi_return_scale": return_scale(env), "vi_label_mean": float(y.mean()) if len(y) else float("nan")}
     if args.f_map == "affine":
         out |= {"vi_map_lo": lo, "vi_map_hi": hi}
     if args.progress:
@@ -457,7 +454,7 @@ def vias_args_problem(a) -> str | None:
         return f"--beta-decay-fraction must be in [0, 1] (a fraction of training), got {a.beta_decay_fraction!r}"
     if a.f_map == "fixed" and not (np.isfinite(a.f_scale) and a.f_scale > 0):
         return f"--f-scale must be a finite number > 0 with --f-map fixed, got {a.f_scale!r}"
-    if getattr(a, "vi_samples", 0) < 0:
+    if isinstance(a, Args) and a.vi_samples < 0:  # vias-fig2 checks its own --vi-samples for the vias_vi agent
         return f"--vi-samples must be >= 0 (0: no Value Initialization), got {a.vi_samples}"
     return shaping_problem(a.f_map, a.reward, a.norm_reward)
 

@@ -113,3 +113,14 @@ def test_an_action_the_graph_chooses_outside_the_mask_is_refused_at_load(exporte
     monkeypatch.setattr(HouseholdOnnxPolicy, "act", lambda self, t, m: invalid)
     with pytest.raises(HouseholdPolicyError, match=f"chose action {invalid}, which is not valid"):
         HouseholdOnnxPolicy(onnx_path)
+
+
+def test_a_policy_trained_without_a_critic_says_so(exported, capsys, tmp_path):
+    """export writes a run's missing critic (TDQN) as the string "None"; play names it "none"."""
+    _, _, onnx_path = exported
+    model = onnx.load(str(onnx_path))
+    next(m for m in model.metadata_props if m.key == "critic").value = "None"
+    onnx.save(model, str(tmp_path / "tdqn.onnx"))
+    main(["play", "--policy", str(tmp_path / "tdqn.onnx"), "--episodes", "1"])
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.endswith("critic none)") and "SIMULATED" not in last
