@@ -169,7 +169,6 @@ def load_policies(profile: Profile) -> dict[str, OnnxPolicy]:
                                   f"root, not from the profile's folder; give an absolute path for a file elsewhere)") from None
             raise
     return out
-    return out
 
 
 def keep_previous_recording(path: Path) -> Path | None:

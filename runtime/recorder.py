@@ -15,7 +15,9 @@ profile and seed plus a per-run suffix, so two runs opened together stay two rec
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
+import sys
 import threading
 from collections import defaultdict
 from pathlib import Path
@@ -84,9 +86,6 @@ def _first_line(e: BaseException) -> str:
 
 def _no_display() -> bool:
     """Linux without an X or Wayland display, where the viewer cannot open a window."""
-    import os
-    import sys
-
     return sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
                                                     or os.environ.get("WAYLAND_SOCKET"))
 
@@ -112,9 +111,6 @@ class RunRecorder:
         if spawn:
             try:
                 # the viewer binary is installed beside this interpreter (rerun-sdk's `rerun`)
-                import os
-                import sys
-
                 bindir = os.path.dirname(sys.executable)
                 if bindir not in os.environ.get("PATH", "").split(os.pathsep):
                     os.environ["PATH"] = bindir + os.pathsep + os.environ.get("PATH", "")
