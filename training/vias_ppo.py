@@ -336,8 +336,7 @@ def value_initialization(model, critic, args: Args) -> dict:
         _, _, done, _ = env.step(rng.uniform(-1, 1, size=(n, 4)).astype(np.float32))
         rewards.append(env.get_original_reward().astype(np.float64))
         dones.append(done.astype(np.float64))
-    raw_rewards = np.stack(rewards)
-    norm_rewards = np.stack([np.asarray(env.normalize_reward(r), np.float64) for r in raw_rewards])
+    norm_rewards = np.asarray(env.normalize_reward(np.stack(rewards)), np.float64)  # elementwise, so all steps at once
     G = discounted_returns(norm_rewards, np.stack(dones), model.gamma)[:labelled_steps].reshape(-1)[: args.vi_samples]
     raw = np.concatenate(raws[:labelled_steps])[: args.vi_samples]
     res = critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw])
@@ -350,7 +349,8 @@ def value_initialization(model, critic, args: Args) -> dict:
     if args.f_map == "calibrated" and keep.any():
         calibration = FCalibration()
         calibration.update(f, G[keep])
-    y = torch.as_tensor(map_f(args, f, lo, hi, calibration, return_scale(env)) if keep.any() else np.zeros(0), dtype=torch.float32)
+    scale = return_scale(env)
+    y = torch.as_tensor(map_f(args, f, lo, hi, calibration, scale) if keep.any() else np.zeros(0), dtype=torch.float32)
     x = torch.as_tensor(np.asarray(env.normalize_obs(raw), np.float32)[keep])
 
     def mse(xb=x, yb=y) -> torch.Tensor:
@@ -377,7 +377,7 @@ def value_initialization(model, critic, args: Args) -> dict:
         print(f"[{args.task}/vias] Value Initialization skipped: none of the {len(raw)} critic answers is feedback", flush=True)
     corr = float(np.corrcoef(f, G[keep])[0, 1]) if keep.sum() > 1 and f.std() > 0 and G[keep].std() > 0 else float("nan")
     out = {"vi_samples": len(raw), "vi_labels": int(keep.sum()), "vi_initial_mse": initial, "vi_final_mse": final,
-           "vi_return_mean": float(G.mean()), "vi_corr_f_return": corr, "vi_return_scale": return_scale(env), "vi_label_mean": float(y.mean()) if len(y) else float("nan")}
+           "vi_return_mean": float(G.mean()), "vi_corr_f_return": corr, "vi_return_scale": scale, "vi_label_mean": float(y.mean()) if len(y) else float("nan")}
     if args.f_map == "affine":
         out |= {"vi_map_lo": lo, "vi_map_hi": hi}
     if args.progress:
