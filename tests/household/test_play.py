@@ -116,11 +116,12 @@ def test_an_action_the_graph_chooses_outside_the_mask_is_refused_at_load(exporte
 
 
 def test_a_policy_trained_without_a_critic_says_so(exported, capsys, tmp_path):
-    """export writes a run's missing critic (TDQN) as the string "None"; play names it "none"."""
+    """export writes a run's missing critic (TDQN) as the string "None"; play names it "none" (null in its JSON)."""
     _, _, onnx_path = exported
     model = onnx.load(str(onnx_path))
     next(m for m in model.metadata_props if m.key == "critic").value = "None"
     onnx.save(model, str(tmp_path / "tdqn.onnx"))
-    main(["play", "--policy", str(tmp_path / "tdqn.onnx"), "--episodes", "1"])
+    main(["play", "--policy", str(tmp_path / "tdqn.onnx"), "--episodes", "1", "--out", str(tmp_path / "tdqn.json")])
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert last.endswith("critic none)") and "SIMULATED" not in last
+    assert json.loads((tmp_path / "tdqn.json").read_text())["critic"] is None

@@ -207,7 +207,7 @@ def _play(cmd: PlayArgs) -> None:
         for t, (text, action) in enumerate(lg.transcript, 1):
             print(f"[{t}] " + text.replace("\n", "\n    "))
             print(f"    -> {action}")
-    critic = res["critic"] if res["critic"] not in (None, "", "None") else "none"  # export writes a missing critic as "None"
+    critic = res["critic"] or "none"
     simulated = " (SIMULATED)" if critic.startswith("sim") else ""
     steps = f", {res['mean_steps_success']:.1f} steps per success" if res["successes"] else ""
     print(f"{res['task']}: {res['successes']}/{res['episodes']} episodes succeeded ({res['success_rate']:.2f}), episode seeds "

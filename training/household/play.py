@@ -24,6 +24,10 @@ import numpy as np
 FORMAT = "vias-household-tdqn-v1"
 
 
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())[:200]
+
+
 class HouseholdPolicyError(ValueError):
     """An ONNX file that cannot act in the household world, with the reason."""
 
@@ -54,12 +58,14 @@ class HouseholdOnnxPolicy:
         try:
             self.session = ort.InferenceSession(str(self.path), _session_options(), providers=["CPUExecutionProvider"])
         except Exception as e:  # noqa: BLE001 - ORT raises its own Fail / InvalidProtobuf / ... for a bad file
-            raise HouseholdPolicyError(f"{self.path}: not an ONNX model ONNX Runtime can load ({' '.join(str(e).split())[:200]})") from None
+            raise HouseholdPolicyError(f"{self.path}: not an ONNX model ONNX Runtime can load ({_one_line(e)})") from None
         meta = self.session.get_modelmeta().custom_metadata_map
         if meta.get("format") != FORMAT:
             raise HouseholdPolicyError(f"{self.path}: metadata format is {meta.get('format')!r}, not {FORMAT!r} "
                                        "(a file written by vias-household export)")
         self.meta = meta
+        # export writes every metadata value with str(), so a run without a critic (TDQN) says "None"
+        self.critic = meta.get("critic") if meta.get("critic") not in (None, "", "None") else None
         self.task = meta.get("task", "")
         if self.task not in TASKS:
             raise HouseholdPolicyError(f"{self.path}: task {self.task!r} is not one of {', '.join(TASKS)}")
@@ -74,9 +80,9 @@ class HouseholdOnnxPolicy:
             differ = next((i for i, (a, b) in enumerate(zip(actions, world_actions)) if a != b), min(len(actions), len(world_actions)))
             raise HouseholdPolicyError(f"{self.path}: its action table ({len(actions)} actions) is not this {self.task} world's "
                                        f"({len(world_actions)}); first difference at index {differ}: the file was exported for another world")
-        inputs = {i.name: i.shape for i in self.session.get_inputs()}
+        inputs = {i.name for i in self.session.get_inputs()}
         outputs = {o.name for o in self.session.get_outputs()}
-        if set(inputs) != {"tokens", "action_mask"} or "action" not in outputs:
+        if inputs != {"tokens", "action_mask"} or "action" not in outputs:
             raise HouseholdPolicyError(f"{self.path}: inputs {sorted(inputs)} and outputs {sorted(outputs)}; "
                                        "expected inputs tokens, action_mask and an output action")
         # a probe on the start of one episode: the graph must take this world's tensors and answer a valid action
@@ -85,7 +91,7 @@ class HouseholdOnnxPolicy:
             a = self.act(obs["tokens"], obs["action_mask"])
         except Exception as e:  # noqa: BLE001 - ORT's shape / type errors
             raise HouseholdPolicyError(f"{self.path}: the graph does not run on this world's observation "
-                                       f"({' '.join(str(e).split())[:200]})") from None
+                                       f"({_one_line(e)})") from None
         if not obs["action_mask"][a]:
             raise HouseholdPolicyError(f"{self.path}: the graph chose action {a}, which is not valid in the probe state")
 
@@ -116,7 +122,7 @@ def play(policy: HouseholdOnnxPolicy, episodes: int, seed_base: int, record: int
             progress(i + 1, episodes)
     wins = sum(lg.success for lg in logs)
     return {"policy": str(policy.path), "task": policy.task, "agent": policy.meta.get("agent"), "seed": policy.meta.get("seed"),
-            "critic": policy.meta.get("critic"), "episodes": episodes, "seed_base": seed_base, "successes": wins,
+            "critic": policy.critic, "episodes": episodes, "seed_base": seed_base, "successes": wins,
             "success_rate": wins / episodes, "mean_steps": float(np.mean([lg.steps for lg in logs])),
             "mean_steps_success": float(np.mean([lg.steps for lg in logs if lg.success])) if wins else None,
             "logs": logs}
