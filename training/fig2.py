@@ -102,6 +102,14 @@ class Args:
     """vias_vi: random-action states labelled by the critic for Value Initialization"""
 
 
+VIAS_AGENTS = ("vias", "vias_vi")  # the agents shaped by the critic
+AGENTS = ("ppo", *VIAS_AGENTS)
+
+
+def uses_critic(agents) -> bool:
+    return bool(set(VIAS_AGENTS) & set(agents))
+
+
 # Options added after the first runs, with the value every run made before the option existed had.
 # Such an option enters a run's settings only when it differs from this value, so the earlier runs
 # stay reusable. These are fixed values, not the options' current defaults: if a default ever
@@ -126,10 +134,6 @@ def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
     if agent == "vias_vi":
         common["vi_samples"] = a.vi_samples
     return common
-
-
-VIAS_AGENTS = ("vias", "vias_vi")
-AGENTS = ("ppo", *VIAS_AGENTS)
 
 
 def run_path(out: Path, task: str, agent: str, seed: int) -> Path:
@@ -527,7 +531,7 @@ def args_problem(a: Args) -> str | None:
             return f"{flag} needs at least one of: {', '.join(known)}"
         if dup := sorted({x for x in given if given.count(x) > 1}):
             return f"{flag}: {', '.join(map(repr, dup))} given twice (each run would be trained twice at once)"
-    if set(VIAS_AGENTS) & set(a.agents) and (problem := vias_args_problem(a)):
+    if uses_critic(a.agents) and (problem := vias_args_problem(a)):
         return problem
     if "vias_vi" in a.agents and a.vi_samples < 1:
         return f"--vi-samples must be >= 1 for the vias_vi agent, got {a.vi_samples}"
@@ -566,7 +570,7 @@ def main() -> None:
     if a.aggregate_only:  # nothing is made in --out unless there is something to aggregate
         print(_aggregate_or_exit(a))
         return
-    if set(VIAS_AGENTS) & set(a.agents) and (problem := critic_problem(a.critic, a.critic_gamma)):  # not needed to aggregate
+    if uses_critic(a.agents) and (problem := critic_problem(a.critic, a.critic_gamma)):  # not needed to aggregate
         usage_error("vias-fig2", problem)
     Path(a.out).mkdir(parents=True, exist_ok=True)
     # seed-major order: an interrupted run still leaves complete (task, agent) pairs for the first seeds
