@@ -132,12 +132,32 @@ def test_shaping_changes_weights_and_beta_zero_equals_plain_ppo(tmp_path):
 
     common = dict(task="grab", total_timesteps=512, n_envs=2, n_steps=128, batch_size=128, n_epochs=2, max_ticks=20, eval_every=0, progress=False, export=False)
     plain = train(PA(**common, run_dir=str(tmp_path / "plain")))
-    zero = train_vias(Args(**common, run_dir=str(tmp_path / "zero"), beta0=0.0, beta_min=0.0, rerun=False))
+    zero = train_vias(Args(**common, run_dir=str(tmp_path / "zero"), beta0=0.0, beta_min=0.0, rerun=False, critic_after_decay=True))
+    assert zero["critic_stats"]["queries"] == 512
     shaped = train_vias(Args(**common, run_dir=str(tmp_path / "shaped"), beta0=1.0, rerun=False))
     sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
     p, z, s = sd(plain), sd(zero), sd(shaped)
     assert all(torch.equal(p[k], z[k]) for k in p)  # querying the critic alone changes nothing
     assert any(not torch.equal(p[k], s[k]) for k in p if k.startswith("value_net") or "vf" in k)
+
+
+def test_the_critic_is_asked_only_while_beta_is_above_zero_unless_told_otherwise(tmp_path):
+    """Four rollouts of 256 steps, beta decaying over the first half: the last two rollouts shape
+    with beta 0, so by default the critic is not asked there; --critic-after-decay asks it (the
+    committed runs' statistics). The trained networks are the same either way."""
+    common = dict(task="grab", total_timesteps=4 * 256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
+                  progress=False, export=False, rerun=False, beta_decay_fraction=0.5)
+    lean = train_vias(Args(**common, run_dir=str(tmp_path / "lean")))
+    full = train_vias(Args(**common, run_dir=str(tmp_path / "full"), critic_after_decay=True))
+    assert lean["critic_stats"]["queries"] == 2 * 256 and full["critic_stats"]["queries"] == 4 * 256
+    hist = lambda name: json.loads((tmp_path / name / "critic_history.json").read_text())  # noqa: E731
+    assert [h["beta"] > 0 for h in hist("lean")] == [True, True, False, False]
+    assert ["mean_f" in h for h in hist("lean")] == [True, True, False, False]
+    assert all("mean_f" in h for h in hist("full"))
+    assert len((tmp_path / "lean" / "critic_log.jsonl").read_text().splitlines()) == 2 * 256  # one line an answer
+    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
+    a, b = sd(lean), sd(full)
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_shape_gae_recomputes_advantages_from_the_shaped_value(tmp_path):

@@ -119,6 +119,12 @@ class Args(PPOArgs):
     """critic cache (SQLite); default <run_dir>/critic.sqlite"""
     rerun: bool = True
     """write <run_dir>/critic.rrd with critic statistics over training"""
+    critic_after_decay: bool = False
+    """keep asking the critic while beta is 0 (after the decay, by default the last 20 % of training).
+    Those answers shape nothing; they only extend the f-against-V statistics to the end of training.
+    Off by default, so a paid LLM critic is asked only where its answer is used, as the household
+    learners do. The committed runs were made before this option, with the queries: the flag gives
+    their critic statistics again. The networks are the same either way"""
 
 
 def f_map_text(f_map: str, f_scale: float) -> str:
@@ -210,6 +216,8 @@ class AdaptiveShaping(BaseCallback):
         self._calls += 1
         if self._calls % self.args.every_m:
             return True
+        if not self.args.critic_after_decay and self.beta(self.model._current_progress_remaining) == 0.0:
+            return True  # SB3 updates the progress after each rollout: this is the beta the rollout end shapes with
         res = self.critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw_now])
         v = self.locals["values"].detach().cpu().numpy().reshape(-1)
         self.pending.append((self.model.rollout_buffer.pos, res, v.copy(), self.num_timesteps))
@@ -257,9 +265,12 @@ class AdaptiveShaping(BaseCallback):
         self.history.append(row)
         self.write_history()  # an interrupted run keeps the statistics of its finished rollouts
         if self.args.progress:
+            idle = not self.pending  # every_m > rollout length, or beta 0 without --critic-after-decay
             print(f"[{self.args.task}/vias] step {self.num_timesteps:>8d}  beta {beta:.3f}  critic queries {row['queries']:.0f} "
-                  f"hits {row['cache_hits']:.0f} invalid {row['invalid']:.0f}  corr(f, V) {row.get('corr_f_V', float('nan')):+.2f}  "
-                  f"mean f_hat {row.get('mean_f_hat', float('nan')):+.2f} vs V {row.get('mean_V', float('nan')):+.2f}", flush=True)
+                  f"hits {row['cache_hits']:.0f} invalid {row['invalid']:.0f}  " +
+                  ("critic not asked this rollout" if idle else
+                   f"corr(f, V) {row.get('corr_f_V', float('nan')):+.2f}  "
+                   f"mean f_hat {row.get('mean_f_hat', float('nan')):+.2f} vs V {row.get('mean_V', float('nan')):+.2f}"), flush=True)
         if self.rr is not None:
             self.rr.set_time("timesteps", sequence=self.num_timesteps)
             import rerun as rr
