@@ -47,7 +47,7 @@ maps, which are fitted to the returns, would map every f to 0 and shape nothing.
 training (a ``Schedule`` in SB3's sense, fed ``progress_remaining``).
 
 Defaults (``every_m=1``, ``beta0=3``, linear decay to 0 over 80 % of training) come from a
-one-seed pilot on Grab and Put at 150k steps (README, "VIAS for PPO"): with beta0 = 1, 3, 10 and
+one-seed pilot on Grab and Put at 150k steps (training/results/README.md, "Pilot: the shaping defaults"): with beta0 = 1, 3, 10 and
 M = 1, beta0 = 3 was the only setting that reached PPO's final Grab return clearly sooner; on Put
 none did. The paper does not give its M or beta for PPO.
 
