@@ -78,31 +78,55 @@ class NedCell:
         self.backend.disconnect()
 
     # -- episodes -------------------------------------------------------------------------------
-    def sample_initial(self, task: str, rng: np.random.Generator) -> dict:
-        """Randomized initial conditions for a task episode (sim resets only)."""
-        (bx0, bx1), (by0, by1) = ned.BLOCK_REGION
+    @staticmethod
+    def place_point(rng: np.random.Generator, layout: str = "random") -> np.ndarray:
+        """A placement point: drawn from ``ned.PLACE_REGION``, or its centre with ``layout="fixed"``
+        (the draw is made either way, so both layouts use the generator alike)."""
+        if layout not in ned.LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(map(repr, ned.LAYOUTS))}, got {layout!r}")
         (px0, px1), (py0, py1) = ned.PLACE_REGION
-        place = np.array([rng.uniform(px0, px1), rng.uniform(py0, py1), 0.0005])
+        xy = np.array([rng.uniform(px0, px1), rng.uniform(py0, py1)])
+        if layout == "fixed":
+            xy = np.array(ned.region_centre(ned.PLACE_REGION))
+        return np.array([xy[0], xy[1], 0.0005])
+
+    def sample_initial(self, task: str, rng: np.random.Generator, layout: str = "random") -> dict:
+        """Initial conditions for a task episode (sim resets only): block, placement point and Put's
+        held start drawn from their regions (``layout="random"``), or each at its region's centre
+        (``"fixed"``, the seed paper's set-up; Put's held start and grasp offset too). Grab's start-pose
+        jitter is drawn in both. The same numbers are drawn in both layouts, so a seed gives both the
+        same jitter."""
+        fixed = layout == "fixed"
+        (bx0, bx1), (by0, by1) = ned.BLOCK_REGION
+        place = self.place_point(rng, layout)
         if task == "grab":
             block = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1), ned.BLOCK_HALF])
+            if fixed:
+                block[:2] = ned.region_centre(ned.BLOCK_REGION)
             q = self.q_home + rng.uniform(-0.03, 0.03, size=6)
             q = np.clip(q, self.kin.q_min, self.kin.q_max)
             return dict(task=task, joint_pos=q, gripper=ned.GRIPPER_OPEN, block=block, place=place, held=False)
         if task == "put":
             (sx0, sx1), (sy0, sy1) = ned.PUT_START_REGION
             tcp = np.array([rng.uniform(sx0, sx1), rng.uniform(sy0, sy1), rng.uniform(*ned.PUT_START_HEIGHT)])
+            if fixed:
+                tcp = np.array([*ned.region_centre(ned.PUT_START_REGION), *ned.region_centre((ned.PUT_START_HEIGHT,))])
             q = self.solve_tcp(tcp, self.q_home)
             # where the block sits between the pads varies from grasp to grasp (measured after real
             # Grab episodes: up to ~1 cm sideways along the pads and ~1.3 cm below the TCP)
             yaw = float(np.arctan2(tcp[1], tcp[0]))
             tangential = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
-            block = tcp + tangential * rng.uniform(-0.008, 0.008) + np.array([0.0, 0.0, rng.uniform(-0.013, 0.0)])
+            side, drop = rng.uniform(-0.008, 0.008), rng.uniform(-0.013, 0.0)
+            if fixed:
+                side, drop = 0.0, -0.0065
+            block = tcp + tangential * side + np.array([0.0, 0.0, drop])
             return dict(task=task, joint_pos=q, gripper=ned.BLOCK_HALF, block=block, place=place, held=True)
         raise ValueError(f"unknown task {task!r}")
 
-    def reset(self, task: str, rng: np.random.Generator) -> np.ndarray:
-        """Put the (simulated) cell in a randomized initial state for ``task``; returns the observation."""
-        init = self.sample_initial(task, rng)
+    def reset(self, task: str, rng: np.random.Generator, layout: str = "random") -> np.ndarray:
+        """Put the (simulated) cell in a new initial state for ``task`` (:meth:`sample_initial`);
+        returns the observation."""
+        init = self.sample_initial(task, rng, layout)
         yaw = float(np.arctan2(init["block"][1], init["block"][0]))
         quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])  # block faces aligned with the fingers
         if not hasattr(self.backend, "set_scene"):
@@ -120,7 +144,7 @@ class NedCell:
         return self.observe(self.state)
 
     def reset_put_after_grab(self, rng: np.random.Generator, settle_ticks: int = 10, max_ticks: int = 150,
-                             grab_policy: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+                             grab_policy: Callable[[np.ndarray], np.ndarray] | None = None, layout: str = "random") -> np.ndarray:
         """Put's start as the paper defines it, the pose at the end of Grab: a Grab episode through the
         full pipeline, run by ``grab_policy`` (obs -> action, e.g. the shipped Grab ONNX policy, as the
         runtime chains the skills) or by the scripted controller, then the same hand-over hold as the
@@ -135,7 +159,7 @@ class NedCell:
 
         act = grab_policy or scripted.grab
         for _ in range(10):
-            obs = self.reset("grab", rng)
+            obs = self.reset("grab", rng, layout)
             for _ in range(max_ticks):
                 r = self.step(act(obs))
                 obs = r.obs
@@ -148,8 +172,7 @@ class NedCell:
             raise RuntimeError(f"{who} failed 10 times in a row")
         for _ in range(settle_ticks):
             self.hold()
-        (px0, px1), (py0, py1) = ned.PLACE_REGION
-        self.backend.set_place_point(np.array([rng.uniform(px0, px1), rng.uniform(py0, py1), 0.0005]))
+        self.backend.set_place_point(self.place_point(rng, layout))
         return self.begin("put")
 
     def home(self, task: str, max_ticks: int):

@@ -371,3 +371,40 @@ def test_with_read_latency_a_put_after_grab_sees_its_own_placement_point_from_th
     obs, *_ = env.step(np.zeros(4, np.float32))
     np.testing.assert_allclose(obs[6:9], truth, rtol=0, atol=1e-6)
     env.close()
+
+
+@pytest.mark.parametrize("task,put_start", [("grab", "synthetic"), ("put", "synthetic"), ("put", "after_grab")])
+def test_fixed_layout_puts_block_and_point_at_the_regions_centres_with_the_same_start_jitter(task, put_start):
+    """layout="fixed" (the seed paper's set-up): the same block and placement point every episode, at
+    their regions' centres; Grab's start jitter is drawn as in the random layout, so a seed gives
+    both layouts the same Grab start pose and Grab episodes still differ from seed to seed. Put's
+    synthetic start (TCP and grasp offset) is fixed too."""
+    fixed, rand = NedSkillEnv(task, layout="fixed", put_start=put_start), NedSkillEnv(task, put_start=put_start)
+    place = np.array(ned.region_centre(ned.PLACE_REGION))
+    blocks, joints = [], []
+    for seed in range(3):
+        of = ned.split_observation(fixed.reset(seed=seed)[0])
+        orand = ned.split_observation(rand.reset(seed=seed)[0])
+        np.testing.assert_allclose(of["place_pos"][:2], place, atol=1e-6)
+        assert np.linalg.norm(orand["place_pos"][:2] - place) > 1e-4  # the random layout draws it
+        if task == "grab":
+            np.testing.assert_allclose(of["block_pos"][:2], ned.region_centre(ned.BLOCK_REGION), atol=1e-6)
+            np.testing.assert_array_equal(of["joint_pos"], orand["joint_pos"])
+        else:
+            assert ned.is_held(fixed.cell.observe(fixed.cell.state))
+        blocks.append(of["block_pos"])
+        joints.append(of["joint_pos"])
+    if task == "grab" or put_start == "synthetic":  # held block after a settle: the same place every seed to 3 mm
+        assert max(np.linalg.norm(b[:2] - blocks[0][:2]) for b in blocks) < 3e-3
+    spread = max(np.abs(j - joints[0]).max() for j in joints)
+    if put_start == "synthetic" and task == "put":
+        assert spread == 0.0  # Put's synthetic start has no joint jitter: every fixed-layout episode starts alike
+    else:
+        assert spread > 1e-3  # Grab's start jitter (also the Grab before a Put) still differs per seed
+    fixed.close()
+    rand.close()
+
+
+def test_unknown_layout_is_refused():
+    with pytest.raises(ValueError, match="layout must be one of 'random', 'fixed'"):
+        NedSkillEnv("grab", layout="centre")

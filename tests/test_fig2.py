@@ -82,6 +82,9 @@ def test_reward_options_enter_the_settings_only_off_their_defaults():
     assert run_settings("put", "ppo", 0, Args(reward="sparse", norm_reward=False))["reward"] == "sparse"  # both agents
     assert "critic_gamma" not in dense and run_settings("grab", "vias", 0, Args(critic_gamma=0.98))["critic_gamma"] == 0.98
     assert "critic_gamma" not in run_settings("grab", "ppo", 0, Args(critic_gamma=0.98))  # PPO has no critic
+    assert "layout" not in dense  # every committed run: the random layout
+    for agent in ("ppo", "vias", "vias_vi"):
+        assert run_settings("grab", agent, 0, Args(layout="fixed"))["layout"] == "fixed"
 
 
 def test_a_later_change_of_a_default_never_matches_old_runs(monkeypatch):
@@ -97,7 +100,7 @@ def test_a_later_change_of_a_default_never_matches_old_runs(monkeypatch):
     assert new["critic_gamma"] == 0.98 and new["invalid_feedback"] == "skip"
     old = run_settings("grab", "vias", 0, Args(critic_gamma=0.9, invalid_feedback="fallback"))
     assert "critic_gamma" not in old and "invalid_feedback" not in old
-    assert SETTINGS_BEFORE_OPTION == {"reward": "dense", "norm_reward": True, "f_map": "affine", "critic_gamma": 0.9,
+    assert SETTINGS_BEFORE_OPTION == {"reward": "dense", "norm_reward": True, "layout": "random", "f_map": "affine", "critic_gamma": 0.9,
                                       "invalid_feedback": "fallback"}
 
 

@@ -455,3 +455,18 @@ def test_the_evaluation_curve_starts_with_the_untrained_policy_at_step_0(tmp_pat
     pa = PPO.load(f"{plain['run_dir']}/model.zip", device="cpu").policy.state_dict()
     pb = PPO.load(f"{tmp_path}/ev/model.zip", device="cpu").policy.state_dict()
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
+def test_a_fixed_layout_training_trains_evaluates_and_says_so_in_its_file(tmp_path):
+    """--layout fixed trains and evaluates with the block and placement point at their regions'
+    centres; the file's evaluation protocol says so (a random-layout file says "randomized"), and
+    the layout changes what is learned (other weights than the random layout's, same seed)."""
+    fixed = train(tiny(tmp_path, "fixed", layout="fixed"))
+    meta = {p.key: p.value for p in onnx.load(fixed["onnx"]).metadata_props}
+    assert "fixed at their regions' centres" in meta["vias.eval_protocol"] and "randomized" not in meta["vias.eval_protocol"]
+    assert json.loads(meta["vias.args"])["layout"] == "fixed"
+    rand = train(tiny(tmp_path, "rand"))
+    assert "randomized" in {p.key: p.value for p in onnx.load(rand["onnx"]).metadata_props}["vias.eval_protocol"]
+    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
+    a, b = sd(fixed), sd(rand)
+    assert any(not torch.equal(a[k], b[k]) for k in a)

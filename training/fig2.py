@@ -96,6 +96,8 @@ class Args:
     """the reward both agents learn from: the tasks' dense reward, or success bonus/failure penalty only"""
     norm_reward: bool = VArgs.norm_reward
     """VecNormalize reward scaling, for both agents"""
+    layout: Literal["random", "fixed"] = VArgs.layout
+    """block and placement point drawn every episode, or fixed at their regions' centres (the seed paper's set-up), for both agents"""
     invalid_feedback: Literal["fallback", "skip"] = VArgs.invalid_feedback
     """VIAS: shape with an unparsed answer's fallback 0 (the issue's rule), or skip that state"""
     vi_samples: int = 4096
@@ -114,7 +116,8 @@ def uses_critic(agents) -> bool:
 # Such an option enters a run's settings only when it differs from this value, so the earlier runs
 # stay reusable. These are fixed values, not the options' current defaults: if a default ever
 # changes, a new run at the new default still records it, and is never matched with an old run.
-SETTINGS_BEFORE_OPTION = {"reward": "dense", "norm_reward": True, "f_map": "affine", "critic_gamma": 0.9, "invalid_feedback": "fallback"}
+SETTINGS_BEFORE_OPTION = {"reward": "dense", "norm_reward": True, "layout": "random", "f_map": "affine", "critic_gamma": 0.9,
+                          "invalid_feedback": "fallback"}
 
 
 def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
@@ -122,7 +125,7 @@ def run_settings(task: str, agent: str, seed: int, a: Args) -> dict:
     common = dict(task=task, seed=seed, total_timesteps=a.total_timesteps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
                   n_envs=a.n_envs, gae_lambda=a.gae_lambda)
     shaped = agent in VIAS_AGENTS
-    later = ("reward", "norm_reward") + (("f_map", "critic_gamma", "invalid_feedback") if shaped else ())
+    later = ("reward", "norm_reward", "layout") + (("f_map", "critic_gamma", "invalid_feedback") if shaped else ())
     if shaped:
         common |= dict(critic=a.critic, critic_seed=seed, every_m=a.every_m, beta0=a.beta0, beta_decay_fraction=a.beta_decay_fraction,
                        shape_gae=a.shape_gae)
@@ -400,7 +403,8 @@ def aggregate(a: Args) -> str:
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
                  f"training, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}, critic gamma {a.critic_gamma}"
                  f"{vi_text}; reward {a.reward}, "
-                 f"norm_reward {a.norm_reward}. 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
+                 f"norm_reward {a.norm_reward}" + (f", layout {a.layout} (block and placement point at their regions' centres)" if a.layout != "random" else "")
+                 + f". 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "
                  "seed-mean curve, and the +- beside the final mean return is the std over seeds of each seed's final return smoothed the same "
                  "way; only seeds whose runs completed for every agent are counted (column 'seeds').\n")
     lines.append("| task | agent | seeds | final mean return +- seed std | success of the final policy (50 episodes) | steps to PPO's final mean return | ratio to PPO "
@@ -476,7 +480,7 @@ def aggregate(a: Args) -> str:
     from .critic.factory import is_simulated_spec
 
     fig.suptitle(f"PPO vs VIAS-PPO, critic {a.critic}" + (" (simulated)" if is_simulated_spec(a.critic) else "")
-                 + (f", {a.reward} reward" if a.reward != "dense" else ""))
+                 + (f", {a.reward} reward" if a.reward != "dense" else "") + (f", {a.layout} layout" if a.layout != "random" else ""))
     if not aggregated:
         # nothing of these settings in --out (e.g. a mistyped flag): keep the summary that is there
         plt.close(fig)

@@ -68,6 +68,10 @@ class Args:
     """Put with after_policy_grab: the Grab ONNX file (default: the ned_sim profile's policy.grab)"""
     reward: Literal["dense", "sparse"] = "dense"
     """"dense": the task's shaped reward; "sparse": success bonus (and Put's drop penalty) only"""
+    layout: Literal["random", "fixed"] = "random"
+    """where the block and the placement point are: drawn every episode ("random", as in the runtime and
+    every shipped policy), or fixed at their regions' centres ("fixed", the seed paper's set-up); the
+    evaluations use the same layout"""
     norm_reward: bool = True
     """VecNormalize reward scaling (off for sparse rewards: a return std of ~0 before the first success
     makes the scale meaningless)"""
@@ -182,7 +186,7 @@ def put_start_text(args: Args) -> str:
 
 
 def env_options(args: Args) -> dict:
-    return {"put_start": args.put_start, "grab_policy": args.grab_policy or None, "reward": args.reward}
+    return {"put_start": args.put_start, "grab_policy": args.grab_policy or None, "reward": args.reward, "layout": args.layout}
 
 
 def make_env(args: Args):
@@ -329,7 +333,8 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
         ret, succ = evaluate(policy, args, args.final_eval_episodes, seed0=10_000)
         meta["vias.eval_success_rate"] = f"{succ:.3f}"
         meta["vias.eval_mean_return"] = f"{ret:.3f}"
-        meta["vias.eval_protocol"] = (f"{args.final_eval_episodes} randomized episodes, seeds 10000..{10000 + args.final_eval_episodes - 1}, "
+        episodes = "randomized episodes" if args.layout == "random" else "episodes with the block and placement point fixed at their regions' centres"
+        meta["vias.eval_protocol"] = (f"{args.final_eval_episodes} {episodes}, seeds 10000..{10000 + args.final_eval_episodes - 1}, "
                                       f"exported ONNX policy, max_ticks {args.max_ticks}" + put_start)
         export_ppo(model, venv, out, meta)
         staged.unlink(missing_ok=True)

@@ -37,12 +37,18 @@ class NedSkillEnv(gym.Env):
         put_start: str = "synthetic",
         grab_policy: str | None = None,
         reward: str = "dense",
+        layout: str = "random",
     ) -> None:
         """``put_start`` (Put only): "synthetic" samples a held block directly (fast); "after_grab" starts
         each episode from the end of a scripted Grab episode; "after_policy_grab" from the end of an
         episode of the Grab ONNX policy ``grab_policy`` (default: the profile's ``policy.grab``), which is
         exactly how the runtime chains Grab and Put. ``reward``: "dense" (the task's shaped reward, as the
-        runtime logs it) or "sparse" (success bonus and failure penalty only), see :mod:`.ned`."""
+        runtime logs it) or "sparse" (success bonus and failure penalty only), see :mod:`.ned`.
+        ``layout``: "random" (block and placement point drawn each episode, as the runtime does) or
+        "fixed" (both at their regions' centres, the seed paper's set-up; ``ned.LAYOUTS``)."""
+        if layout not in ned.LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(map(repr, ned.LAYOUTS))}, got {layout!r}")
+        self.layout = layout
         if reward not in ned.REWARD_KINDS:
             raise ValueError(f"reward must be one of {', '.join(map(repr, ned.REWARD_KINDS))}, got {reward!r}")
         self.reward_kind = reward
@@ -77,9 +83,9 @@ class NedSkillEnv(gym.Env):
         self.cell.ctrl.faults.events.clear()
         if self.task == "put" and self.put_start != "synthetic":
             obs = self.cell.reset_put_after_grab(self.np_random, settle_ticks=self.profile.task.settle_ticks,
-                                                 grab_policy=self.grab_policy)
+                                                 grab_policy=self.grab_policy, layout=self.layout)
         else:
-            obs = self.cell.reset(self.task, self.np_random)
+            obs = self.cell.reset(self.task, self.np_random, self.layout)
         return obs, {"success": False}
 
     def step(self, action):

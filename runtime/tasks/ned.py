@@ -81,6 +81,16 @@ PUT_START_HEIGHT = (0.045, 0.08)  # TCP height range for Put's initial held pose
 # Put's initial TCP area: the block area widened by where the trained Grab policy ends (it drifts
 # up to ~2 cm outward while lifting; measured through vias-runtime)
 PUT_START_REGION = ((0.20, 0.31), (-0.06, 0.06))
+# Where episodes put the block and the placement point (and Put's synthetic start): "random" draws
+# them from the regions above (every committed policy and run); "fixed" puts each at its region's
+# centre every episode, the seed paper's arm set-up ("the position of the target and Placement
+# point are fixed throughout the task"). Grab's start-pose jitter is drawn in both; Put's synthetic
+# start (held TCP position and grasp offset) is fixed too, so those episodes all start alike.
+LAYOUTS = ("random", "fixed")
+
+
+def region_centre(region) -> tuple[float, ...]:
+    return tuple(0.5 * (lo + hi) for lo, hi in region)
 
 
 def _norm(x: np.ndarray) -> float:
