@@ -394,8 +394,8 @@ def test_fixed_layout_puts_block_and_point_at_the_regions_centres_with_the_same_
             assert ned.is_held(fixed.cell.observe(fixed.cell.state))
         blocks.append(of["block_pos"])
         joints.append(of["joint_pos"])
-    if task == "grab" or put_start == "synthetic":  # held block after a settle: the same place every seed to 3 mm
-        assert max(np.linalg.norm(b[:2] - blocks[0][:2]) for b in blocks) < 3e-3
+    # the same block place every seed, to 3 mm after a settle or a scripted Grab (random layout: cm apart)
+    assert max(np.linalg.norm(b[:2] - blocks[0][:2]) for b in blocks) < 3e-3
     spread = max(np.abs(j - joints[0]).max() for j in joints)
     if put_start == "synthetic" and task == "put":
         assert spread == 0.0  # Put's synthetic start has no joint jitter: every fixed-layout episode starts alike
@@ -408,3 +408,16 @@ def test_fixed_layout_puts_block_and_point_at_the_regions_centres_with_the_same_
 def test_unknown_layout_is_refused():
     with pytest.raises(ValueError, match="layout must be one of 'random', 'fixed'"):
         NedSkillEnv("grab", layout="centre")
+
+
+def test_the_random_layout_draws_what_it_drew_before_the_layout_option():
+    """The numbers seed 0 gave before ``layout`` existed (431a522), to the printed digit: the random
+    layout draws the same values in the same order, so every committed run and policy replays."""
+    cell = NedSkillEnv("grab").cell
+    grab = cell.sample_initial("grab", np.random.default_rng(0))
+    np.testing.assert_allclose(grab["block"], [0.222458411, -0.038677789, 0.0125], atol=1e-9)
+    np.testing.assert_allclose(grab["place"], [0.231848084, 0.110791469, 0.0005], atol=1e-9)
+    np.testing.assert_allclose(grab["joint_pos"], [0.018644474, -0.336330206, -0.648350926, 0.013769802, -0.552334095, 1.596748936], atol=1e-9)
+    put = cell.sample_initial("put", np.random.default_rng(0))
+    np.testing.assert_allclose(put["block"], [0.206309479, -0.051663308, 0.068350723], atol=1e-9)
+    np.testing.assert_allclose(put["place"], grab["place"], atol=0)

@@ -457,11 +457,24 @@ def test_the_evaluation_curve_starts_with_the_untrained_policy_at_step_0(tmp_pat
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
 
 
-def test_a_fixed_layout_training_trains_evaluates_and_says_so_in_its_file(tmp_path):
+def test_a_fixed_layout_training_trains_evaluates_and_says_so_in_its_file(tmp_path, monkeypatch):
     """--layout fixed trains and evaluates with the block and placement point at their regions'
-    centres; the file's evaluation protocol says so (a random-layout file says "randomized"), and
-    the layout changes what is learned (other weights than the random layout's, same seed)."""
+    centres (every env the training makes, the final evaluation's included, is made with it); the
+    file's evaluation protocol says so (a random-layout file says "randomized"), and the layout
+    changes what is learned (other weights than the random layout's, same seed)."""
+    from vias.training import ppo_ned
+
+    made = []
+
+    class Recording(ppo_ned.NedSkillEnv):
+        def __init__(self, *args, **kwargs):
+            made.append(kwargs.get("layout", "random"))
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(ppo_ned, "NedSkillEnv", Recording)
     fixed = train(tiny(tmp_path, "fixed", layout="fixed"))
+    assert len(made) == 3 and set(made) == {"fixed"}  # 2 training envs and the final evaluation's
+    monkeypatch.undo()
     meta = {p.key: p.value for p in onnx.load(fixed["onnx"]).metadata_props}
     assert "fixed at their regions' centres" in meta["vias.eval_protocol"] and "randomized" not in meta["vias.eval_protocol"]
     assert json.loads(meta["vias.args"])["layout"] == "fixed"

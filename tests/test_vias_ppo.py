@@ -160,6 +160,20 @@ def test_the_critic_is_asked_only_while_beta_is_above_zero_unless_told_otherwise
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_beta_that_starts_at_zero_and_rises_is_still_asked_for_from_the_start(tmp_path):
+    """beta0 0 rising to beta_min 1: the first rollout shapes nothing, but its answers feed the
+    calibrated f map that later rollouts shape with, so they are asked for (skipping them would
+    change the networks)."""
+    common = dict(task="grab", total_timesteps=2 * 256, n_envs=2, n_steps=128, batch_size=128, n_epochs=1, max_ticks=20, eval_every=0,
+                  progress=False, export=False, rerun=False, beta0=0.0, beta_min=1.0, f_map="calibrated")
+    lean = train_vias(Args(**common, run_dir=str(tmp_path / "lean")))
+    full = train_vias(Args(**common, run_dir=str(tmp_path / "full"), critic_after_decay=True))
+    assert lean["critic_stats"]["queries"] == full["critic_stats"]["queries"] == 2 * 256
+    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
+    a, b = sd(lean), sd(full)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_shape_gae_recomputes_advantages_from_the_shaped_value(tmp_path):
     """--shape-gae: V' = (V + beta f_hat) / (1 + beta) on the queried states, GAE of V', targets A' + V'."""
     from stable_baselines3.common.callbacks import BaseCallback

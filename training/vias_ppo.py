@@ -120,7 +120,8 @@ class Args(PPOArgs):
     rerun: bool = True
     """write <run_dir>/critic.rrd with critic statistics over training"""
     critic_after_decay: bool = False
-    """keep asking the critic while beta is 0 (after the decay, by default the last 20 % of training).
+    """keep asking the critic once beta is 0 for good (after the decay to beta_min 0: by default the
+    last 20 % of training).
     Those answers shape nothing; they only extend the f-against-V statistics to the end of training.
     Off by default, so a paid LLM critic is asked only where its answer is used, as the household
     learners do. The committed runs were made before this option, with the queries: the flag gives
@@ -216,8 +217,11 @@ class AdaptiveShaping(BaseCallback):
         self._calls += 1
         if self._calls % self.args.every_m:
             return True
-        if not self.args.critic_after_decay and self.beta(self.model._current_progress_remaining) == 0.0:
-            return True  # SB3 updates the progress after each rollout: this is the beta the rollout end shapes with
+        if not self.args.critic_after_decay and self.args.beta_min == 0.0 and self.beta(self.model._current_progress_remaining) == 0.0:
+            # beta is 0 for good (beta_min 0; SB3 updates the progress after each rollout, so this is the
+            # beta the rollout end shapes with). With beta_min > 0 a beta of 0 (beta0 0) is followed by
+            # shaping, and a calibrated f map learns from these answers, so they are asked for
+            return True
         res = self.critic.evaluate([CriticItem(o.astype(np.float64)) for o in raw_now])
         v = self.locals["values"].detach().cpu().numpy().reshape(-1)
         self.pending.append((self.model.rollout_buffer.pos, res, v.copy(), self.num_timesteps))
