@@ -426,7 +426,9 @@ def test_settings_that_cannot_train_are_one_line_errors_before_any_run_folder(tm
                      (dict(grab_policy="g.onnx"), "--grab-policy is read only by"),
                      (dict(seed=-1), "--seed must be in 0 .. 2**32 - 1"), (dict(out=str(tmp_path)), "is a folder"),
                      (dict(out=str(Path(__file__) / "x.onnx")), "is a file"),
-                     (dict(task="put", put_start="after_policy_grab", grab_policy=str(tmp_path / "none.onnx")), "none.onnx is not one")):
+                     (dict(task="put", put_start="after_policy_grab", grab_policy=str(tmp_path / "none.onnx")), "none.onnx is not one"),
+                     (dict(profile="ned_simm"), "--profile: ned_simm: no such profile"),
+                     (dict(profile="ned_can_sim"), "training runs on the MuJoCo twin, and this profile's backend is 'can'")):
         assert says in (ppo_args_problem(Args(**kw)) or ""), kw
     for module, prog in (("vias.training.ppo_ned", "vias-train-ppo"), ("vias.training.vias_ppo", "vias-train-vias-ppo")):
         r = subprocess.run([sys.executable, "-m", module, "--n-envs", "0", "--run-dir", str(tmp_path / "run")],
@@ -482,4 +484,32 @@ def test_a_fixed_layout_training_trains_evaluates_and_says_so_in_its_file(tmp_pa
     assert "randomized" in {p.key: p.value for p in onnx.load(rand["onnx"]).metadata_props}["vias.eval_protocol"]
     sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
     a, b = sd(fixed), sd(rand)
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def test_training_on_another_profile_runs_its_twin_everywhere_and_says_so(tmp_path, monkeypatch):
+    """--profile ned_sim_bus_latency: every env of the training, the final evaluation's included,
+    runs that profile's twin (readings one control period late), the file's evaluation protocol
+    names it, and what is learned differs from ned_sim's (same seed)."""
+    from vias.training import ppo_ned
+
+    made = []
+
+    class Recording(ppo_ned.NedSkillEnv):
+        def __init__(self, *args, **kwargs):
+            made.append(kwargs.get("profile", "ned_sim"))
+            super().__init__(*args, **kwargs)
+            assert self.cell.backend.opts.read_delay_ticks == (1 if kwargs.get("profile") == "ned_sim_bus_latency" else 0)
+
+    monkeypatch.setattr(ppo_ned, "NedSkillEnv", Recording)
+    late = train(tiny(tmp_path, "late", profile="ned_sim_bus_latency"))
+    assert len(made) == 3 and set(made) == {"ned_sim_bus_latency"}
+    monkeypatch.undo()
+    meta = {p.key: p.value for p in onnx.load(late["onnx"]).metadata_props}
+    assert meta["vias.eval_protocol"].endswith(", profile ned_sim_bus_latency")
+    assert json.loads(meta["vias.args"])["profile"] == "ned_sim_bus_latency"
+    fresh = train(tiny(tmp_path, "fresh"))
+    assert "profile" not in {p.key: p.value for p in onnx.load(fresh["onnx"]).metadata_props}["vias.eval_protocol"]
+    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
+    a, b = sd(late), sd(fresh)
     assert any(not torch.equal(a[k], b[k]) for k in a)

@@ -29,7 +29,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from vias.runtime.config import REPO_ROOT, load_profile
+from vias.runtime.config import REPO_ROOT, ProfileError, load_profile
 from vias.runtime.controller import ACTION_DIM, ACTION_SEMANTICS, action_scale
 from vias.runtime.tasks import ENV_IDS, OBS_DIM, OBS_LAYOUT
 from vias.runtime.tasks.env import NedSkillEnv, grab_policy_path
@@ -68,6 +68,10 @@ class Args:
     """Put with after_policy_grab: the Grab ONNX file (default: the ned_sim profile's policy.grab)"""
     reward: Literal["dense", "sparse"] = "dense"
     """"dense": the task's shaped reward; "sparse": success bonus (and Put's drop penalty) only"""
+    profile: str = "ned_sim"
+    """the hardware profile (name in hw_profiles/ or a .toml path) whose MuJoCo twin the envs run: its
+    model, rates, limits and backend options, e.g. ned_sim_bus_latency to train with readings one
+    control period late, as on a CAN bus; the evaluations use it too"""
     layout: Literal["random", "fixed"] = "random"
     """where the block and the placement point are: drawn every episode ("random", as in the runtime and
     every shipped policy), or fixed at their regions' centres ("fixed", the seed paper's set-up); the
@@ -180,13 +184,14 @@ def put_start_text(args: Args) -> str:
         return ", Put starts after a scripted Grab"
     import hashlib  # noqa: PLC0415
 
-    path = grab_policy_path(load_profile("ned_sim"), args.grab_policy or None)  # the env's default profile
+    path = grab_policy_path(load_profile(args.profile), args.grab_policy or None)  # the envs' profile
     digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
     return f", Put starts after an episode of the Grab policy {Path(path).name} (sha256 {digest})"
 
 
 def env_options(args: Args) -> dict:
-    return {"put_start": args.put_start, "grab_policy": args.grab_policy or None, "reward": args.reward, "layout": args.layout}
+    return {"profile": args.profile, "put_start": args.put_start, "grab_policy": args.grab_policy or None, "reward": args.reward,
+            "layout": args.layout}
 
 
 def make_env(args: Args):
@@ -335,7 +340,8 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
         meta["vias.eval_mean_return"] = f"{ret:.3f}"
         episodes = "randomized episodes" if args.layout == "random" else "episodes with the block and placement point fixed at their regions' centres"
         meta["vias.eval_protocol"] = (f"{args.final_eval_episodes} {episodes}, seeds 10000..{10000 + args.final_eval_episodes - 1}, "
-                                      f"exported ONNX policy, max_ticks {args.max_ticks}" + put_start)
+                                      f"exported ONNX policy, max_ticks {args.max_ticks}" + put_start
+                                      + (f", profile {args.profile}" if args.profile != "ned_sim" else ""))
         export_ppo(model, venv, out, meta)
         staged.unlink(missing_ok=True)
         result.update({"onnx": str(out), "eval_success_rate": succ, "eval_mean_return": ret})
@@ -364,11 +370,17 @@ def ppo_args_problem(a: Args) -> str | None:
         return f"--eval-episodes must be >= 1 with --eval-every > 0, got {a.eval_episodes}"
     if a.export and a.final_eval_episodes < 1:
         return f"--final-eval-episodes must be >= 1 (the exported file's success rate), got {a.final_eval_episodes}"
+    try:
+        profile = load_profile(a.profile)
+    except ProfileError as e:  # unknown name, unreadable file, or a profile that does not validate
+        return f"--profile: {e}"
+    if profile.backend.type != "mujoco":
+        return f"--profile {a.profile}: training runs on the MuJoCo twin, and this profile's backend is {profile.backend.type!r}"
     uses_grab = a.task == "put" and a.put_start == "after_policy_grab"
     if a.grab_policy and not uses_grab:
         return "--grab-policy is read only by --task put --put-start after_policy_grab"
     if uses_grab:
-        path = grab_policy_path(load_profile("ned_sim"), a.grab_policy or None)
+        path = grab_policy_path(profile, a.grab_policy or None)
         if not Path(path).is_file():
             return f"--put-start after_policy_grab needs the Grab policy file, and {path} is not one (--grab-policy FILE)"
     return None
