@@ -411,6 +411,12 @@ def test_the_exported_graph_clips_actions_outside_the_box(two_runs, tmp_path):
     assert got.max() == pytest.approx(1.0) and got.min() == pytest.approx(-1.0)
 
 
+def _profile(tmp_path, name, option_line):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f'extends = "ned_sim"\n[backend.options]\n{option_line}\n')
+    return str(path)
+
+
 def test_settings_that_cannot_train_are_one_line_errors_before_any_run_folder(tmp_path):
     """--n-envs 0 was an IndexError traceback, a missing Grab file for --put-start after_policy_grab
     a FileNotFoundError traceback (after the run folder was made), --max-ticks 0 silently became the
@@ -428,7 +434,9 @@ def test_settings_that_cannot_train_are_one_line_errors_before_any_run_folder(tm
                      (dict(out=str(Path(__file__) / "x.onnx")), "is a file"),
                      (dict(task="put", put_start="after_policy_grab", grab_policy=str(tmp_path / "none.onnx")), "none.onnx is not one"),
                      (dict(profile="ned_simm"), "--profile: ned_simm: no such profile"),
-                     (dict(profile="ned_can_sim"), "training runs on the MuJoCo twin, and this profile's backend is 'can'")):
+                     (dict(profile="ned_can_sim"), "training runs on the MuJoCo twin, and this profile's backend is 'can'"),
+                     (dict(profile=_profile(tmp_path, "typo", "read_delay_tick = 2")), "unknown field 'backend.options.read_delay_tick'"),
+                     (dict(profile=_profile(tmp_path, "neg", "read_delay_ticks = -1")), "'backend.options.read_delay_ticks' must be >= 0")):
         assert says in (ppo_args_problem(Args(**kw)) or ""), kw
     for module, prog in (("vias.training.ppo_ned", "vias-train-ppo"), ("vias.training.vias_ppo", "vias-train-vias-ppo")):
         r = subprocess.run([sys.executable, "-m", module, "--n-envs", "0", "--run-dir", str(tmp_path / "run")],
@@ -502,14 +510,49 @@ def test_training_on_another_profile_runs_its_twin_everywhere_and_says_so(tmp_pa
             assert self.cell.backend.opts.read_delay_ticks == (1 if kwargs.get("profile") == "ned_sim_bus_latency" else 0)
 
     monkeypatch.setattr(ppo_ned, "NedSkillEnv", Recording)
-    late = train(tiny(tmp_path, "late", profile="ned_sim_bus_latency"))
-    assert len(made) == 3 and set(made) == {"ned_sim_bus_latency"}
+    late = train(dataclasses.replace(tiny(tmp_path, "late", profile="ned_sim_bus_latency"), eval_every=128, eval_episodes=1))
+    assert len(made) >= 4 and set(made) == {"ned_sim_bus_latency"}  # 2 training envs, the curve's evaluations, the final one
     monkeypatch.undo()
     meta = {p.key: p.value for p in onnx.load(late["onnx"]).metadata_props}
     assert meta["vias.eval_protocol"].endswith(", profile ned_sim_bus_latency")
+    assert meta["vias.train_profile"].startswith("ned_sim_bus_latency (ned_sim_bus_latency.toml, sha256 ")
     assert json.loads(meta["vias.args"])["profile"] == "ned_sim_bus_latency"
     fresh = train(tiny(tmp_path, "fresh"))
-    assert "profile" not in {p.key: p.value for p in onnx.load(fresh["onnx"]).metadata_props}["vias.eval_protocol"]
+    fresh_meta = {p.key: p.value for p in onnx.load(fresh["onnx"]).metadata_props}
+    assert "profile" not in fresh_meta["vias.eval_protocol"] and fresh_meta["vias.train_profile"].startswith("ned_sim (ned_sim.toml, ")
     sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
     a, b = sd(late), sd(fresh)
     assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_put_after_policy_grab_on_another_profile_runs_that_profiles_grab_file():
+    """--profile ned_sim_ppo names grab_ppo.onnx as its Grab: the check before training and the
+    file's metadata both take the Grab from the training profile, not from ned_sim."""
+    from vias.training.ppo_ned import ppo_args_problem, put_start_text
+
+    a = Args(task="put", put_start="after_policy_grab", profile="ned_sim_ppo")
+    assert ppo_args_problem(a) is None
+    assert "grab_ppo.onnx" in put_start_text(a) and "grab_vias_ppo.onnx" in put_start_text(Args(task="put", put_start="after_policy_grab"))
+
+
+def test_a_run_on_another_profile_or_layout_gets_its_own_default_folder():
+    from vias.training.ppo_ned import default_run_dir
+
+    assert default_run_dir(Args(task="put", seed=3), "ppo").name == "put_ppo_seed3"  # as before the options
+    assert default_run_dir(Args(profile="ned_sim_bus_latency"), "vias_ppo").name == "grab_vias_ppo_ned_sim_bus_latency_seed0"
+    assert default_run_dir(Args(layout="fixed"), "ppo").name == "grab_ppo_fixed_seed0"
+
+
+def test_the_weights_digest_sees_through_metadata_and_tells_networks_apart(two_runs):
+    """tools/onnx_weights_digest.py: the fixture's two trainings (one seed, other output paths, so
+    other recorded commands) have other bytes but the same weights digest; another network differs."""
+    tmp, a, b = two_runs
+    tool = str(REPO_ROOT / "tools" / "onnx_weights_digest.py")
+    assert Path(a["onnx"]).read_bytes() != Path(b["onnx"]).read_bytes()
+    same = subprocess.run([sys.executable, tool, a["onnx"], b["onnx"], "--compare"], capture_output=True, text=True, timeout=60)
+    assert same.returncode == 0 and same.stdout.strip().endswith("same weights"), same.stdout + same.stderr
+    other = str(REPO_ROOT / "models" / "policies" / "grab_vias_ppo.onnx")
+    diff = subprocess.run([sys.executable, tool, a["onnx"], other, "--compare"], capture_output=True, text=True, timeout=60)
+    assert diff.returncode == 1 and diff.stdout.strip().endswith("weights differ")
+    missing = subprocess.run([sys.executable, tool, str(tmp / "none.onnx")], capture_output=True, text=True, timeout=60)
+    assert missing.returncode == 2 and missing.stderr.count("\n") == 1 and "none.onnx" in missing.stderr

@@ -189,6 +189,22 @@ def put_start_text(args: Args) -> str:
     return f", Put starts after an episode of the Grab policy {Path(path).name} (sha256 {digest})"
 
 
+def train_profile_text(profile) -> str:
+    """The training profile as a file's metadata names it: its name and the sha256 of its file
+    (the file itself, its ``extends`` chain not included)."""
+    import hashlib  # noqa: PLC0415
+
+    digest = hashlib.sha256(Path(profile.path).read_bytes()).hexdigest()[:12] if profile.path else "no file"
+    return f"{profile.name} ({Path(profile.path).name if profile.path else 'built in'}, sha256 {digest})"
+
+
+def default_run_dir(args: Args, algo_name: str) -> Path:
+    """runs/train/<task>_<algo>[_<profile>][_fixed]_seed<seed>: a run on another profile or layout
+    does not land in (and replace) the default run's folder."""
+    tags = ([Path(args.profile).stem] if args.profile != "ned_sim" else []) + (["fixed"] if args.layout == "fixed" else [])
+    return REPO_ROOT / "runs" / "train" / "_".join([args.task, algo_name, *tags, f"seed{args.seed}"])
+
+
 def env_options(args: Args) -> dict:
     return {"profile": args.profile, "put_start": args.put_start, "grab_policy": args.grab_policy or None, "reward": args.reward,
             "layout": args.layout}
@@ -287,7 +303,7 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
     """Train, export and evaluate. ``callbacks`` (SB3 callbacks) are how VIAS plugs in its shaping."""
     seed_everything(args.seed)
     version = code_version()  # the code as training starts (HEAD may move during a long run)
-    run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_{algo_name}_seed{args.seed}")
+    run_dir = Path(args.run_dir or default_run_dir(args, algo_name))
     # into the run folder unless named: a bare training command must not replace a shipped policy
     # (the ned_sim default the demo and the shipped-policy tests run)
     out = Path(args.out or run_dir / f"{args.task}_{algo_name}.onnx")
@@ -320,6 +336,9 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
             "vias.action_semantics": ACTION_SEMANTICS,
             "vias.action_scale": action_scale(venv.get_attr("profile", indices=[0])[0]),  # the envs' profile
             "vias.env_id": ENV_IDS[args.task],
+            # the twin it was trained on (the runtime checks the action scale above, not the scene,
+            # limits or rates, so this says which profile's those were)
+            "vias.train_profile": train_profile_text(venv.get_attr("profile", indices=[0])[0]),
             "vias.algo": algo_name,
             "vias.command": command,
             "vias.code_version": version,
@@ -376,6 +395,12 @@ def ppo_args_problem(a: Args) -> str | None:
         return f"--profile: {e}"
     if profile.backend.type != "mujoco":
         return f"--profile {a.profile}: training runs on the MuJoCo twin, and this profile's backend is {profile.backend.type!r}"
+    from vias.runtime.backends.mujoco_twin import MujocoTwin  # noqa: PLC0415
+
+    try:
+        MujocoTwin(profile)  # [backend.options] are the twin's to check (a typo, a negative delay); no model is loaded
+    except ProfileError as e:
+        return f"--profile: {e}"
     uses_grab = a.task == "put" and a.put_start == "after_policy_grab"
     if a.grab_policy and not uses_grab:
         return "--grab-policy is read only by --task put --put-start after_policy_grab"

@@ -79,7 +79,7 @@ from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_c
 from .ned_domain import GAMMA_C, NedDomain, gamma_c_problem
 from .ppo_ned import Args as PPOArgs
 from .files import usage_error, write_json_atomic
-from .ppo_ned import ppo_args_problem, train
+from .ppo_ned import default_run_dir, ppo_args_problem, train
 
 
 @dataclass
@@ -414,9 +414,7 @@ class _VIAtStart(BaseCallback):
 
 
 def train_vias(args: Args) -> dict:
-    from vias.runtime.config import REPO_ROOT
-
-    run_dir = Path(args.run_dir or REPO_ROOT / "runs" / "train" / f"{args.task}_vias_ppo_seed{args.seed}")
+    run_dir = Path(args.run_dir or default_run_dir(args, "vias_ppo"))
     run_dir.mkdir(parents=True, exist_ok=True)
     args.run_dir = str(run_dir)
     critic = make_critic(args.critic, NedDomain(args.task, args.critic_gamma), CriticMode.V, seed=args.critic_seed, cache_path=args.cache or run_dir / "critic.sqlite")
