@@ -153,6 +153,17 @@ def policy_provenance(policy: OnnxPolicy) -> str:
         parts.append(f"seed {m['vias.seed']}")
     if "vias.eval_success_rate" in m:
         parts.append(f"trained-env success {float(m['vias.eval_success_rate']):.2f}")
+    # where it was trained, when that is not ned_sim's randomized twin (files from before these
+    # keys existed were all trained there)
+    trained_on = m.get("vias.train_profile", "ned_sim").split(" (")[0]
+    if trained_on != "ned_sim":
+        parts.append(f"trained on profile {trained_on}")
+    try:
+        layout = json.loads(m.get("vias.args", "{}")).get("layout", "random")
+    except (ValueError, AttributeError):
+        layout = "random"
+    if layout != "random":
+        parts.append(f"trained on the {layout} layout (block and placement point in one place)")
     return ", ".join(parts)
 
 

@@ -488,6 +488,10 @@ def test_a_fixed_layout_training_trains_evaluates_and_says_so_in_its_file(tmp_pa
     meta = {p.key: p.value for p in onnx.load(fixed["onnx"]).metadata_props}
     assert "fixed at their regions' centres" in meta["vias.eval_protocol"] and "randomized" not in meta["vias.eval_protocol"]
     assert json.loads(meta["vias.args"])["layout"] == "fixed"
+    from vias.runtime.loop import policy_provenance
+
+    # the runtime's summary says so: its own episodes always draw the block and the point
+    assert policy_provenance(OnnxPolicy(fixed["onnx"])).endswith(", trained on the fixed layout (block and placement point in one place)")
     rand = train(tiny(tmp_path, "rand"))
     assert "randomized" in {p.key: p.value for p in onnx.load(rand["onnx"]).metadata_props}["vias.eval_protocol"]
     sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
@@ -518,6 +522,12 @@ def test_training_on_another_profile_runs_its_twin_everywhere_and_says_so(tmp_pa
     assert meta["vias.train_profile"].startswith("ned_sim_bus_latency (ned_sim_bus_latency.toml, sha256 ")
     assert json.loads(meta["vias.args"])["profile"] == "ned_sim_bus_latency"
     fresh = train(tiny(tmp_path, "fresh"))
+    from vias.runtime.loop import policy_provenance
+
+    assert policy_provenance(OnnxPolicy(late["onnx"])).endswith(", trained on profile ned_sim_bus_latency")
+    assert "trained on" not in policy_provenance(OnnxPolicy(fresh["onnx"]))  # ned_sim, randomized: as every shipped file
+    for shipped in sorted((REPO_ROOT / "models" / "policies").glob("*.onnx")):
+        assert "trained on" not in policy_provenance(OnnxPolicy(shipped)), shipped.name
     fresh_meta = {p.key: p.value for p in onnx.load(fresh["onnx"]).metadata_props}
     assert "profile" not in fresh_meta["vias.eval_protocol"] and fresh_meta["vias.train_profile"].startswith("ned_sim (ned_sim.toml, ")
     sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
