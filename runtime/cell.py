@@ -82,8 +82,7 @@ class NedCell:
     def place_point(rng: np.random.Generator, layout: str = "random") -> np.ndarray:
         """A placement point: drawn from ``ned.PLACE_REGION``, or its centre with ``layout="fixed"``
         (the draw is made either way, so both layouts use the generator alike)."""
-        if layout not in ned.LAYOUTS:
-            raise ValueError(f"layout must be one of {', '.join(map(repr, ned.LAYOUTS))}, got {layout!r}")
+        ned.check_layout(layout)
         (px0, px1), (py0, py1) = ned.PLACE_REGION
         xy = np.array([rng.uniform(px0, px1), rng.uniform(py0, py1)])
         if layout == "fixed":

@@ -467,23 +467,33 @@ def test_the_evaluation_curve_starts_with_the_untrained_policy_at_step_0(tmp_pat
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
 
 
-def test_a_fixed_layout_training_trains_evaluates_and_says_so_in_its_file(tmp_path, monkeypatch):
-    """--layout fixed trains and evaluates with the block and placement point at their regions'
-    centres (every env the training makes, the final evaluation's included, is made with it); the
-    file's evaluation protocol says so (a random-layout file says "randomized"), and the layout
-    changes what is learned (other weights than the random layout's, same seed)."""
+def _record_envs(monkeypatch) -> list:
+    """Every NedSkillEnv the training code makes from now on (training envs, evaluations), in order."""
     from vias.training import ppo_ned
 
     made = []
 
     class Recording(ppo_ned.NedSkillEnv):
         def __init__(self, *args, **kwargs):
-            made.append(kwargs.get("layout", "random"))
             super().__init__(*args, **kwargs)
+            made.append(self)
 
     monkeypatch.setattr(ppo_ned, "NedSkillEnv", Recording)
+    return made
+
+
+def _weights(result) -> dict:
+    return PPO.load(f"{result['run_dir']}/model.zip", device="cpu").policy.state_dict()
+
+
+def test_a_fixed_layout_training_trains_evaluates_and_says_so_in_its_file(tmp_path, monkeypatch):
+    """--layout fixed trains and evaluates with the block and placement point at their regions'
+    centres (every env the training makes, the final evaluation's included, is made with it); the
+    file's evaluation protocol says so (a random-layout file says "randomized"), and the layout
+    changes what is learned (other weights than the random layout's, same seed)."""
+    made = _record_envs(monkeypatch)
     fixed = train(tiny(tmp_path, "fixed", layout="fixed"))
-    assert len(made) == 3 and set(made) == {"fixed"}  # 2 training envs and the final evaluation's
+    assert len(made) == 3 and {env.layout for env in made} == {"fixed"}  # 2 training envs and the final evaluation's
     monkeypatch.undo()
     meta = {p.key: p.value for p in onnx.load(fixed["onnx"]).metadata_props}
     assert "fixed at their regions' centres" in meta["vias.eval_protocol"] and "randomized" not in meta["vias.eval_protocol"]
@@ -494,8 +504,7 @@ def test_a_fixed_layout_training_trains_evaluates_and_says_so_in_its_file(tmp_pa
     assert policy_provenance(OnnxPolicy(fixed["onnx"])).endswith(", trained on the fixed layout (block and placement point in one place)")
     rand = train(tiny(tmp_path, "rand"))
     assert "randomized" in {p.key: p.value for p in onnx.load(rand["onnx"]).metadata_props}["vias.eval_protocol"]
-    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
-    a, b = sd(fixed), sd(rand)
+    a, b = _weights(fixed), _weights(rand)
     assert any(not torch.equal(a[k], b[k]) for k in a)
 
 
@@ -503,19 +512,10 @@ def test_training_on_another_profile_runs_its_twin_everywhere_and_says_so(tmp_pa
     """--profile ned_sim_bus_latency: every env of the training, the final evaluation's included,
     runs that profile's twin (readings one control period late), the file's evaluation protocol
     names it, and what is learned differs from ned_sim's (same seed)."""
-    from vias.training import ppo_ned
-
-    made = []
-
-    class Recording(ppo_ned.NedSkillEnv):
-        def __init__(self, *args, **kwargs):
-            made.append(kwargs.get("profile", "ned_sim"))
-            super().__init__(*args, **kwargs)
-            assert self.cell.backend.opts.read_delay_ticks == (1 if kwargs.get("profile") == "ned_sim_bus_latency" else 0)
-
-    monkeypatch.setattr(ppo_ned, "NedSkillEnv", Recording)
+    made = _record_envs(monkeypatch)
     late = train(dataclasses.replace(tiny(tmp_path, "late", profile="ned_sim_bus_latency"), eval_every=128, eval_episodes=1))
-    assert len(made) >= 4 and set(made) == {"ned_sim_bus_latency"}  # 2 training envs, the curve's evaluations, the final one
+    assert len(made) >= 4 and {env.profile.name for env in made} == {"ned_sim_bus_latency"}  # 2 training envs, the curve's evaluations, the final one
+    assert all(env.cell.backend.opts.read_delay_ticks == 1 for env in made)
     monkeypatch.undo()
     meta = {p.key: p.value for p in onnx.load(late["onnx"]).metadata_props}
     assert meta["vias.eval_protocol"].endswith(", profile ned_sim_bus_latency")
@@ -530,8 +530,7 @@ def test_training_on_another_profile_runs_its_twin_everywhere_and_says_so(tmp_pa
         assert "trained on" not in policy_provenance(OnnxPolicy(shipped)), shipped.name
     fresh_meta = {p.key: p.value for p in onnx.load(fresh["onnx"]).metadata_props}
     assert "profile" not in fresh_meta["vias.eval_protocol"] and fresh_meta["vias.train_profile"].startswith("ned_sim (ned_sim.toml, ")
-    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
-    a, b = sd(late), sd(fresh)
+    a, b = _weights(late), _weights(fresh)
     assert any(not torch.equal(a[k], b[k]) for k in a)
 
 

@@ -10,6 +10,7 @@ the same environment (this is the success rate recorded in the file's metadata).
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import os
@@ -182,8 +183,6 @@ def put_start_text(args: Args) -> str:
         return ""
     if args.put_start == "after_grab":
         return ", Put starts after a scripted Grab"
-    import hashlib  # noqa: PLC0415
-
     path = grab_policy_path(load_profile(args.profile), args.grab_policy or None)  # the envs' profile
     digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
     return f", Put starts after an episode of the Grab policy {Path(path).name} (sha256 {digest})"
@@ -192,8 +191,6 @@ def put_start_text(args: Args) -> str:
 def train_profile_text(profile) -> str:
     """The training profile as a file's metadata names it: its name and the sha256 of its file
     (the file itself, its ``extends`` chain not included)."""
-    import hashlib  # noqa: PLC0415
-
     digest = hashlib.sha256(Path(profile.path).read_bytes()).hexdigest()[:12] if profile.path else "no file"
     return f"{profile.name} ({Path(profile.path).name if profile.path else 'built in'}, sha256 {digest})"
 
@@ -328,17 +325,18 @@ def train(args: Args, algo_cls=PPO, algo_name: str = "ppo", extra_metadata: dict
         from vias.runtime.policy import OnnxPolicy
 
         command = command_line()
+        env_profile = venv.get_attr("profile", indices=[0])[0]  # the profile the envs ran
         meta = {
             "vias.task": args.task,
             "vias.obs_layout": [list(x) for x in OBS_LAYOUT],
             "vias.obs_dim": str(OBS_DIM),
             "vias.action_dim": str(ACTION_DIM),
             "vias.action_semantics": ACTION_SEMANTICS,
-            "vias.action_scale": action_scale(venv.get_attr("profile", indices=[0])[0]),  # the envs' profile
+            "vias.action_scale": action_scale(env_profile),
             "vias.env_id": ENV_IDS[args.task],
             # the twin it was trained on (the runtime checks the action scale above, not the scene,
             # limits or rates, so this says which profile's those were)
-            "vias.train_profile": train_profile_text(venv.get_attr("profile", indices=[0])[0]),
+            "vias.train_profile": train_profile_text(env_profile),
             "vias.algo": algo_name,
             "vias.command": command,
             "vias.code_version": version,

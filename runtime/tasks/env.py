@@ -46,8 +46,7 @@ class NedSkillEnv(gym.Env):
         runtime logs it) or "sparse" (success bonus and failure penalty only), see :mod:`.ned`.
         ``layout``: "random" (block and placement point drawn each episode, as the runtime does) or
         "fixed" (both at their regions' centres, the seed paper's set-up; ``ned.LAYOUTS``)."""
-        if layout not in ned.LAYOUTS:
-            raise ValueError(f"layout must be one of {', '.join(map(repr, ned.LAYOUTS))}, got {layout!r}")
+        ned.check_layout(layout)  # before the cell is built
         self.layout = layout
         if reward not in ned.REWARD_KINDS:
             raise ValueError(f"reward must be one of {', '.join(map(repr, ned.REWARD_KINDS))}, got {reward!r}")

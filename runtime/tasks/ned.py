@@ -93,6 +93,11 @@ def region_centre(region) -> tuple[float, ...]:
     return tuple(0.5 * (lo + hi) for lo, hi in region)
 
 
+def check_layout(layout: str) -> None:
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {', '.join(map(repr, LAYOUTS))}, got {layout!r}")
+
+
 def _norm(x: np.ndarray) -> float:
     """np.linalg.norm of a 1-D vector, computed as it does (sqrt of x . x, in x's dtype), without its overhead."""
     return float(np.sqrt(x.dot(x)))
