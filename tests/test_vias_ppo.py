@@ -468,6 +468,38 @@ def test_critic_gamma_sets_the_simulated_values_discount_and_its_examples():
         NedDomain("grab", gamma_c=1.5)
 
 
+def test_simulated_value_counts_ticks_at_the_training_profiles_step(tmp_path):
+    """The privileged value counts the ticks still needed at the TCP step of the profile the envs
+    run (a run's --profile), not at ned_sim's 0.015 m: at twice the step a far state needs about half
+    the moves, so it is worth more; the action text gives the step in cm. ned_sim's step leaves the
+    domain as every committed run had it (name, examples, values)."""
+    from vias.training.ned_domain import EE_STEP, remaining_ticks
+    from vias.training.vias_ppo import ned_domain_for
+
+    env = NedSkillEnv("grab")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    item = CriticItem(obs.astype(np.float64))
+    r15, r30 = remaining_ticks(obs, "grab"), remaining_ticks(obs, "grab", ee_step=0.03)
+    assert r30 < r15 and r15 > 10
+    base, default, coarse = NedDomain("grab", ee_step=EE_STEP), NedDomain("grab"), NedDomain("grab", ee_step=0.03)
+    assert EE_STEP == 0.015 and base.name == default.name == "ned-grab" and coarse.name == "ned-grab-step0.03"
+    assert coarse.privileged_value(item, CriticMode.V) == pytest.approx(0.9**r30)
+    assert coarse.privileged_value(item, CriticMode.V) > default.privileged_value(item, CriticMode.V) == pytest.approx(0.9**r15)
+    assert [e.value for e in base.few_shot_examples(CriticMode.V)] == [e.value for e in default.few_shot_examples(CriticMode.V)]
+    assert [e.value for e in coarse.few_shot_examples(CriticMode.V)] != [e.value for e in default.few_shot_examples(CriticMode.V)]
+    assert default.describe_action([1, 0, 0, 1]).startswith("move the gripper by (1.5, 0.0, 0.0) cm")
+    assert coarse.describe_action([1, 0, 0, 1]).startswith("move the gripper by (3.0, 0.0, 0.0) cm")
+    for bad in (0.0, -0.01, float("nan")):
+        with pytest.raises(ValueError, match="ee_step"):
+            NedDomain("grab", ee_step=bad)
+    # a run's domain takes the step from its training profile
+    prof = tmp_path / "coarse.toml"
+    prof.write_text('extends = "ned_sim"\n[limits]\nee_step = 0.03\n')
+    assert ned_domain_for(Args(task="put", profile=str(prof))).ee_step == 0.03
+    assert ned_domain_for(Args(task="put")).name == "ned-put" and ned_domain_for(Args(task="put")).ee_step == EE_STEP
+
+
 def test_feedback_mask_keeps_parsed_answers_and_never_a_failed_request():
     from vias.training.critic.base import CriticResult, Provenance
     from vias.training.vias_ppo import feedback_mask

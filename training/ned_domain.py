@@ -29,7 +29,7 @@ from vias.runtime.tasks import ned
 from vias.training.critic import CriticItem, CriticMode, FewShotExample
 
 GAMMA_C = 0.9  # per-tick discount of the privileged value
-EE_STEP = 0.015  # [m] per tick at full action (hw_profiles/ned_sim.toml limits.ee_step)
+EE_STEP = 0.015  # [m] per tick at full action: ned_sim's limits.ee_step, the default of NedDomain's ee_step
 CLOSE_TICKS = 3
 OPEN_TICKS = 2
 
@@ -39,11 +39,12 @@ TASK_TEXT = {
 }
 
 
-def remaining_ticks(obs: np.ndarray, task: str) -> float:
-    """Ticks a scripted controller still needs; ``inf`` when the task can no longer succeed."""
+def remaining_ticks(obs: np.ndarray, task: str, ee_step: float = EE_STEP) -> float:
+    """Ticks a scripted controller still needs, moving at most ``ee_step`` metres per tick (the
+    profile's ``limits.ee_step``); ``inf`` when the task can no longer succeed."""
     o = ned.split_observation(obs)
     block, tcp, place = o["block_pos"], o["tcp_pos"], o["place_pos"]
-    steps = lambda dist: math.ceil(max(0.0, dist) / EE_STEP - 1e-9)  # noqa: E731
+    steps = lambda dist: math.ceil(max(0.0, dist) / ee_step - 1e-9)  # noqa: E731
     if task == "grab":
         if ned.grab_success(obs):
             return 0
@@ -70,8 +71,13 @@ def gamma_c_problem(gamma_c: float, name: str = "gamma_c") -> str | None:
     return None if 0.0 < gamma_c <= 1.0 else f"{name} must be in (0, 1], got {gamma_c!r}"
 
 
-def privileged_v(obs: np.ndarray, task: str, gamma_c: float = GAMMA_C) -> float:
-    r = remaining_ticks(obs, task)
+def ee_step_problem(ee_step: float) -> str | None:
+    """Why ``ee_step`` cannot be the simulated value's step per tick, or None if it can."""
+    return None if math.isfinite(ee_step) and ee_step > 0 else f"ee_step must be a positive length [m], got {ee_step!r}"
+
+
+def privileged_v(obs: np.ndarray, task: str, gamma_c: float = GAMMA_C, ee_step: float = EE_STEP) -> float:
+    r = remaining_ticks(obs, task, ee_step)
     return 0.0 if math.isinf(r) else float(gamma_c**r)
 
 
@@ -80,16 +86,21 @@ class NedDomain:
     look-alike object on the arm's table), so a simulated critic's ``confusion_rate`` never changes
     an answer here: on the arm the presets differ in noise, bias, rounding and unparseable answers."""
 
-    def __init__(self, task: str, gamma_c: float = GAMMA_C) -> None:
+    def __init__(self, task: str, gamma_c: float = GAMMA_C, ee_step: float = EE_STEP) -> None:
         """``gamma_c``: the per-tick discount of the simulated value (and of the few-shot examples'
-        values, which the prompt shows); 0.9 by default, every committed run's value."""
+        values, which the prompt shows); 0.9 by default, every committed run's value.
+        ``ee_step``: the TCP step of a unit action [m], the training profile's ``limits.ee_step``, by
+        which the value counts the ticks still needed and the action text gives centimetres; 0.015
+        by default, ned_sim's and every shipped profile's."""
         if task not in TASK_TEXT:
             raise ValueError(f"unknown task {task!r}")
-        if problem := gamma_c_problem(gamma_c):
+        if problem := gamma_c_problem(gamma_c) or ee_step_problem(ee_step):
             raise ValueError(problem)
         self.task = task
         self.gamma_c = float(gamma_c)
-        self.name = f"ned-{task}" if gamma_c == GAMMA_C else f"ned-{task}-g{gamma_c:g}"
+        self.ee_step = float(ee_step)
+        self.name = (f"ned-{task}" + ("" if gamma_c == GAMMA_C else f"-g{gamma_c:g}")
+                     + ("" if ee_step == EE_STEP else f"-step{ee_step:g}"))
         self._examples = self._make_examples()
 
     def task_text(self) -> str:
@@ -100,7 +111,7 @@ class NedDomain:
 
     def describe_action(self, action) -> str:
         a = np.clip(np.asarray(action, dtype=np.float64), -1, 1)
-        d = a[:3] * EE_STEP * 100
+        d = a[:3] * self.ee_step * 100
         return f"move the gripper by ({d[0]:.1f}, {d[1]:.1f}, {d[2]:.1f}) cm and {'close' if a[3] > 0 else 'open'} it"
 
     def few_shot_examples(self, mode: CriticMode) -> Sequence[FewShotExample]:
@@ -109,7 +120,7 @@ class NedDomain:
         return self._examples
 
     def privileged_value(self, item: CriticItem, mode: CriticMode) -> float:
-        return privileged_v(np.asarray(item.observation, dtype=np.float64), self.task, self.gamma_c)
+        return privileged_v(np.asarray(item.observation, dtype=np.float64), self.task, self.gamma_c, self.ee_step)
 
     # three annotated examples, built from synthetic states so their values are exact
     def _make_examples(self) -> list[FewShotExample]:
@@ -131,5 +142,5 @@ class NedDomain:
                 (obs((0.22, 0.12, h + 0.03), (0.22, 0.12, h + 0.03), 0.0118), "holding the block right above the point: lower and open remain"),
                 (obs((0.30, -0.05, h), (0.30, -0.05, 0.05), 0.02), "the block was dropped away from the point: the task has failed"),
             ]
-        return [FewShotExample(self.describe_observation(o), round(privileged_v(o, self.task, self.gamma_c), 2), None, why)
+        return [FewShotExample(self.describe_observation(o), round(privileged_v(o, self.task, self.gamma_c, self.ee_step), 2), None, why)
                 for o, why in cases]

@@ -73,6 +73,7 @@ import torch
 import tyro
 from stable_baselines3.common.callbacks import BaseCallback
 
+from vias.runtime.config import load_profile
 from vias.runtime.tasks import ned
 from vias.training.critic import CriticItem, CriticLogWriter, CriticMode, make_critic
 
@@ -413,11 +414,17 @@ class _VIAtStart(BaseCallback):
         return True
 
 
+def ned_domain_for(args: Args) -> NedDomain:
+    """The critic's domain for a run: its task and critic gamma, and the TCP step of a unit action of
+    the profile the envs run (``--profile``), so the simulated value counts ticks at that step."""
+    return NedDomain(args.task, args.critic_gamma, ee_step=load_profile(args.profile).limits.ee_step)
+
+
 def train_vias(args: Args) -> dict:
     run_dir = Path(args.run_dir or default_run_dir(args, "vias_ppo"))
     run_dir.mkdir(parents=True, exist_ok=True)
     args.run_dir = str(run_dir)
-    critic = make_critic(args.critic, NedDomain(args.task, args.critic_gamma), CriticMode.V, seed=args.critic_seed, cache_path=args.cache or run_dir / "critic.sqlite")
+    critic = make_critic(args.critic, ned_domain_for(args), CriticMode.V, seed=args.critic_seed, cache_path=args.cache or run_dir / "critic.sqlite")
     shaping = AdaptiveShaping(args, critic, run_dir)
     callbacks = [shaping]
     vi = None
