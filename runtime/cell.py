@@ -156,7 +156,8 @@ class NedCell:
         Put keeps the one the Grab saw."""
         from .tasks import scripted
 
-        act = grab_policy or scripted.grab
+        step = self.profile.limits.ee_step
+        act = grab_policy or (lambda o: scripted.grab(o, step))
         for _ in range(10):
             obs = self.reset("grab", rng, layout)
             for _ in range(max_ticks):

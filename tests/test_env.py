@@ -68,6 +68,47 @@ def test_scripted_controller_solves_the_task(task):
     env.close()
 
 
+@pytest.mark.parametrize("task", ["grab", "put"])
+def test_scripted_controller_moves_at_the_profiles_step(task, tmp_path):
+    """The scripted controllers size their moves by the profile's ee_step (``step``). On a profile
+    with twice ned_sim's step they solve every episode when given that step (sized for 0.015 m they
+    overshoot and oscillate: 9 of 10 Grabs and 5 of 10 Puts on seeds 100-109, measured 25 Dec)."""
+    prof = tmp_path / "coarse.toml"
+    prof.write_text('extends = "ned_sim"\n[limits]\nee_step = 0.03\n')
+    env = NedSkillEnv(task, profile=str(prof))
+    assert env.profile.limits.ee_step == 0.03
+    wins = 0
+    for ep in range(5):
+        obs, _ = env.reset(seed=100 + ep)
+        for _ in range(env.max_ticks):
+            obs, r, term, trunc, info = env.step(CONTROLLERS[task](obs, 0.03))
+            if term or trunc:
+                break
+        wins += info["success"]
+    env.close()
+    assert wins == 5
+
+
+def test_put_after_a_scripted_grab_runs_the_grab_at_the_profiles_step(tmp_path, monkeypatch):
+    """put_start "after_grab": the cell's scripted Grab is given the profile's ee_step."""
+    from vias.runtime.tasks import scripted as scripted_mod
+
+    prof = tmp_path / "coarse.toml"
+    prof.write_text('extends = "ned_sim"\n[limits]\nee_step = 0.03\n')
+    steps, real = [], scripted_mod.grab
+
+    def spy(obs, step=scripted_mod.STEP):
+        steps.append(step)
+        return real(obs, step)
+
+    monkeypatch.setattr(scripted_mod, "grab", spy)
+    env = NedSkillEnv("put", profile=str(prof), put_start="after_grab")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    assert steps and set(steps) == {0.03}
+    assert ned.is_held(obs)
+
+
 def test_same_seed_same_episode():
     a, b = NedSkillEnv("grab"), NedSkillEnv("grab")
     oa, _ = a.reset(seed=7)
