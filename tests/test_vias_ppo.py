@@ -1,5 +1,6 @@
 """VIAS for PPO: the Ned critic domain, the shaped value target, determinism with a critic."""
 
+import dataclasses
 import json
 import pickle
 from pathlib import Path
@@ -321,6 +322,56 @@ def test_calibrated_f_map_trains_deterministically_and_records_itself(tmp_path):
     assert "f_map=calibrated" in meta["vias.shaping"]
 
 
+def test_calibrated_f_map_is_fitted_on_parsed_answers_only(tmp_path, monkeypatch):
+    """An answer with no number enters the shaping as the fallback f = 0 (the default mode), but
+    not the calibrated map's fit: it says nothing about its state's return. The fit sees exactly
+    the parsed answers the critic log records."""
+    from vias.training import vias_ppo
+
+    fitted = []
+    real = vias_ppo.FCalibration.update
+
+    def spy(self, f, R):
+        fitted.append(len(f))
+        return real(self, f, R)
+
+    monkeypatch.setattr(vias_ppo.FCalibration, "update", spy)
+    a = train_vias(dataclasses.replace(tiny(tmp_path, "cal", f_map="calibrated"), critic="sim-poor"))
+    rows = [json.loads(line) for line in (Path(a["run_dir"]) / "critic_log.jsonl").read_text().splitlines() if line.strip()]
+    parsed = sum(1 for r in rows if r["parsed"])
+    assert 0 < parsed < len(rows)  # sim-poor leaves some answers without a number
+    assert sum(fitted) == parsed
+
+
+def test_value_initialization_fits_the_calibrated_map_on_parsed_answers_only(tmp_path, monkeypatch):
+    """VI and the shaping after it fit the calibrated map on parsed answers only, whichever
+    --invalid-feedback mode decides what shapes V: a critic answering 0.8 / no number / nothing in
+    turn gives the fit only its 0.8s (VI: 20 of 60 states), never a fallback 0."""
+    from vias.training import vias_ppo
+    from vias.training.critic.base import CriticResult, Provenance
+    from vias.training.critic.critic import PromptCritic
+
+    def fake_evaluate(self, items):
+        kinds = [("0.8", True), ("n/a", False), (None, False)]
+        provs = [Provenance(prompt="p", raw_answer=kinds[i % 3][0], value=0.8 if kinds[i % 3][1] else 0.0, parsed=kinds[i % 3][1],
+                            cache_hit=False, backend="b", model="m", template_version="t") for i in range(len(items))]
+        return CriticResult(np.array([p.value for p in provs], np.float32), provs)
+
+    fitted = []
+    real = vias_ppo.FCalibration.update
+
+    def spy(self, f, R):
+        fitted.append(np.asarray(f).copy())
+        return real(self, f, R)
+
+    monkeypatch.setattr(PromptCritic, "evaluate", fake_evaluate)
+    monkeypatch.setattr(vias_ppo.FCalibration, "update", spy)
+    out = train_vias(tiny(tmp_path, "vical", vi_samples=60, vi_epochs=2, f_map="calibrated"))
+    assert out["vi_labels"] == 40  # the fallback mode labels the 20 unparsed states too
+    assert len(fitted) > 1 and len(fitted[0]) == 20
+    assert all(np.all(f == np.float32(0.8)) for f in fitted)
+
+
 def test_fixed_f_map_scales_f_by_f_scale_on_raw_sparse_returns(tmp_path):
     """--reward sparse --no-norm-reward --f-map fixed: f_hat is f * f_scale, on the raw return scale
     (the affine map, fitted to returns that are all 0 before the first success, would give 0)."""
@@ -631,8 +682,8 @@ def test_f_calibration_keeps_a_running_mean_per_bin():
 
 def test_calibrated_f_map_averages_the_bin_means_over_rollouts(tmp_path):
     """--f-map calibrated in training: after each rollout the calibration's bin means are the EMA
-    (weight 0.1) of the rollouts' bin means of the unshaped R at the queried states, and that
-    rollout's targets are shaped with the map through the blended means."""
+    (weight 0.1) of the rollouts' bin means of the unshaped R at the queried states whose answers
+    parsed, and that rollout's targets are shaped with the map through the blended means."""
     from vias.training.vias_ppo import feedback_mask
 
     args, cb, rolls = _every_rollout(tmp_path, f_map="calibrated")
@@ -642,8 +693,9 @@ def test_calibrated_f_map_averages_the_bin_means_over_rollouts(tmp_path):
     blended = False
     for k, r in enumerate(rolls):
         masks = [feedback_mask(res, args.invalid_feedback) for _, res in r["pending"]]
-        f = np.concatenate([res.values[m] for (_, res), m in zip(r["pending"], masks)]).astype(np.float64)
-        R = np.concatenate([r["before"][pos][m] for (pos, _), m in zip(r["pending"], masks)]).astype(np.float64)
+        fits = [feedback_mask(res, "skip") for _, res in r["pending"]]  # the fit: parsed answers only
+        f = np.concatenate([res.values[m] for (_, res), m in zip(r["pending"], fits)]).astype(np.float64)
+        R = np.concatenate([r["before"][pos][m] for (pos, _), m in zip(r["pending"], fits)]).astype(np.float64)
         b = np.clip(np.digitize(f, edges[1:-1]), 0, 9)
         for i in np.unique(b):
             new = R[b == i].mean()

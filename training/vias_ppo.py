@@ -34,7 +34,8 @@ the default (smoothed return 0.3 vs 0.9 with beta0 1), so it is off by default.
 onto the return scale; the paper does not say how it scaled f for PPO. ``--f-map affine`` (default):
 ``f_hat = lo + f * (hi - lo)`` with ``lo``, ``hi`` running (EMA) 5th and 95th percentiles of R.
 ``--f-map calibrated``: ``f_hat = E[R | f]``, a monotone piecewise-linear map through running (EMA)
-means of R in ten bins of f, fitted on the (f, R) pairs of the rollouts so far. The critic audit
+means of R in ten bins of f, fitted on the (f, R) pairs of the rollouts so far (parsed answers
+only: an answer with no number says nothing about its state's return). The critic audit
 motivated it: on Grab the mean return is flat for f < 0.5 and steep above 0.6, so an affine map
 pulls V along a slope the returns do not have; a calibrated map shapes V only with what f
 actually predicts about R.
@@ -236,9 +237,13 @@ class AdaptiveShaping(BaseCallback):
         self.hi = hi if self.hi is None else 0.9 * self.hi + 0.1 * hi
         beta = self.beta(self.model._current_progress_remaining)
         masks = [feedback_mask(res, self.args.invalid_feedback) for _, res, _, _ in self.pending]
-        if self.calibration is not None and any(m.any() for m in masks):  # fit on this rollout's unshaped targets first
-            self.calibration.update(np.concatenate([res.values[m] for (_, res, _, _), m in zip(self.pending, masks)]).astype(np.float64),
-                                    np.concatenate([R[pos][m] for (pos, _, _, _), m in zip(self.pending, masks)]).astype(np.float64))
+        # the calibrated map is fitted on this rollout's unshaped targets first, and on parsed answers
+        # only: a fallback f (an answer with no number) says nothing about its state, so in the f = 0
+        # bin it would pull E[R | f = 0] toward the mean return (it may still shape, by the mode)
+        fits = [feedback_mask(res, "skip") for _, res, _, _ in self.pending] if self.calibration is not None else []
+        if any(m.any() for m in fits):
+            self.calibration.update(np.concatenate([res.values[m] for (_, res, _, _), m in zip(self.pending, fits)]).astype(np.float64),
+                                    np.concatenate([R[pos][m] for (pos, _, _, _), m in zip(self.pending, fits)]).astype(np.float64))
         fs, f_hats, vs = [], [], []
         for (pos, res, v, step), m in zip(self.pending, masks):
             # the critic log keeps the prompt link (provenance), the learned V at query time and the
@@ -334,7 +339,7 @@ def value_initialization(model, critic, args: Args) -> dict:
     ``G`` of the random rollouts (PPO's gamma, rewards normalised with VecNormalize's statistics at
     the end of the rollouts; ``max_ticks`` more steps per env, so the last labels see a whole
     episode). Affine: ``lo, hi`` = 5th / 95th percentiles of ``G``, as the shaping takes them of
-    each rollout's targets; calibrated: E[G | f] in bins of f; fixed: ``f * f_scale / scale``.
+    each rollout's targets; calibrated: E[G | f] in bins of f (parsed answers only); fixed: ``f * f_scale / scale``.
     Observations are normalised with the statistics at the end of the rollouts, the ones learning
     starts with. Only the states whose answer is feedback (:func:`feedback_mask`) are labels. The
     shaping's own map is not seeded from VI's: it is fitted on the first rollout as without VI.
@@ -362,9 +367,10 @@ def value_initialization(model, critic, args: Args) -> dict:
     f = res.values.astype(np.float64)[keep]
     lo, hi = float(np.percentile(G, 5)), float(np.percentile(G, 95))
     calibration = None
-    if args.f_map == "calibrated" and keep.any():
+    parsed = feedback_mask(res, "skip")  # the calibrated map is fitted on parsed answers only, as in the shaping
+    if args.f_map == "calibrated" and parsed.any():
         calibration = FCalibration()
-        calibration.update(f, G[keep])
+        calibration.update(res.values.astype(np.float64)[parsed], G[parsed])
     scale = return_scale(env)
     y = torch.as_tensor(map_f(args, f, lo, hi, calibration, scale) if keep.any() else np.zeros(0), dtype=torch.float32)
     x = torch.as_tensor(np.asarray(env.normalize_obs(raw), np.float32)[keep])
