@@ -489,35 +489,26 @@ def test_the_vias_vi_agent_initializes_v_before_the_same_shaping(tmp_path):
     assert bad.returncode == 2 and bad.stderr.strip() == "vias-fig2: error: --vi-samples must be >= 1 for the vias_vi agent, got 0"
 
 
-def test_compare_curves_gives_vias_fig2s_figures_for_any_run_folders(tmp_path):
-    """tools/compare_curves.py on the committed fixed-layout pilot's run folders gives the numbers of
-    that pilot's own fig2.md (vias-fig2's summary of the same runs); a folder that is not a finished
-    run, or seeds recorded at other steps, is one error line and exit 2."""
-    import re
-    import shutil
 
-    tool = str(REPO_ROOT / "tools" / "compare_curves.py")
+def test_plot_curves_reference_gives_vias_fig2s_figures_for_any_runs(tmp_path):
+    """tools/plot_curves.py --reference ppo on the committed fixed-layout pilot's run folders gives
+    the numbers of that pilot's own fig2.md (vias-fig2's summary of the same runs): final return and
+    spread, final-policy success, steps to PPO's final return and to half its gain, the ratio there.
+    A --reference that names no group is one error line."""
+    import re
+
+    tool = [sys.executable, str(REPO_ROOT / "tools" / "plot_curves.py")]
     res = REPO_ROOT / "training" / "results" / "fig2_fixed_pilot"
-    runs = lambda agent: [str(res / "per_run" / f"grab_{agent}_seed{s}") for s in range(3)]  # noqa: E731
-    md = tmp_path / "cmp.md"
-    out = subprocess.run([sys.executable, tool, "--ppo", *runs("ppo"), "--vias", *runs("vias"), "--md", str(md)],
-                         capture_output=True, text=True, timeout=120)
+    groups = [f"{agent}={res}/per_run/grab_{agent}_seed*/train_curve.csv" for agent in ("ppo", "vias")]
+    out = subprocess.run([*tool, "--out", str(tmp_path / "c.png"), "--reference", "ppo", *groups], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert md.read_text() == out.stdout
+    assert (tmp_path / "c.png").stat().st_size > 0
     fig2 = (res / "fig2.md").read_text()
     for agent in ("ppo", "vias"):
-        want = re.search(rf"^\| grab \| {agent} \| 3 \| ([-\d.]+ \+- [\d.]+) \| ([\d.]+) \| (\S+(?: \(> \d+\))?) \| [-\d.]+ \| (\d+) \(", fig2, re.M)
-        got = re.search(rf"^\| {agent} \| 3 \| [\d,]+ \| ([-\d.]+ \+- [\d.]+) \| .*\(([\d.]+)\) \| (\S+(?: \(> \d+\))?) \(.*\) \| (\d+) \(", out.stdout, re.M)
+        want = re.search(rf"^\| grab \| {agent} \| 3 \| ([-\d.]+ \+- [\d.]+) \| ([\d.]+) \| (\d+|never \(> \d+\)) \| ([-\d.]+) \| (\d+) \([-\d.]+\) \| ([\d.]+) \|", fig2, re.M)
+        got = re.search(rf"^\| {agent} \| [\d,]+ \| ([-\d.]+ \+- [\d.]+) \| ([\d.]+) \(.*\) \| (\d+|never \(> \d+\)) \(([-\d.]+)\) \| (\d+) \(([\d.]+)\) \|", out.stdout, re.M)
         assert want and got, out.stdout
         assert got.groups() == want.groups()
-        want_s = re.search(rf"^\| grab \| {agent} \| 3 \| ([\d,]+ / [\d,]+) \| ([\d.]+) \| (\d+) \| (\d+) \|", fig2, re.M)
-        assert want_s and f"| {agent} | {want_s[1]} | {want_s[2]} | {want_s[3]} | {want_s[4]} |" in out.stdout
-    assert "(1.35)" in out.stdout  # the pilot's half-gain ratio for VIAS
-    bad = subprocess.run([sys.executable, tool, "--ppo", str(tmp_path / "none"), "--vias", *runs("vias")], capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none" in bad.stderr
-    short = tmp_path / "short"
-    shutil.copytree(runs("ppo")[0], short)
-    lines = (short / "train_curve.csv").read_text().splitlines()
-    (short / "train_curve.csv").write_text("\n".join(lines[:5] + lines[6:]) + "\n")  # one rollout's row missing
-    mism = subprocess.run([sys.executable, tool, "--ppo", str(short), *runs("ppo")[1:], "--vias", *runs("vias")], capture_output=True, text=True, timeout=120)
-    assert mism.returncode == 2 and "different steps" in mism.stderr and mism.stderr.count("\n") == 1
+    assert "| vias | 150,528 | 10.17 +- 0.11 | 1.00 (1.00 / 1.00 / 1.00) | never (> 150528) (-) | 71680 (1.35) |" in out.stdout
+    bad = subprocess.run([*tool, "--out", str(tmp_path / "d.png"), "--reference", "PPO", *groups], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--reference 'PPO' is not one of the groups' labels" in bad.stderr
