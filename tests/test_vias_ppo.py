@@ -372,6 +372,29 @@ def test_value_initialization_fits_the_calibrated_map_on_parsed_answers_only(tmp
     assert all(np.all(f == np.float32(0.8)) for f in fitted)
 
 
+@pytest.mark.parametrize("vi_samples", [0, 60])
+def test_calibrated_f_map_with_no_parsed_answer_shapes_nothing(tmp_path, monkeypatch, vi_samples):
+    """--f-map calibrated when no answer has parsed yet (a critic answering "n/a" to everything):
+    there is no map, so VI labels nothing and the rollouts are left unshaped, while the run goes on
+    (the fallback zeros are not a fit). The network equals that of a run with beta 0 and no VI."""
+    from vias.training.critic.base import CriticResult, Provenance
+    from vias.training.critic.critic import PromptCritic
+
+    def no_number(self, items):
+        provs = [Provenance(prompt="p", raw_answer="n/a", value=0.0, parsed=False, cache_hit=False, backend="b", model="m",
+                            template_version="t") for _ in items]
+        return CriticResult(np.zeros(len(items), np.float32), provs)
+
+    monkeypatch.setattr(PromptCritic, "evaluate", no_number)
+    out = train_vias(tiny(tmp_path, "nonum", vi_samples=vi_samples, vi_epochs=2, f_map="calibrated"))
+    if vi_samples:
+        assert out["vi_samples"] == 60 and out["vi_labels"] == 0
+    plain = train_vias(tiny(tmp_path, "nonum_b0", vi_samples=vi_samples, vi_epochs=2, f_map="calibrated", beta0=0.0))
+    sd = lambda r: PPO.load(f"{r['run_dir']}/model.zip", device="cpu").policy.state_dict()  # noqa: E731
+    pa, pb = sd(out), sd(plain)
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
 def test_fixed_f_map_scales_f_by_f_scale_on_raw_sparse_returns(tmp_path):
     """--reward sparse --no-norm-reward --f-map fixed: f_hat is f * f_scale, on the raw return scale
     (the affine map, fitted to returns that are all 0 before the first success, would give 0)."""

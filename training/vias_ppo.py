@@ -152,6 +152,11 @@ class FCalibration:
             m = float(R[idx == b].mean())
             self.means[b] = m if np.isnan(self.means[b]) else (1 - self.ema) * self.means[b] + self.ema * m
 
+    @property
+    def fitted(self) -> bool:
+        """Whether any bin has a mean yet (before that the map is undefined)."""
+        return bool((~np.isnan(self.means)).any())
+
     def __call__(self, f: np.ndarray) -> np.ndarray:
         seen = ~np.isnan(self.means)
         if not seen.any():
@@ -244,12 +249,15 @@ class AdaptiveShaping(BaseCallback):
         if any(m.any() for m in fits):
             self.calibration.update(np.concatenate([res.values[m] for (_, res, _, _), m in zip(self.pending, fits)]).astype(np.float64),
                                     np.concatenate([R[pos][m] for (pos, _, _, _), m in zip(self.pending, fits)]).astype(np.float64))
+        # with the calibrated map and no parsed answer yet (e.g. a critic whose every answer so far had
+        # no number) there is no map to shape with: the rollout is left unshaped
+        mappable = self.calibration is None or self.calibration.fitted
         fs, f_hats, vs = [], [], []
         for (pos, res, v, step), m in zip(self.pending, masks):
             # the critic log keeps the prompt link (provenance), the learned V at query time and the
             # rollout's unshaped lambda-return target as the observed return (every answer, used or not)
             self.log.write_result(step, res, learned_values=v.tolist(), observed_returns=R[pos].astype(float).tolist())
-            if not m.any():
+            if not m.any() or not mappable:
                 continue
             f = res.values.astype(np.float64)[m]
             f_hat = self._f_hat(f)
@@ -364,13 +372,16 @@ def value_initialization(model, critic, args: Args) -> dict:
     # the same rule as the shaping: a request that got no answer is no label, an unparsed answer's
     # fallback 0 only with --invalid-feedback fallback
     keep = feedback_mask(res, args.invalid_feedback)
-    f = res.values.astype(np.float64)[keep]
     lo, hi = float(np.percentile(G, 5)), float(np.percentile(G, 95))
     calibration = None
     parsed = feedback_mask(res, "skip")  # the calibrated map is fitted on parsed answers only, as in the shaping
-    if args.f_map == "calibrated" and parsed.any():
-        calibration = FCalibration()
-        calibration.update(res.values.astype(np.float64)[parsed], G[parsed])
+    if args.f_map == "calibrated":
+        if parsed.any():
+            calibration = FCalibration()
+            calibration.update(res.values.astype(np.float64)[parsed], G[parsed])
+        else:  # no parsed answer: no map, so no label (V is left as it is, as after an outage)
+            keep = np.zeros_like(keep)
+    f = res.values.astype(np.float64)[keep]
     scale = return_scale(env)
     y = torch.as_tensor(map_f(args, f, lo, hi, calibration, scale) if keep.any() else np.zeros(0), dtype=torch.float32)
     x = torch.as_tensor(np.asarray(env.normalize_obs(raw), np.float32)[keep])
