@@ -512,3 +512,27 @@ def test_plot_curves_reference_gives_vias_fig2s_figures_for_any_runs(tmp_path):
     assert "| vias | 150,528 | 10.17 +- 0.11 | 1.00 (1.00 / 1.00 / 1.00) | never (> 150528) (-) | 71680 (1.35) |" in out.stdout
     bad = subprocess.run([*tool, "--out", str(tmp_path / "d.png"), "--reference", "PPO", *groups], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--reference 'PPO' is not one of the groups' labels" in bad.stderr
+
+
+def test_plot_curves_reference_on_known_curves(tmp_path):
+    """--reference on known curves: a reference that rises from 0 to 10 (return = 10 x success)
+    gives its final level 10 and half-gain level 5; a group that reaches 10 at rollout 15 (smoothed
+    over 10 points) against the reference's 20 has ratio 0.75; a flat reference gained nothing, so
+    no half-gain column; a seed without result.json shows "-" for the final-policy success."""
+    tool = [sys.executable, str(REPO_ROOT / "tools" / "plot_curves.py")]
+    for seed in (0, 1):
+        _fake_run(tmp_path / "ref", "put", "ppo", [0.0] * 10 + [1.0] * 10, seed=seed)
+        _fake_run(tmp_path / "fast", "put", "vias", [0.0] * 5 + [1.0] * 15, seed=seed)
+        _fake_run(tmp_path / "flat", "put", "ppo", [0.0] * 20, seed=seed)
+    (tmp_path / "fast" / "put_vias_seed1" / "result.json").unlink()
+    r = subprocess.run([*tool, "--out", str(tmp_path / "a.png"), "--reference", "ref", f"ref={tmp_path}/ref/*/train_curve.csv",
+                        f"fast={tmp_path}/fast/*/train_curve.csv"], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "ref's final mean return 10.00; half of its gain 5.00 (from 0.00)" in r.stdout
+    assert f"| ref | 20,480 | 10.00 +- 0.00 | 1.00 (1.00 / 1.00) | {20 * 1024} (1.00) | {15 * 1024} (1.00) |" in r.stdout
+    assert f"| fast | 20,480 | 10.00 +- 0.00 | - | {15 * 1024} (0.75) | {10 * 1024} (0.67) |" in r.stdout
+    r = subprocess.run([*tool, "--out", str(tmp_path / "b.png"), "--reference", "flat", f"flat={tmp_path}/flat/*/train_curve.csv",
+                        f"ref={tmp_path}/ref/*/train_curve.csv"], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "flat's final mean return 0.00; half of its gain 0.00 (from 0.00): it gained nothing" in r.stdout
+    assert f"| ref | 20,480 | 10.00 +- 0.00 | 1.00 (1.00 / 1.00) | {1 * 1024} (1.00) | - |" in r.stdout

@@ -574,6 +574,25 @@ def test_simulated_value_counts_ticks_at_the_training_profiles_step(tmp_path):
     assert ned_domain_for(Args(task="put")).name == "ned-put" and ned_domain_for(Args(task="put")).ee_step == EE_STEP
 
 
+def test_a_training_run_asks_the_critic_at_its_profiles_step(tmp_path, monkeypatch):
+    """train_vias builds its critic on the domain of the profile its envs run (--profile): the
+    domain the critic is made with has that profile's ee_step, and its answers are logged under it."""
+    from vias.training import vias_ppo
+
+    seen = []
+    real = vias_ppo.make_critic
+
+    def spy(spec, domain, *a, **kw):
+        seen.append(domain)
+        return real(spec, domain, *a, **kw)
+
+    monkeypatch.setattr(vias_ppo, "make_critic", spy)
+    prof = tmp_path / "coarse.toml"
+    prof.write_text('extends = "ned_sim"\n[limits]\nee_step = 0.03\n')
+    train_vias(dataclasses.replace(tiny(tmp_path, "coarse", export=False), profile=str(prof), rerun=False))
+    assert [d.ee_step for d in seen] == [0.03] and seen[0].name == "ned-grab-step0.03"
+
+
 def test_feedback_mask_keeps_parsed_answers_and_never_a_failed_request():
     from vias.training.critic.base import CriticResult, Provenance
     from vias.training.vias_ppo import feedback_mask
