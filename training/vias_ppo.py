@@ -26,8 +26,11 @@ The regression over many states also averages the critic's per-state noise.
 of the queried states into GAE at once (advantages recomputed, targets A' + V'). Since
 ``A'_t = r_t + gamma V'_{t+1} + gamma lambda A'_{t+1} - V'_t``, the V'_t term cancels out of state
 t's own target ``A'_t + V'_t``: f_t reaches the target of state t - 1 (one step earlier) and the
-advantages, and the first state of an episode's f reaches no value target at all. It acts on this
-rollout's policy gradient, noise included; in our pilot (Grab, seed 0, 150k steps) it ended below
+advantages, and the first state of an episode's f reaches no value target at all. Its weight there
+is small: V'_t enters state t - 1's advantage and target with gamma (1 - lambda) (about 0.05 at
+PPO's 0.98 and 0.95), and earlier states' with further factors gamma lambda; in state t's own
+advantage it enters as -V'_t, a function of the state alone (a baseline), which moves the policy
+gradient only through noise, not in expectation. It acts on this rollout's policy gradient, noise included; in our pilot (Grab, seed 0, 150k steps) it ended below
 the default (smoothed return 0.3 vs 0.9 with beta0 1), so it is off by default.
 
 ``f`` lives in [0, 1] while PPO's V is in (VecNormalize-scaled) return units, so ``f`` is mapped
