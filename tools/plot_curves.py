@@ -28,12 +28,11 @@ from __future__ import annotations
 
 import argparse
 import glob
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
-
-import json
 
 from vias.training.fig2 import SUCCESS_LEVELS, CurveMismatch, final_spread, read_columns, smooth, stack_seeds, steps_cell, steps_to_reach
 from vias.training.files import replacing

@@ -30,8 +30,9 @@ advantages, and the first state of an episode's f reaches no value target at all
 is small: V'_t enters state t - 1's advantage and target with gamma (1 - lambda) (about 0.05 at
 PPO's 0.98 and 0.95), and earlier states' with further factors gamma lambda; in state t's own
 advantage it enters as -V'_t, a function of the state alone (a baseline), which moves the policy
-gradient only through noise, not in expectation. It acts on this rollout's policy gradient, noise included; in our pilot (Grab, seed 0, 150k steps) it ended below
-the default (smoothed return 0.3 vs 0.9 with beta0 1), so it is off by default.
+gradient only through noise, not in expectation. It acts on this rollout's policy gradient, noise
+included; in our pilot (Grab, seed 0, 150k steps) it ended below the default (smoothed return 0.3
+vs 0.9 with beta0 1), so it is off by default.
 
 ``f`` lives in [0, 1] while PPO's V is in (VecNormalize-scaled) return units, so ``f`` is mapped
 onto the return scale; the paper does not say how it scaled f for PPO. ``--f-map affine`` (default):
