@@ -192,7 +192,8 @@ def test_settings_that_cannot_make_a_figure_are_refused_before_any_run(tmp_path)
     # each used to pass: M = 0 failed at the first step of every VIAS run (modulo by zero) while the
     # PPO runs trained; beta0 = -1 divides by zero; 0 smoothing points made every table cell nan
     for bad, flag in ((dict(every_m=0), "--every-m"), (dict(every_m=-2), "--every-m"), (dict(beta0=-1.0), "--beta0"),
-                      (dict(beta0=float("nan")), "--beta0"), (dict(beta_decay_fraction=1.5), "--beta-decay-fraction"),
+                      (dict(beta0=float("nan")), "--beta0"), (dict(beta_decay_fraction=-0.5), "--beta-decay-fraction"),
+                      (dict(beta_decay_fraction=float("inf")), "--beta-decay-fraction"),
                       (dict(f_map="fixed", f_scale=0.0), "--f-scale"), (dict(smooth_points=0), "--smooth-points"),
                       (dict(seeds=0), "--seeds"), (dict(workers=0), "--workers"), (dict(total_timesteps=0), "--total-timesteps"),
                       # from a review: the training scripts refuse these, but fig2 calls train() directly, so they
@@ -205,6 +206,7 @@ def test_settings_that_cannot_make_a_figure_are_refused_before_any_run(tmp_path)
     assert args_problem(Args(eval_every=0, eval_episodes=0)) is None  # no evaluation grid: the episodes are unused
     assert args_problem(Args(every_m=0, agents=("ppo",))) is None  # PPO alone queries no critic
     assert args_problem(Args(beta0=0.0, beta_decay_fraction=0.0)) is None  # beta = 0 is plain PPO: allowed
+    assert args_problem(Args(beta_decay_fraction=1.6)) is None  # a slope only: beta above 0 at the end
     for module, flag in (("vias.training.fig2", "--out"), ("vias.training.vias_ppo", "--run-dir")):
         r = subprocess.run([sys.executable, "-m", module, "--reward", "sparse", "--f-map", "fixed", flag, str(tmp_path / module)],
                            capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)

@@ -14,7 +14,7 @@ from vias.runtime.tasks import ned
 from vias.runtime.tasks.env import NedSkillEnv
 from vias.training.critic import CriticItem, CriticMode, make_critic
 from vias.training.ned_domain import NedDomain, privileged_v
-from vias.training.vias_ppo import Args, linear_beta, shaped_target, train_vias
+from vias.training.vias_ppo import Args, linear_beta, shaped_target, train_vias, vias_args_problem
 from test_env import scripted
 
 
@@ -75,6 +75,18 @@ def test_beta_schedule_decays_linearly_then_holds():
     assert b(1.0) == pytest.approx(1.0)
     assert b(0.75) == pytest.approx(0.55)
     assert b(0.5) == pytest.approx(0.1) and b(0.0) == pytest.approx(0.1)
+
+
+def test_a_decay_fraction_above_one_is_the_longer_runs_schedule():
+    """Fraction 1.6 over N steps is, step for step, fraction 0.8 over 2N steps: beta still 1.125 of 3
+    at the end. It used to be refused (only [0, 1]), so no run could follow a longer run's beta."""
+    slow, long_run = linear_beta(Args(beta_decay_fraction=1.6)), linear_beta(Args(beta_decay_fraction=0.8))
+    for done in np.linspace(0.0, 1.0, 21):
+        assert slow(1.0 - done) == pytest.approx(long_run(1.0 - done / 2)), done
+    assert slow(0.0) == pytest.approx(3.0 * (1 - 1 / 1.6))
+    assert vias_args_problem(Args(beta_decay_fraction=1.6)) is None
+    for bad in (-0.1, float("nan"), float("inf")):
+        assert "--beta-decay-fraction" in (vias_args_problem(Args(beta_decay_fraction=bad)) or ""), bad
 
 
 def test_shaped_target_minimises_the_shaped_value_loss():

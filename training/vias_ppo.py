@@ -49,7 +49,10 @@ normalised), with ``f_scale`` the return that f = 1 stands for. It is the map fo
 maps, which are fitted to the returns, would map every f to 0 and shape nothing.
 
 ``beta`` decays linearly from ``beta0`` to ``beta_min`` over the first ``beta_decay_fraction`` of
-training (a ``Schedule`` in SB3's sense, fed ``progress_remaining``).
+training (a ``Schedule`` in SB3's sense, fed ``progress_remaining``). A fraction above 1 sets the
+slope only: beta has not reached ``beta_min`` when training ends, so a run of N steps with fraction
+``k * F`` has, at every step, the beta of a run of ``k * N`` steps with fraction F (e.g. 500k steps
+with 1.6 follows the schedule of 1M steps with the default 0.8 up to 500k).
 
 Defaults (``every_m=1``, ``beta0=3``, linear decay to 0 over 80 % of training) come from a
 one-seed pilot on Grab and Put at 150k steps (training/results/README.md, "Pilot: the shaping defaults"): with beta0 = 1, 3, 10 and
@@ -101,7 +104,7 @@ class Args(PPOArgs):
     """initial shaping weight"""
     beta_min: float = 0.0
     beta_decay_fraction: float = 0.8
-    """beta falls linearly from beta0 to beta_min over this fraction of training"""
+    """beta falls linearly from beta0 to beta_min over this fraction of training (> 1: still above beta_min at the end)"""
     f_map: Literal["affine", "calibrated", "fixed"] = "affine"
     """how f in [0, 1] is mapped onto the return scale (see the module docstring)"""
     f_scale: float = ned.SUCCESS_BONUS
@@ -491,8 +494,8 @@ def vias_args_problem(a) -> str | None:
     for flag, value in (("--beta0", a.beta0), ("--beta-min", getattr(a, "beta_min", 0.0))):
         if not (np.isfinite(value) and value >= 0):  # beta = -1 would divide by zero in shaped_target
             return f"{flag} must be a finite number >= 0, got {value!r}"
-    if not 0.0 <= a.beta_decay_fraction <= 1.0:
-        return f"--beta-decay-fraction must be in [0, 1] (a fraction of training), got {a.beta_decay_fraction!r}"
+    if not (np.isfinite(a.beta_decay_fraction) and a.beta_decay_fraction >= 0):
+        return f"--beta-decay-fraction must be a finite number >= 0 (a fraction of training; > 1 leaves beta above beta_min at the end), got {a.beta_decay_fraction!r}"
     if a.f_map == "fixed" and not (np.isfinite(a.f_scale) and a.f_scale > 0):
         return f"--f-scale must be a finite number > 0 with --f-map fixed, got {a.f_scale!r}"
     if isinstance(a, Args) and a.vi_samples < 0:  # vias-fig2 checks its own --vi-samples for the vias_vi agent
