@@ -789,3 +789,30 @@ def test_critic_history_is_written_after_every_rollout_so_an_interrupted_run_kee
     rows = json.loads(history.read_text())
     assert [r["timesteps"] for r in rows] == [128, 256] and rows == cb.history
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_simulated_value_counts_gripper_ticks_at_the_training_profiles_rate(tmp_path):
+    """The ticks to close / open the gripper follow the profile's gripper_speed x ctrl_dt (they were
+    the constants 3 and 2, right only for ned_sim's 0.2 m/s at 25 Hz). At half the speed a Grab far
+    from the block needs 2 more ticks (5 to close, not 3) and a Put 2 more (4 to open, not 2);
+    ned_sim's rate leaves the domain as every committed run had it."""
+    from vias.training.ned_domain import CLOSE_TICKS, OPEN_TICKS, remaining_ticks
+    from vias.training.vias_ppo import ned_domain_for
+
+    assert (CLOSE_TICKS, OPEN_TICKS) == (3, 2)
+    for task in ("grab", "put"):
+        env = NedSkillEnv(task)
+        obs, _ = env.reset(seed=0)
+        env.close()
+        assert remaining_ticks(obs, task, grip_step=0.004) == remaining_ticks(obs, task) + 2 < float("inf"), task
+        slow = tmp_path / "slow_gripper.toml"
+        slow.write_text('extends = "ned_sim"\n[limits]\ngripper_speed = 0.1\n')
+        dom, base = ned_domain_for(Args(task=task, profile=str(slow))), ned_domain_for(Args(task=task))
+        assert dom.grip_step == pytest.approx(0.004) and dom.name == f"ned-{task}-grip0.004" and base.name == f"ned-{task}"
+        item = CriticItem(obs.astype(np.float64))
+        assert dom.privileged_value(item, CriticMode.V) == pytest.approx(0.9 ** remaining_ticks(obs, task, grip_step=0.004))
+        assert base.privileged_value(item, CriticMode.V) == pytest.approx(0.9 ** remaining_ticks(obs, task))
+        assert [e.value for e in base.few_shot_examples(CriticMode.V)] == [e.value for e in NedDomain(task).few_shot_examples(CriticMode.V)]
+    for bad in (0.0, -0.01, float("nan")):
+        with pytest.raises(ValueError, match="grip_step"):
+            NedDomain("grab", grip_step=bad)

@@ -6,9 +6,10 @@ come from :func:`vias.runtime.tasks.ned.describe_observation`, the same text the
 The simulated critic's privileged value is ``GAMMA_C ** remaining`` where ``remaining`` is the
 number of control ticks a scripted controller would still need from this state (move over the
 block, descend, close, lift for Grab; carry over the point, lower, open for Put), computed from
-the simulator state: block, TCP and placement positions and the grasp. In this domain the
-observation carries that state, so the value is a function of the observation. A dropped block
-(Put failed) is worth 0, a finished task 1.
+the simulator state: block, TCP and placement positions and the grasp. Moves count at the
+training profile's ``limits.ee_step`` per tick and the gripper at its ``gripper_speed`` x
+``ctrl_dt``. In this domain the observation carries that state, so the value is a function of
+the observation. A dropped block (Put failed) is worth 0, a finished task 1.
 
 A known simplification (found by a review on 17 Dec, left as is so that the committed VIAS runs and
 the shipped Put policy stay reproducible): a Put state whose block was let go close to the point,
@@ -30,8 +31,24 @@ from vias.training.critic import CriticItem, CriticMode, FewShotExample
 
 GAMMA_C = 0.9  # per-tick discount of the privileged value
 EE_STEP = 0.015  # [m] per tick at full action: ned_sim's limits.ee_step, the default of NedDomain's ee_step
-CLOSE_TICKS = 3
-OPEN_TICKS = 2
+GRIP_STEP = 0.008  # [m] gripper set-point travel per tick: ned_sim's limits.gripper_speed 0.2 m/s x ctrl_dt 0.04 s
+GRIPPER_OPEN = 0.02  # [m] the controller's open set-point (ArmController.gripper_open; closed is 0)
+
+
+def close_ticks(grip_step: float = GRIP_STEP) -> int:
+    """Ticks to close the gripper fully from open (3 at ned_sim's rate, the value before it was
+    derived)."""
+    return math.ceil(GRIPPER_OPEN / grip_step - 1e-9)
+
+
+def open_ticks(grip_step: float = GRIP_STEP) -> int:
+    """Ticks from a closed set-point until it passes the block's half width, where the fingers let
+    go (2 at ned_sim's rate, the value before it was derived)."""
+    return math.ceil(ned.BLOCK_HALF / grip_step - 1e-9)
+
+
+CLOSE_TICKS = close_ticks()
+OPEN_TICKS = open_ticks()
 
 TASK_TEXT = {
     "grab": "Grab: move the gripper to the red block, close the gripper around it and lift it at least 3 cm off the table.",
@@ -39,9 +56,10 @@ TASK_TEXT = {
 }
 
 
-def remaining_ticks(obs: np.ndarray, task: str, ee_step: float = EE_STEP) -> float:
+def remaining_ticks(obs: np.ndarray, task: str, ee_step: float = EE_STEP, grip_step: float = GRIP_STEP) -> float:
     """Ticks a scripted controller still needs, moving at most ``ee_step`` metres per tick (the
-    profile's ``limits.ee_step``); ``inf`` when the task can no longer succeed."""
+    profile's ``limits.ee_step``) and the gripper set-point ``grip_step`` metres per tick (its
+    ``limits.gripper_speed`` x ``rates.ctrl_dt``); ``inf`` when the task can no longer succeed."""
     o = ned.split_observation(obs)
     block, tcp, place = o["block_pos"], o["tcp_pos"], o["place_pos"]
     steps = lambda dist: math.ceil(max(0.0, dist) / ee_step - 1e-9)  # noqa: E731
@@ -54,7 +72,7 @@ def remaining_ticks(obs: np.ndarray, task: str, ee_step: float = EE_STEP) -> flo
             return lift_ticks
         d_xy = float(np.linalg.norm(tcp[:2] - block[:2]))
         dz = abs(float(tcp[2] - block[2]))
-        return steps(d_xy) + steps(dz) + CLOSE_TICKS + lift_ticks
+        return steps(d_xy) + steps(dz) + close_ticks(grip_step) + lift_ticks
     if task == "put":
         if ned.put_success(obs):
             return 0
@@ -62,7 +80,7 @@ def remaining_ticks(obs: np.ndarray, task: str, ee_step: float = EE_STEP) -> flo
             return math.inf
         d_xy = float(np.linalg.norm(block[:2] - place[:2]))
         dz = max(0.0, float(block[2]) - ned.BLOCK_HALF)
-        return steps(d_xy) + steps(dz) + OPEN_TICKS
+        return steps(d_xy) + steps(dz) + open_ticks(grip_step)
     raise ValueError(f"unknown task {task!r}")
 
 
@@ -76,8 +94,14 @@ def ee_step_problem(ee_step: float) -> str | None:
     return None if math.isfinite(ee_step) and ee_step > 0 else f"ee_step must be a positive length [m], got {ee_step!r}"
 
 
-def privileged_v(obs: np.ndarray, task: str, gamma_c: float = GAMMA_C, ee_step: float = EE_STEP) -> float:
-    r = remaining_ticks(obs, task, ee_step)
+def grip_step_problem(grip_step: float) -> str | None:
+    """Why ``grip_step`` cannot be the gripper's set-point travel per tick, or None if it can."""
+    return None if math.isfinite(grip_step) and grip_step > 0 else f"grip_step must be a positive length [m], got {grip_step!r}"
+
+
+def privileged_v(obs: np.ndarray, task: str, gamma_c: float = GAMMA_C, ee_step: float = EE_STEP,
+                 grip_step: float = GRIP_STEP) -> float:
+    r = remaining_ticks(obs, task, ee_step, grip_step)
     return 0.0 if math.isinf(r) else float(gamma_c**r)
 
 
@@ -86,21 +110,26 @@ class NedDomain:
     look-alike object on the arm's table), so a simulated critic's ``confusion_rate`` never changes
     an answer here: on the arm the presets differ in noise, bias, rounding and unparseable answers."""
 
-    def __init__(self, task: str, gamma_c: float = GAMMA_C, ee_step: float = EE_STEP) -> None:
+    def __init__(self, task: str, gamma_c: float = GAMMA_C, ee_step: float = EE_STEP, grip_step: float = GRIP_STEP) -> None:
         """``gamma_c``: the per-tick discount of the simulated value (and of the few-shot examples'
         values, which the prompt shows); 0.9 by default, every committed run's value.
         ``ee_step``: the TCP step of a unit action [m], the training profile's ``limits.ee_step``, by
         which the value counts the ticks still needed and the action text gives centimetres; 0.015
-        by default, ned_sim's and every shipped profile's."""
+        by default, ned_sim's and every shipped profile's.
+        ``grip_step``: the gripper set-point's travel per tick [m], the profile's
+        ``limits.gripper_speed`` x ``rates.ctrl_dt``, by which the value counts the ticks to close
+        or open the gripper; 0.008 by default, ned_sim's."""
         if task not in TASK_TEXT:
             raise ValueError(f"unknown task {task!r}")
-        if problem := gamma_c_problem(gamma_c) or ee_step_problem(ee_step):
+        if problem := gamma_c_problem(gamma_c) or ee_step_problem(ee_step) or grip_step_problem(grip_step):
             raise ValueError(problem)
         self.task = task
         self.gamma_c = float(gamma_c)
         self.ee_step = float(ee_step)
+        self.grip_step = float(grip_step)
         self.name = (f"ned-{task}" + ("" if gamma_c == GAMMA_C else f"-g{gamma_c:g}")
-                     + ("" if ee_step == EE_STEP else f"-step{ee_step:g}"))
+                     + ("" if ee_step == EE_STEP else f"-step{ee_step:g}")
+                     + ("" if math.isclose(grip_step, GRIP_STEP, rel_tol=1e-9) else f"-grip{grip_step:g}"))
         self._examples = self._make_examples()
 
     def task_text(self) -> str:
@@ -120,7 +149,7 @@ class NedDomain:
         return self._examples
 
     def privileged_value(self, item: CriticItem, mode: CriticMode) -> float:
-        return privileged_v(np.asarray(item.observation, dtype=np.float64), self.task, self.gamma_c, self.ee_step)
+        return privileged_v(np.asarray(item.observation, dtype=np.float64), self.task, self.gamma_c, self.ee_step, self.grip_step)
 
     # three annotated examples, built from synthetic states so their values are exact
     def _make_examples(self) -> list[FewShotExample]:
@@ -142,5 +171,5 @@ class NedDomain:
                 (obs((0.22, 0.12, h + 0.03), (0.22, 0.12, h + 0.03), 0.0118), "holding the block right above the point: lower and open remain"),
                 (obs((0.30, -0.05, h), (0.30, -0.05, 0.05), 0.02), "the block was dropped away from the point: the task has failed"),
             ]
-        return [FewShotExample(self.describe_observation(o), round(privileged_v(o, self.task, self.gamma_c, self.ee_step), 2), None, why)
+        return [FewShotExample(self.describe_observation(o), round(privileged_v(o, self.task, self.gamma_c, self.ee_step, self.grip_step), 2), None, why)
                 for o, why in cases]

@@ -439,9 +439,12 @@ class _VIAtStart(BaseCallback):
 
 
 def ned_domain_for(args: Args) -> NedDomain:
-    """The critic's domain for a run: its task and critic gamma, and the TCP step of a unit action of
-    the profile the envs run (``--profile``), so the simulated value counts ticks at that step."""
-    return NedDomain(args.task, args.critic_gamma, ee_step=load_profile(args.profile).limits.ee_step)
+    """The critic's domain for a run: its task and critic gamma, and the TCP step of a unit action and
+    the gripper's travel per tick of the profile the envs run (``--profile``), so the simulated value
+    counts ticks at those rates."""
+    prof = load_profile(args.profile)
+    return NedDomain(args.task, args.critic_gamma, ee_step=prof.limits.ee_step,
+                     grip_step=prof.limits.gripper_speed * prof.rates.ctrl_dt)
 
 
 def train_vias(args: Args) -> dict:
