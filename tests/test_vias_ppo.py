@@ -791,22 +791,52 @@ def test_critic_history_is_written_after_every_rollout_so_an_interrupted_run_kee
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def _ticks_from_gripper_command(task: str, profile: str, seed: int = 0) -> int:
+    """Ticks of the scripted controller from its first close (Grab) / open (Put) command until the
+    block is held (Grab) / the Put succeeds, on the twin."""
+    from vias.runtime.tasks.scripted import CONTROLLERS
+
+    env = NedSkillEnv(task, profile=profile)
+    obs, _ = env.reset(seed=seed)
+    t0 = None
+    try:
+        for t in range(env.max_ticks):
+            a = CONTROLLERS[task](obs)
+            if t0 is None and (a[3] > 0 if task == "grab" else a[3] < 0):
+                t0 = t
+            obs, _, term, trunc, _ = env.step(a.astype(np.float32))
+            if t0 is not None and (ned.is_held(obs) if task == "grab" else ned.put_success(obs)):
+                return t + 1 - t0
+            if term or trunc:
+                break
+    finally:
+        env.close()
+    raise AssertionError(f"the scripted {task} never got there")
+
+
 def test_simulated_value_counts_gripper_ticks_at_the_training_profiles_rate(tmp_path):
     """The ticks to close / open the gripper follow the profile's gripper_speed x ctrl_dt (they were
-    the constants 3 and 2, right only for ned_sim's 0.2 m/s at 25 Hz). At half the speed a Grab far
-    from the block needs 2 more ticks (5 to close, not 3) and a Put 2 more (4 to open, not 2);
-    ned_sim's rate leaves the domain as every committed run had it."""
-    from vias.training.ned_domain import CLOSE_TICKS, OPEN_TICKS, remaining_ticks
+    the constants 3 and 2, right only for ned_sim's 0.2 m/s at 25 Hz), and track the twin: at ned_sim's
+    rate and at half of it, the scripted Grab holds the block close_ticks - 1 ticks after its close
+    command and the scripted Put succeeds open_ticks + 1 ticks after its open command (the constant
+    offsets kept from ned_sim's old values). At half the speed a Grab far from the block needs 1 more
+    tick (4 to close, not 3) and a Put 2 more (4 to open, not 2); ned_sim's rate leaves the domain as
+    every committed run had it. The first version counted the gripper's whole travel (5 at half
+    speed, where the twin needs 3); a review's measurements showed it."""
+    from vias.training.ned_domain import CLOSE_TICKS, OPEN_TICKS, close_ticks, open_ticks, remaining_ticks
     from vias.training.vias_ppo import ned_domain_for
 
     assert (CLOSE_TICKS, OPEN_TICKS) == (3, 2)
-    for task in ("grab", "put"):
+    slow = tmp_path / "slow_gripper.toml"
+    slow.write_text('extends = "ned_sim"\n[limits]\ngripper_speed = 0.1\n')
+    for profile, step in (("ned_sim", 0.2 * 0.04), (str(slow), 0.1 * 0.04)):
+        assert _ticks_from_gripper_command("grab", profile) == close_ticks(step) - 1, profile
+        assert _ticks_from_gripper_command("put", profile) == open_ticks(step) + 1, profile
+    for task, extra in (("grab", 1), ("put", 2)):
         env = NedSkillEnv(task)
         obs, _ = env.reset(seed=0)
         env.close()
-        assert remaining_ticks(obs, task, grip_step=0.004) == remaining_ticks(obs, task) + 2 < float("inf"), task
-        slow = tmp_path / "slow_gripper.toml"
-        slow.write_text('extends = "ned_sim"\n[limits]\ngripper_speed = 0.1\n')
+        assert remaining_ticks(obs, task, grip_step=0.004) == remaining_ticks(obs, task) + extra < float("inf"), task
         dom, base = ned_domain_for(Args(task=task, profile=str(slow))), ned_domain_for(Args(task=task))
         assert dom.grip_step == pytest.approx(0.004) and dom.name == f"ned-{task}-grip0.004" and base.name == f"ned-{task}"
         item = CriticItem(obs.astype(np.float64))

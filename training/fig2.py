@@ -401,7 +401,7 @@ def aggregate(a: Args) -> str:
                "their returns), then the same AS" if "vias_vi" in a.agents else "")
     lines.append(f"{seed_text}, {a.total_timesteps} steps per run; curve: {grid}. Shared PPO settings: gae_lambda "
                  f"{a.gae_lambda}; VIAS: every_m {a.every_m}, beta0 {a.beta0}, beta decays linearly to 0 over {a.beta_decay_fraction} of "
-                 f"training{' (above 0 at the end)' if a.beta_decay_fraction > 1 else ''}, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}, critic gamma {a.critic_gamma}"
+                 f"training{' (a slope only: above 0 at the end)' if a.beta_decay_fraction > 1 else ''}, shape_gae {a.shape_gae}, f_map {f_map_text(a.f_map, a.f_scale)}, critic gamma {a.critic_gamma}"
                  f"{vi_text}; reward {a.reward}, "
                  f"norm_reward {a.norm_reward}" + (f", layout {a.layout} (block and placement point at their regions' centres)" if a.layout != "random" else "")
                  + f". 'Final mean return' and 'steps to reach' use a {a.smooth_points}-point trailing moving average of the "

@@ -33,17 +33,29 @@ GAMMA_C = 0.9  # per-tick discount of the privileged value
 EE_STEP = 0.015  # [m] per tick at full action: ned_sim's limits.ee_step, the default of NedDomain's ee_step
 GRIP_STEP = 0.008  # [m] gripper set-point travel per tick: ned_sim's limits.gripper_speed 0.2 m/s x ctrl_dt 0.04 s
 GRIPPER_OPEN = 0.02  # [m] the controller's open set-point (ArmController.gripper_open; closed is 0)
+GRIP_HOLD_SETPOINT = 0.011  # [m] a closing set-point at which the twin's fingers hold the 25 mm cube (see close_ticks)
 
 
 def close_ticks(grip_step: float = GRIP_STEP) -> int:
-    """Ticks to close the gripper fully from open (3 at ned_sim's rate, the value before it was
-    derived)."""
-    return math.ceil(GRIPPER_OPEN / grip_step - 1e-9)
+    """Ticks counted for closing the gripper on the block: the closing set-point's ticks to
+    ``GRIP_HOLD_SETPOINT``, plus 1.
+
+    Measured on the twin (the scripted Grab, 4 seeds, 25 Dec): from the close command to ``is_held``
+    takes 2, 3, 2 and 5 ticks at gripper speeds 0.2, 0.1, 0.125 and 0.05 m/s (ctrl_dt 0.04 s);
+    ``ceil((0.02 - s) / step)`` gives exactly these for s in [0.010, 0.012), hence 0.011. The + 1
+    is the tick the constant used before this was derived (3 at ned_sim, one more than measured)
+    counted; it is kept so that ned_sim's values, and every committed run, stay as they were."""
+    return math.ceil((GRIPPER_OPEN - GRIP_HOLD_SETPOINT) / grip_step - 1e-9) + 1
 
 
 def open_ticks(grip_step: float = GRIP_STEP) -> int:
-    """Ticks from a closed set-point until it passes the block's half width, where the fingers let
-    go (2 at ned_sim's rate, the value before it was derived)."""
+    """Ticks counted for letting go of the block: a closed set-point's ticks to the block's half
+    width.
+
+    Measured on the twin (the scripted Put, same runs): from the open command to ``put_success``
+    takes 3, 5, 4 and 8 ticks at the speeds above, this count + 1 at each (the fingers lag the
+    set-point by a tick, and success needs the observed opening past 0.015 m). The constant used
+    before (2 at ned_sim) was one under in the same way; kept, as above."""
     return math.ceil(ned.BLOCK_HALF / grip_step - 1e-9)
 
 

@@ -51,8 +51,9 @@ maps, which are fitted to the returns, would map every f to 0 and shape nothing.
 ``beta`` decays linearly from ``beta0`` to ``beta_min`` over the first ``beta_decay_fraction`` of
 training (a ``Schedule`` in SB3's sense, fed ``progress_remaining``). A fraction above 1 sets the
 slope only: beta has not reached ``beta_min`` when training ends, so a run of N steps with fraction
-``k * F`` has, at every step, the beta of a run of ``k * N`` steps with fraction F (e.g. 500k steps
-with 1.6 follows the schedule of 1M steps with the default 0.8 up to 500k).
+``k * F`` has, at every step, the beta of a run of ``k * N`` steps with fraction F, up to float
+rounding (~1e-16; e.g. 500k steps with 1.6 follows the schedule of 1M steps with the default 0.8
+up to 500k).
 
 Defaults (``every_m=1``, ``beta0=3``, linear decay to 0 over 80 % of training) come from a
 one-seed pilot on Grab and Put at 150k steps (training/results/README.md, "Pilot: the shaping defaults"): with beta0 = 1, 3, 10 and
