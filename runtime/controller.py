@@ -32,6 +32,8 @@ from .tasks.ned import OBS_LAYOUT
 from .trajectory import JointTrajectoryGenerator, TrajectoryStep
 
 ACTION_DIM = 4
+GRIPPER_OPEN = 0.02  # [m] the gripper set-point when open
+GRIPPER_CLOSED = 0.0  # [m] the gripper set-point when closed
 ACTION_SEMANTICS = "tcp_delta_xyz_base_frame[3]*ee_step_m + gripper[1](>0 close); range [-1,1]"
 # The profile values that give an action its size: a policy trained with one set moves otherwise
 # under another (twice the TCP step, or the same step at twice the rate). Recorded in the ONNX
@@ -121,8 +123,8 @@ class ArmController:
         self._local_T = np.column_stack([a, h, np.cross(a, h)]).T  # TCP-frame axes, constant
         self._approach_index = int(np.flatnonzero(a)[0])
         self._approach_sign = float(a[self._approach_index])
-        self.gripper_open = 0.02
-        self.gripper_closed = 0.0
+        self.gripper_open = GRIPPER_OPEN
+        self.gripper_closed = GRIPPER_CLOSED
         self.tick = 0
         self._gripper_cmd = self.gripper_open
 

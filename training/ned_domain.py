@@ -26,13 +26,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from vias.runtime.controller import GRIPPER_CLOSED, GRIPPER_OPEN
 from vias.runtime.tasks import ned
 from vias.training.critic import CriticItem, CriticMode, FewShotExample
 
 GAMMA_C = 0.9  # per-tick discount of the privileged value
 EE_STEP = 0.015  # [m] per tick at full action: ned_sim's limits.ee_step, the default of NedDomain's ee_step
 GRIP_STEP = 0.008  # [m] gripper set-point travel per tick: ned_sim's limits.gripper_speed 0.2 m/s x ctrl_dt 0.04 s
-GRIPPER_OPEN = 0.02  # [m] the controller's open set-point (ArmController.gripper_open; closed is 0)
 GRIP_HOLD_SETPOINT = 0.011  # [m] a closing set-point at which the twin's fingers hold the 25 mm cube (see close_ticks)
 
 
@@ -56,7 +56,7 @@ def open_ticks(grip_step: float = GRIP_STEP) -> int:
     takes 3, 5, 4 and 8 ticks at the speeds above, this count + 1 at each (the fingers lag the
     set-point by a tick, and success needs the observed opening past 0.015 m). The constant used
     before (2 at ned_sim) was one under in the same way; kept, as above."""
-    return math.ceil(ned.BLOCK_HALF / grip_step - 1e-9)
+    return math.ceil((ned.BLOCK_HALF - GRIPPER_CLOSED) / grip_step - 1e-9)
 
 
 CLOSE_TICKS = close_ticks()
