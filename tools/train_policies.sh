@@ -4,7 +4,8 @@
 # deterministic per seed for one code version on one machine (the output path does not affect the
 # weights); another commit can give another network of about the same quality, and another machine
 # possibly one of lower quality (the VIAS Put's command gave 0.50 on the 25 Dec VM, at f7b0bd9 as at 9c4a79b,
-# against the shipped 0.98; with --total-timesteps 1000000 it gave 0.88 / 0.98 / 0.94 on seeds 0-2 there;
+# against the shipped 0.98; there it reached >= 0.9 on 2 of seeds 0-5, and with --total-timesteps 1000000
+# it gave 0.88 / 0.98 / 0.94 on seeds 0-2;
 # README, "Reproducing the files"). The files
 # were trained when models/policies/ was the default output; it is named with --out now.
 #   VIAS-PPO (the ned_sim default; SIMULATED critic sim-noisy): grab_vias_ppo.onnx, put_vias_ppo.onnx

@@ -101,14 +101,10 @@ def gamma_c_problem(gamma_c: float, name: str = "gamma_c") -> str | None:
     return None if 0.0 < gamma_c <= 1.0 else f"{name} must be in (0, 1], got {gamma_c!r}"
 
 
-def ee_step_problem(ee_step: float) -> str | None:
-    """Why ``ee_step`` cannot be the simulated value's step per tick, or None if it can."""
-    return None if math.isfinite(ee_step) and ee_step > 0 else f"ee_step must be a positive length [m], got {ee_step!r}"
-
-
-def grip_step_problem(grip_step: float) -> str | None:
-    """Why ``grip_step`` cannot be the gripper's set-point travel per tick, or None if it can."""
-    return None if math.isfinite(grip_step) and grip_step > 0 else f"grip_step must be a positive length [m], got {grip_step!r}"
+def step_problem(name: str, step: float) -> str | None:
+    """Why ``step`` (``ee_step``: the TCP's, ``grip_step``: the gripper set-point's travel per tick)
+    cannot be a per-tick step of the simulated value, or None if it can."""
+    return None if math.isfinite(step) and step > 0 else f"{name} must be a positive length [m], got {step!r}"
 
 
 def privileged_v(obs: np.ndarray, task: str, gamma_c: float = GAMMA_C, ee_step: float = EE_STEP,
@@ -133,7 +129,7 @@ class NedDomain:
         or open the gripper; 0.008 by default, ned_sim's."""
         if task not in TASK_TEXT:
             raise ValueError(f"unknown task {task!r}")
-        if problem := gamma_c_problem(gamma_c) or ee_step_problem(ee_step) or grip_step_problem(grip_step):
+        if problem := gamma_c_problem(gamma_c) or step_problem("ee_step", ee_step) or step_problem("grip_step", grip_step):
             raise ValueError(problem)
         self.task = task
         self.gamma_c = float(gamma_c)
